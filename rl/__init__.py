@@ -1,0 +1,4 @@
+"""rl: TD3, exploration (PSN, RND), learning from the filter, baselines, experiments.
+
+Planned; nothing is implemented here yet.
+"""

@@ -1,0 +1,50 @@
+"""safefilter: safety indices, Lie derivatives and safety filters on CasADi.
+
+Write phi(x, o) for a control-affine system; the toolkit derives L_f phi and L_g phi,
+and each filter projects a reference control onto the controls that keep phi
+decreasing, reporting exactly when no such control exists.
+"""
+
+from .errors import (
+    ConfigurationError,
+    EmptyControlSetError,
+    IndexDefinitionError,
+    InputShapeError,
+    NonFiniteInputError,
+    NotControlAffineError,
+    RelativeDegreeError,
+    SafeFilterError,
+    SolverError,
+    UndefinedIndexError,
+)
+from .filters import CBF, SSA, AdaptedSSA, LinearCBF, ProbabilisticShield, SafetyFilter
+from .index import SafetyIndex
+from .qp import Constraints
+from .result import FilterResult
+from .systems import ControlAffineSystem, ObstacleModel
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CBF",
+    "SSA",
+    "AdaptedSSA",
+    "ConfigurationError",
+    "Constraints",
+    "ControlAffineSystem",
+    "EmptyControlSetError",
+    "FilterResult",
+    "IndexDefinitionError",
+    "InputShapeError",
+    "LinearCBF",
+    "NonFiniteInputError",
+    "NotControlAffineError",
+    "ObstacleModel",
+    "ProbabilisticShield",
+    "RelativeDegreeError",
+    "SafeFilterError",
+    "SafetyFilter",
+    "SafetyIndex",
+    "SolverError",
+    "UndefinedIndexError",
+]

@@ -1,0 +1,83 @@
+"""``python -m safefilter``: a short demo of every filter on a few moving obstacles.
+
+A double-integrator robot (the paper's bounds) heads for y = 1 with a proportional
+reference control while five obstacles cross its path; each filter guards the same
+reference for the same scene. One line per filter: interventions, infeasible steps,
+closest approach and the time per call.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from . import (
+    CBF,
+    SSA,
+    AdaptedSSA,
+    ControlAffineSystem,
+    LinearCBF,
+    ObstacleModel,
+    ProbabilisticShield,
+    SafetyIndex,
+)
+
+
+def _scene(seed: int, n: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    pos = np.column_stack([rng.uniform(-0.4, 0.4, n), rng.uniform(0.1, 0.8, n)])
+    vel = rng.uniform(-0.006, 0.006, (n, 2))
+    return np.hstack([pos, vel])
+
+
+def run(seed: int = 0, steps: int = 150, n_obstacles: int = 5, sensing: float = 0.18) -> None:
+    system = ControlAffineSystem.double_integrator(dim=2, u_max=0.04, v_max=0.02)
+    obstacle = ObstacleModel.constant_velocity(dim=2)
+    index = SafetyIndex.distance(system, obstacle, d_min=0.12, k=1.0)
+    filters = {
+        "none": None,
+        "SSA": SSA(index, eta=0.5),
+        "AdaptedSSA": AdaptedSSA(index, eta=0.5),
+        "CBF (phi)": CBF(index, gamma=0.5),
+        "LinearCBF": LinearCBF(system, obstacle),
+        "Shield": ProbabilisticShield(index),
+    }
+    print(f"robot from (0, -0.3) to y = 1, {n_obstacles} obstacles, seed {seed}, {steps} steps")
+    print(
+        f"{'filter':<12}{'acted':>7}{'infeasible':>12}{'min dist':>10}{'final y':>9}{'us/call':>9}"
+    )
+    for name, filt in filters.items():
+        x = np.array([0.0, -0.3, 0.0, 0.0])
+        obs = _scene(seed, n_obstacles)
+        acted = infeasible = 0
+        min_d, times = np.inf, list[float]()
+        for _ in range(steps):
+            v_goal = np.clip([-0.1 * x[0], 1.0 - x[1]], -0.015, 0.015)  # inside |v| <= 0.02
+            u_ref = np.clip(v_goal - x[2:], -0.005, 0.005)
+            u = u_ref
+            if filt is not None:
+                d = np.linalg.norm(obs[:, :2] - x[:2], axis=1)
+                r = filt(x, obs[d < sensing], u_ref)
+                u, times = r.u, times + [r.solve_time]
+                acted += r.intervened
+                infeasible += r.status == "infeasible"
+            x[2:] = np.clip(x[2:] + u, -0.02, 0.02)
+            x[:2] += x[2:]
+            obs[:, :2] += obs[:, 2:]
+            min_d = min(min_d, float(np.linalg.norm(obs[:, :2] - x[:2], axis=1).min()))
+        us = f"{1e6 * np.median(times):9.0f}" if times else f"{'-':>9}"
+        print(f"{name:<12}{acted:>7}{infeasible:>12}{min_d:>10.3f}{x[1]:>9.2f}{us}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--obstacles", type=int, default=5)
+    args = parser.parse_args()
+    run(args.seed, args.steps, args.obstacles)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,150 @@
+"""The call every filter shares: check the numbers, build the rows, project."""
+
+from __future__ import annotations
+
+import logging
+import time
+from abc import ABC, abstractmethod
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..errors import InputShapeError, NonFiniteInputError, UndefinedIndexError
+from ..index import SafetyIndex
+from ..qp import Constraints, project
+from ..result import FilterResult
+
+log = logging.getLogger("safefilter")
+
+
+def _finite(name: str, arr: NDArray[np.float64]) -> None:
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0].tolist()
+        raise NonFiniteInputError(
+            f"{name} holds a non-finite value ({arr[tuple(bad)]}) at index {bad}; "
+            "pass finite numbers (check the simulator or the policy output)."
+        )
+
+
+class SafetyFilter(ABC):
+    """Projects a reference control onto the controls that keep phi decreasing.
+
+    Subclasses choose which obstacles are constrained and the QP metric; the call
+    ``filter(x, obstacles, u_ref)`` (or ``filter.filter(...)``) is the same for all.
+    """
+
+    def __init__(self, index: SafetyIndex) -> None:
+        self.index = index
+        self.system = index.system
+
+    # -- what subclasses define ---------------------------------------------------
+    @abstractmethod
+    def _select(self, phi: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Which obstacles get a constraint."""
+
+    @abstractmethod
+    def _decay(self) -> float:
+        """The rate c in ``phi_dot <= -c phi``."""
+
+    def metric(self, x: NDArray[np.float64], obstacles: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The QP's weight Q (identity: the Euclidean projection)."""
+        del x, obstacles
+        return np.eye(self.system.n_u)
+
+    # -- the shared call ----------------------------------------------------------
+    def check_inputs(
+        self, x: ArrayLike, obstacles: ArrayLike, u_ref: ArrayLike | None = None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]:
+        """Convert and validate; raise a clear error naming the bad value."""
+        n, n_o, m = self.system.n_x, self.index.n_obstacle, self.system.n_u
+        xa = np.asarray(x, dtype=float)
+        if xa.shape != (n,):
+            raise InputShapeError(f"x must have shape ({n},); got {xa.shape}.")
+        oa = np.asarray(obstacles, dtype=float)
+        if oa.size == 0:
+            oa = oa.reshape(0, n_o)
+        if oa.ndim != 2 or oa.shape[1] != n_o:
+            raise InputShapeError(
+                f"obstacles must have shape (K, {n_o}) (one row per obstacle, K may be 0); "
+                f"got {oa.shape}. For one obstacle pass obstacles[None, :]."
+            )
+        _finite("x", xa)
+        _finite("obstacles", oa)
+        ua = None
+        if u_ref is not None:
+            ua = np.asarray(u_ref, dtype=float)
+            if ua.shape != (m,):
+                raise InputShapeError(f"u_ref must have shape ({m},); got {ua.shape}.")
+            _finite("u_ref", ua)
+        return xa, oa, ua
+
+    def evaluate_index(
+        self, x: NDArray[np.float64], obstacles: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """phi, L_f phi, L_g phi per obstacle; raises where they are not finite."""
+        phi, lf, lg = self.index.evaluate(x, obstacles)
+        bad = ~(np.isfinite(phi) & np.isfinite(lf) & np.all(np.isfinite(lg), axis=1))
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise UndefinedIndexError(
+                f"phi or its derivatives are not finite for obstacle {i} "
+                f"({obstacles[i].tolist()}) at x={x.tolist()}; for a distance index this "
+                "means the obstacle is exactly at the robot's position (d = 0), where d_dot "
+                "is undefined. Treat it as a collision before calling the filter."
+            )
+        return phi, lf, lg
+
+    def constraints(
+        self, x: ArrayLike, obstacles: ArrayLike
+    ) -> tuple[Constraints, NDArray[np.float64], NDArray[np.bool_]]:
+        """The rows the filter would impose at this state: ``(constraints, phi, active)``."""
+        xa, oa, _ = self.check_inputs(x, obstacles)
+        return self._constraints(xa, oa)
+
+    def _constraints(
+        self, x: NDArray[np.float64], obstacles: NDArray[np.float64]
+    ) -> tuple[Constraints, NDArray[np.float64], NDArray[np.bool_]]:
+        phi, lf, lg = self.evaluate_index(x, obstacles)
+        active = self._select(phi)
+        lower, a_in, upper = (
+            np.asarray(v, dtype=float) for v in self.system.input_constraint_fn(x)
+        )
+        lower, upper = lower.reshape(-1), upper.reshape(-1)
+        a_in = a_in.reshape(lower.size, self.system.n_u)
+        has_up, has_low = np.isfinite(upper), np.isfinite(lower)
+        c = Constraints(
+            safety_A=lg[active],
+            safety_b=-lf[active] - self._decay() * phi[active],
+            u_min=self.system.u_min,
+            u_max=self.system.u_max,
+            input_A=np.vstack([a_in[has_up], -a_in[has_low]]),
+            input_b=np.concatenate([upper[has_up], -lower[has_low]]),
+        )
+        return c, phi, active
+
+    def filter(self, x: ArrayLike, obstacles: ArrayLike, u_ref: ArrayLike) -> FilterResult:
+        """Project ``u_ref`` onto the safe controls at state ``x``.
+
+        Args:
+            x: robot state, shape (n,).
+            obstacles: obstacle states, shape (K, n_o); K may be 0 (passthrough).
+            u_ref: reference control, shape (m,).
+        """
+        start = time.perf_counter()
+        xa, oa, ua = self.check_inputs(x, obstacles, u_ref)
+        assert ua is not None
+        c, phi, active = self._constraints(xa, oa)
+        sol = project(self.metric(xa, oa), ua, c)
+        if sol.status == "infeasible":
+            log.debug("no safe control at x=%s: slack %.3g", xa, sol.slack)
+        return FilterResult(
+            u=sol.u,
+            status=sol.status,
+            slack=sol.slack,
+            phi=phi,
+            active=active,
+            solve_time=time.perf_counter() - start,
+        )
+
+    def __call__(self, x: ArrayLike, obstacles: ArrayLike, u_ref: ArrayLike) -> FilterResult:
+        return self.filter(x, obstacles, u_ref)

@@ -1,0 +1,110 @@
+"""The safe set algorithm and the paper's adapted variant.
+
+SSA solves, at each state::
+
+    minimize_u  ||u - u_ref||^2_Q
+    subject to  L_f phi_i + L_g phi_i u <= -eta phi_i   for every obstacle i with phi_i >= 0
+                u in U(x)
+
+with Q = I (vanilla) or the adapted metric below.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from ..errors import ConfigurationError
+from ..index import SafetyIndex
+from .base import SafetyFilter
+
+
+class SSA(SafetyFilter):
+    """The safe set algorithm: constrain the obstacles whose phi is nonnegative.
+
+    Args:
+        index: the safety index.
+        eta: the decay rate in ``phi_dot <= -eta phi`` (the paper's 0.5).
+    """
+
+    def __init__(self, index: SafetyIndex, eta: float = 0.5) -> None:
+        if not eta > 0:
+            raise ConfigurationError(f"eta must be positive; got {eta}.")
+        super().__init__(index)
+        self.eta = float(eta)
+
+    def _select(self, phi: NDArray[np.float64]) -> NDArray[np.bool_]:
+        return phi >= 0.0
+
+    def _decay(self) -> float:
+        return self.eta
+
+
+class AdaptedSSA(SSA):
+    """SSA whose projection prefers the direction that stays clear of the obstacles.
+
+    The obstacles passed in (the sensed ones) are forecast at constant velocity for steps
+    ``0 .. horizon-1`` relative to the robot, giving points p_j. With
+    ``J(theta) = sum_j (-sin(theta) p_jx + cos(theta) p_jy)^2`` (the squared distances to
+    the line through the robot with direction theta), ``x1`` is the direction maximising
+    J (the clear direction) and ``x2`` its perpendicular, and::
+
+        Q = [x1 x2] diag(J(theta_min), J(theta_max)) [x1 x2]^T
+
+    so a correction along x1 is the cheap one (``../shared/reference-setup.md``; the paper's
+    printed formula swaps the eigenvalues). This Q equals the scatter matrix
+    ``sum_j p_j p_j^T``, which is how it is computed here, in any dimension. It is divided
+    by its largest eigenvalue and its eigenvalues are floored at ``min_eigenvalue`` so it
+    stays positive definite; with no obstacles Q = I.
+
+    Args:
+        index: the safety index; the control must act on the position directly
+            (as many controls as position dimensions).
+        eta: decay rate.
+        horizon: forecast steps (the paper's 3).
+        dt: time between forecast steps (the paper's 1).
+        min_eigenvalue: floor of Q's eigenvalues after normalisation.
+    """
+
+    def __init__(
+        self,
+        index: SafetyIndex,
+        eta: float = 0.5,
+        horizon: int = 3,
+        dt: float = 1.0,
+        min_eigenvalue: float = 1e-3,
+    ) -> None:
+        super().__init__(index, eta)
+        dim = index.obstacle.dim
+        if index.system.n_u != dim:
+            raise ConfigurationError(
+                f"AdaptedSSA weighs controls by position directions, so it needs as many "
+                f"controls ({index.system.n_u}) as position dimensions ({dim}); use SSA."
+            )
+        if horizon < 1 or dt <= 0 or not 0 < min_eigenvalue <= 1:
+            raise ConfigurationError(
+                f"need horizon >= 1, dt > 0, 0 < min_eigenvalue <= 1; got horizon={horizon}, "
+                f"dt={dt}, min_eigenvalue={min_eigenvalue}."
+            )
+        self.horizon, self.dt, self.min_eigenvalue = int(horizon), float(dt), float(min_eigenvalue)
+        x, o = index.system.state, index.obstacle.state
+        rel = index.obstacle.position - index.system.robot_position(dim)
+        steps = [rel + j * self.dt * index.obstacle.velocity for j in range(self.horizon)]
+        points = ca.horzcat(*steps)
+        self._scatter = ca.Function(
+            "adapted_ssa_scatter", [x, o], [points @ points.T], ["x", "o"], ["S"]
+        )
+
+    def metric(self, x: NDArray[np.float64], obstacles: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The adapted metric Q at this state (see the class docstring)."""
+        m = self.system.n_u
+        if obstacles.shape[0] == 0:
+            return np.eye(m)
+        k = obstacles.shape[0]
+        s = np.asarray(self._scatter(x, obstacles.T)).reshape(m, k, m).sum(axis=1)
+        w, v = np.linalg.eigh(s)
+        if w[-1] <= 0.0:
+            return np.eye(m)
+        w = np.maximum(w / w[-1], self.min_eigenvalue)
+        return (v * w) @ v.T

@@ -1,0 +1,47 @@
+"""The one result type every filter returns."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+Status = Literal["passthrough", "projected", "infeasible"]
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """What a filter call decided. Arrays are read-only.
+
+    Attributes:
+        u: the control to apply, shape (m,); always finite and inside the control set
+            ``U(x)`` (box and state-dependent input constraints).
+        status: ``"passthrough"`` (u_ref already met every constraint, ``u == u_ref``),
+            ``"projected"`` (u differs from u_ref and meets every constraint) or
+            ``"infeasible"`` (no control in U(x) meets all safety constraints; ``u`` is
+            the least-violating one, closest to u_ref among those).
+        slack: 0 unless infeasible; then the smallest achievable worst violation,
+            ``min_{u in U} max_i (L_f phi_i + L_g phi_i u + eta phi_i)`` (in units of phi_dot),
+            or the filter's own measure where its docstring says so.
+        phi: phi of every obstacle passed in, shape (K,).
+        active: which obstacles were constrained, shape (K,) bool.
+        solve_time: wall-clock seconds spent in the call.
+    """
+
+    u: NDArray[np.float64]
+    status: Status
+    slack: float
+    phi: NDArray[np.float64]
+    active: NDArray[np.bool_]
+    solve_time: float
+
+    def __post_init__(self) -> None:
+        for arr in (self.u, self.phi, self.active):
+            arr.setflags(write=False)
+
+    @property
+    def intervened(self) -> bool:
+        """True when the filter changed the reference control."""
+        return self.status != "passthrough"

@@ -1,0 +1,48 @@
+"""Shared fixtures: the paper's system, obstacle and index, and a unicycle index."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from safefilter import ControlAffineSystem, ObstacleModel, SafetyIndex
+
+
+@pytest.fixture(scope="session")
+def paper_system() -> ControlAffineSystem:
+    return ControlAffineSystem.double_integrator(dim=2, u_max=0.04, v_max=0.02)
+
+
+@pytest.fixture(scope="session")
+def obstacle() -> ObstacleModel:
+    return ObstacleModel.constant_velocity(dim=2)
+
+
+@pytest.fixture(scope="session")
+def paper_index(paper_system, obstacle) -> SafetyIndex:
+    return SafetyIndex.distance(paper_system, obstacle, d_min=0.12, k=1.0)
+
+
+@pytest.fixture(scope="session")
+def unicycle_index(obstacle) -> SafetyIndex:
+    system = ControlAffineSystem.unicycle(a_max=1.0, omega_max=2.0)
+    x, o = system.state, obstacle.state
+    rel = x[:2] - o[:2]
+    d = ca.norm_2(rel)
+    heading = ca.vertcat(ca.cos(x[2]), ca.sin(x[2]))
+    d_dot = ca.dot(rel, x[3] * heading - o[2:]) / d
+    return SafetyIndex(system, obstacle, 0.3**2 - d**2 - 0.5 * d_dot)
+
+
+def random_scene(rng: np.random.Generator, k: int, spread: float = 0.15):
+    """A robot state inside the paper's velocity bounds and k nearby moving obstacles."""
+    x = np.concatenate([rng.uniform(-0.5, 0.5, 2), rng.uniform(-0.02, 0.02, 2)])
+    obs = np.column_stack(
+        [
+            x[0] + rng.uniform(-spread, spread, k),
+            x[1] + rng.uniform(-spread, spread, k),
+            rng.uniform(-0.02, 0.02, (k, 2)),
+        ]
+    )
+    return x, obs

@@ -1,0 +1,69 @@
+"""The README is executable: its snippet runs, its table is what the code prints, and
+.ci/run calls the test command it gives."""
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from safefilter import (
+    CBF,
+    SSA,
+    AdaptedSSA,
+    ControlAffineSystem,
+    LinearCBF,
+    ObstacleModel,
+    ProbabilisticShield,
+    SafetyIndex,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text()
+
+
+def test_snippet_runs_as_written(capsys):
+    blocks = re.findall(r"```python\n(.*?)```", README, flags=re.S)
+    assert blocks, "README has no python snippet"
+    namespace: dict = {}
+    exec(compile(blocks[0], "README.md", "exec"), namespace)
+    result = namespace["result"]
+    assert result.status == "projected"
+    assert "projected" in capsys.readouterr().out
+
+
+def test_ci_runs_the_readme_test_command():
+    commands = re.findall(r"```bash\n(.*?)\n```", README, flags=re.S)
+    assert len(commands) == 2
+    assert commands[1] in (ROOT / ".ci" / "run").read_text()
+
+
+def test_filter_table_matches_the_code():
+    system = ControlAffineSystem.double_integrator()
+    obstacle = ObstacleModel.constant_velocity()
+    index = SafetyIndex.distance(system, obstacle, d_min=0.12, k=1.0)
+    filters = {
+        "SSA": SSA(index, eta=0.5),
+        "AdaptedSSA": AdaptedSSA(index, eta=0.5, horizon=3),
+        "CBF": CBF(index, gamma=0.5),
+        "LinearCBF": LinearCBF(system, obstacle, d_min=0.12, k=1, gamma=0.5),
+        "ProbabilisticShield": ProbabilisticShield(index),
+    }
+    x, obs, u_ref = np.array([0, 0, 0, 0.01]), np.array([[0.04, 0.1, -0.01, 0.0]]), [0, 0.005]
+    rows = re.findall(r"^\| `(\w+)\(.*?\| \((-?[\d.]+), (-?[\d.]+)\) \| (\w+)", README, flags=re.M)
+    assert {r[0] for r in rows} == set(filters)
+    for name, u0, u1, status in rows:
+        r = filters[name](x, obs, u_ref)
+        print(name, np.round(r.u, 4), r.status)
+        assert r.status == status
+        np.testing.assert_allclose(r.u, [float(u0), float(u1)], atol=5e-5)
+
+
+@pytest.mark.parametrize("seed", [0])
+def test_demo_runs(capsys, seed):
+    from safefilter.__main__ import run
+
+    run(seed=seed, steps=20)
+    out = capsys.readouterr().out
+    for name in ("SSA", "AdaptedSSA", "CBF", "LinearCBF", "Shield"):
+        assert name in out
