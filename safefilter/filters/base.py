@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
-from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -13,6 +13,9 @@ from ..errors import InputShapeError, NonFiniteInputError, UndefinedIndexError
 from ..index import SafetyIndex
 from ..qp import Constraints, project
 from ..result import FilterResult
+
+if TYPE_CHECKING:
+    from ..codegen import CompiledFilter
 
 log = logging.getLogger("safefilter")
 
@@ -26,25 +29,25 @@ def _finite(name: str, arr: NDArray[np.float64]) -> None:
         )
 
 
-class SafetyFilter(ABC):
+class SafetyFilter:
     """Projects a reference control onto the controls that keep phi decreasing.
 
-    Subclasses choose which obstacles are constrained and the QP metric; the call
-    ``filter(x, obstacles, u_ref)`` (or ``filter.filter(...)``) is the same for all.
+    Subclasses choose which obstacles are constrained (``constrain_all``), the decay rate
+    and the QP metric; the call ``filter(x, obstacles, u_ref)`` (or ``filter.filter(...)``)
+    is the same for all.
     """
 
-    def __init__(self, index: SafetyIndex) -> None:
+    constrain_all: bool = False
+    """Constrain every obstacle passed in (CBF) rather than those with phi >= 0 (SSA)."""
+
+    def __init__(self, index: SafetyIndex, decay: float) -> None:
         self.index = index
         self.system = index.system
+        self.decay = float(decay)  # c in the safety rows L_f phi + L_g phi u <= -c phi
 
-    # -- what subclasses define ---------------------------------------------------
-    @abstractmethod
     def _select(self, phi: NDArray[np.float64]) -> NDArray[np.bool_]:
         """Which obstacles get a constraint."""
-
-    @abstractmethod
-    def _decay(self) -> float:
-        """The rate c in ``phi_dot <= -c phi``."""
+        return np.ones(phi.shape, dtype=bool) if self.constrain_all else phi >= 0.0
 
     def metric(self, x: NDArray[np.float64], obstacles: NDArray[np.float64]) -> NDArray[np.float64]:
         """The QP's weight Q (identity: the Euclidean projection)."""
@@ -114,7 +117,7 @@ class SafetyFilter(ABC):
         has_up, has_low = np.isfinite(upper), np.isfinite(lower)
         c = Constraints(
             safety_A=lg[active],
-            safety_b=-lf[active] - self._decay() * phi[active],
+            safety_b=-lf[active] - self.decay * phi[active],
             u_min=self.system.u_min,
             u_max=self.system.u_max,
             input_A=np.vstack([a_in[has_up], -a_in[has_low]]),
@@ -148,3 +151,13 @@ class SafetyFilter(ABC):
 
     def __call__(self, x: ArrayLike, obstacles: ArrayLike, u_ref: ArrayLike) -> FilterResult:
         return self.filter(x, obstacles, u_ref)
+
+    def compile(self, max_obstacles: int = 8, **options: Any) -> CompiledFilter:
+        """Generate, compile (cached) and load this filter as C; see :mod:`safefilter.codegen`.
+
+        The compiled filter has the same call and results for up to ``max_obstacles``
+        obstacles, and ``batch`` for many problems in one C call.
+        """
+        from ..codegen import compile_filter
+
+        return compile_filter(self, max_obstacles, **options)

@@ -12,8 +12,6 @@ Unlike SSA, every obstacle passed in is constrained, safe ones included.
 from __future__ import annotations
 
 import casadi as ca
-import numpy as np
-from numpy.typing import NDArray
 
 from ..errors import ConfigurationError
 from ..index import SafetyIndex
@@ -29,17 +27,13 @@ class CBF(SafetyFilter):
         gamma: the class-K gain.
     """
 
+    constrain_all = True
+
     def __init__(self, index: SafetyIndex, gamma: float = 0.5) -> None:
         if not gamma > 0:
             raise ConfigurationError(f"gamma must be positive; got {gamma}.")
-        super().__init__(index)
+        super().__init__(index, decay=gamma)
         self.gamma = float(gamma)
-
-    def _select(self, phi: NDArray[np.float64]) -> NDArray[np.bool_]:
-        return np.ones(phi.shape, dtype=bool)
-
-    def _decay(self) -> float:
-        return self.gamma
 
 
 class LinearCBF(CBF):

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 import casadi as ca
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from ..errors import ConfigurationError
 from ..index import SafetyIndex
@@ -64,7 +64,7 @@ class ProbabilisticShield(SafetyFilter):
         horizon: int = 5,
         dt: float = 1.0,
     ) -> None:
-        super().__init__(index)
+        super().__init__(index, decay=0.0)  # no Lie-derivative rows: the score decides
         if d_min <= 0 or horizon < 1 or dt <= 0 or len(candidates) == 0:
             raise ConfigurationError(
                 f"need d_min > 0, horizon >= 1, dt > 0 and candidates; got d_min={d_min}, "
@@ -82,12 +82,6 @@ class ProbabilisticShield(SafetyFilter):
         robot = sys.robot_position(dim) @ ca.DM.ones(1, self.horizon) + v_next @ steps
         self._robot_forecast = ca.Function("shield_robot", [x, u], [ca.vec(robot)])
         self._steps = np.arange(1, self.horizon + 1) * self.dt
-
-    def _select(self, phi: NDArray[np.float64]) -> NDArray[np.bool_]:
-        return phi >= 0.0
-
-    def _decay(self) -> float:
-        return 0.0  # unused: the shield imposes no Lie-derivative rows
 
     def filter(self, x: ArrayLike, obstacles: ArrayLike, u_ref: ArrayLike) -> FilterResult:
         start = time.perf_counter()

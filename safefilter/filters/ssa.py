@@ -31,14 +31,8 @@ class SSA(SafetyFilter):
     def __init__(self, index: SafetyIndex, eta: float = 0.5) -> None:
         if not eta > 0:
             raise ConfigurationError(f"eta must be positive; got {eta}.")
-        super().__init__(index)
+        super().__init__(index, decay=eta)
         self.eta = float(eta)
-
-    def _select(self, phi: NDArray[np.float64]) -> NDArray[np.bool_]:
-        return phi >= 0.0
-
-    def _decay(self) -> float:
-        return self.eta
 
 
 class AdaptedSSA(SSA):
