@@ -6,6 +6,7 @@ decreasing, reporting exactly when no such control exists.
 """
 
 from .errors import (
+    CodegenError,
     ConfigurationError,
     EmptyControlSetError,
     IndexDefinitionError,
@@ -17,6 +18,7 @@ from .errors import (
     SolverError,
     UndefinedIndexError,
 )
+from .codegen import CompiledFilter
 from .filters import CBF, SSA, AdaptedSSA, LinearCBF, ProbabilisticShield, SafetyFilter
 from .index import SafetyIndex
 from .qp import Constraints
@@ -27,6 +29,8 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CBF",
+    "CodegenError",
+    "CompiledFilter",
     "SSA",
     "AdaptedSSA",
     "ConfigurationError",

@@ -45,3 +45,7 @@ class ConfigurationError(SafeFilterError, ValueError):
 
 class SolverError(SafeFilterError, RuntimeError):
     """The QP routine failed to terminate; this is a bug, never a silent result."""
+
+
+class CodegenError(SafeFilterError, RuntimeError):
+    """A filter could not be generated, compiled or loaded as C."""

@@ -1,0 +1,142 @@
+"""The compiled filter agrees with the uncompiled one; the cache is content-addressed
+and verified; bad calls give clear errors."""
+
+import shutil
+
+import numpy as np
+import pytest
+from conftest import random_scene
+
+from safefilter import (
+    CBF,
+    SSA,
+    AdaptedSSA,
+    CodegenError,
+    InputShapeError,
+    LinearCBF,
+    NonFiniteInputError,
+    ProbabilisticShield,
+    UndefinedIndexError,
+)
+from safefilter.codegen import build_library, generate_source
+
+pytestmark = pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+SLOTS = 8
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("sfcache")
+
+
+@pytest.fixture(scope="module", params=["ssa", "adapted", "cbf", "linear_cbf"])
+def pair(request, paper_system, obstacle, paper_index, cache):
+    filt = {
+        "ssa": lambda: SSA(paper_index, eta=0.5),
+        "adapted": lambda: AdaptedSSA(paper_index, eta=0.5),
+        "cbf": lambda: CBF(paper_index, gamma=0.5),
+        "linear_cbf": lambda: LinearCBF(paper_system, obstacle),
+    }[request.param]()
+    return filt, filt.compile(max_obstacles=SLOTS, cache_dir=cache)
+
+
+def scenes(n, seed):
+    """Random scenes; a third are crowded (closer, faster obstacles) to force infeasibility."""
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        k = int(rng.integers(0, SLOTS + 1))
+        x, obs = random_scene(rng, k, spread=0.07 if i % 3 == 0 else 0.15)
+        if i % 3 == 0:
+            obs[:, 2:] = 0.02 * np.sign(x[:2] - obs[:, :2]) * rng.uniform(0.5, 1, (k, 2))
+        yield x, obs, rng.uniform(-0.005, 0.005, 2)
+
+
+def test_compiled_agrees_with_uncompiled(pair):
+    filt, fast = pair
+    counts = {"passthrough": 0, "projected": 0, "infeasible": 0}
+    for x, obs, u_ref in scenes(3000, seed=1):
+        slow, quick = filt(x, obs, u_ref), fast(x, obs, u_ref)
+        counts[slow.status] += 1
+        assert quick.status == slow.status
+        np.testing.assert_allclose(quick.u, slow.u, rtol=0, atol=1e-9)
+        assert quick.slack == pytest.approx(slow.slack, rel=1e-7, abs=1e-12)
+        np.testing.assert_allclose(quick.phi, slow.phi, rtol=1e-12, atol=1e-15)
+        np.testing.assert_array_equal(quick.active, slow.active)
+    assert min(counts.values()) >= 30, counts
+
+
+def test_batch_equals_single_calls(pair):
+    filt, fast = pair
+    problems = list(scenes(500, seed=2))
+    n = len(problems)
+    x = np.array([p[0] for p in problems])
+    o = np.zeros((n, SLOTS, 4))
+    mask = np.zeros((n, SLOTS))
+    for i, (_, obs, _) in enumerate(problems):
+        o[i, : len(obs)] = obs
+        o[i, len(obs) :] = np.nan  # unused slots are never read
+        mask[i, : len(obs)] = 1
+    u_ref = np.array([p[2] for p in problems])
+    res = fast.batch(x, o, mask, u_ref)
+    for i, (xi, obs, ui) in enumerate(problems):
+        one = fast(xi, obs, ui)
+        np.testing.assert_array_equal(res.u[i], one.u)
+        assert res.status[i] == one.status and res.slack[i] == one.slack
+        np.testing.assert_array_equal(res.active[i, : len(obs)], one.active)
+        assert not res.active[i, len(obs) :].any()
+
+
+def test_second_compile_loads_from_cache(paper_index, tmp_path):
+    first = SSA(paper_index).compile(4, cache_dir=tmp_path)
+    again = SSA(paper_index).compile(4, cache_dir=tmp_path)
+    other = SSA(paper_index, eta=0.25).compile(4, cache_dir=tmp_path)
+    assert not first.cache_hit and again.cache_hit and not other.cache_hit
+    assert again.library_path == first.library_path != other.library_path
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip"])
+def test_corrupt_cache_is_rebuilt_not_loaded(paper_index, tmp_path, damage, caplog):
+    path = SSA(paper_index).compile(3, cache_dir=tmp_path).library_path
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2] if damage == "truncate" else
+                     data[:1000] + bytes([data[1000] ^ 0xFF]) + data[1001:])
+    source = generate_source(SSA(paper_index), 3)
+    rebuilt, hit = build_library(source, tmp_path)
+    assert not hit and rebuilt == path
+    assert rebuilt.read_bytes() == data
+    assert "checksum" in caplog.text
+
+
+def test_no_compiler_is_a_codegen_error(paper_index, tmp_path, monkeypatch):
+    monkeypatch.setenv("PATH", str(tmp_path))
+    monkeypatch.delenv("CC", raising=False)
+    with pytest.raises(CodegenError, match="uncompiled filter"):
+        SSA(paper_index).compile(2, cache_dir=tmp_path)
+
+
+def test_too_many_obstacles_names_both_numbers(pair):
+    _, fast = pair
+    obs = np.tile([0.3, 0.3, 0.0, 0.0], (SLOTS + 1, 1))
+    with pytest.raises(InputShapeError, match=rf"{SLOTS + 1} obstacles.*max_obstacles={SLOTS}"):
+        fast(np.zeros(4), obs, np.zeros(2))
+
+
+def test_compiled_bad_input_errors(paper_index, cache):
+    fast = SSA(paper_index).compile(SLOTS, cache_dir=cache)
+    with pytest.raises(InputShapeError, match="x must have shape"):
+        fast(np.zeros(3), np.zeros((0, 4)), np.zeros(2))
+    with pytest.raises(NonFiniteInputError, match="u_ref"):
+        fast(np.zeros(4), np.zeros((0, 4)), [np.nan, 0])
+    with pytest.raises(UndefinedIndexError, match="d = 0"):
+        fast(np.zeros(4), np.zeros((1, 4)), np.zeros(2))
+    with pytest.raises(InputShapeError, match="mask"):
+        fast.batch(np.zeros((2, 4)), np.zeros((2, SLOTS, 4)), np.zeros((3, SLOTS)), np.zeros((2, 2)))
+    with pytest.raises(UndefinedIndexError, match="batch problem 1"):
+        mask = np.zeros((2, SLOTS))
+        mask[1, 0] = 1
+        fast.batch(np.zeros((2, 4)), np.zeros((2, SLOTS, 4)), mask, np.zeros((2, 2)))
+
+
+def test_shield_does_not_compile(paper_index):
+    with pytest.raises(CodegenError, match="uncompiled"):
+        ProbabilisticShield(paper_index).compile(4)
