@@ -5,6 +5,7 @@ and each filter projects a reference control onto the controls that keep phi
 decreasing, reporting exactly when no such control exists.
 """
 
+from .codegen import CompiledFilter
 from .errors import (
     CodegenError,
     ConfigurationError,
@@ -18,7 +19,6 @@ from .errors import (
     SolverError,
     UndefinedIndexError,
 )
-from .codegen import CompiledFilter
 from .filters import CBF, SSA, AdaptedSSA, LinearCBF, ProbabilisticShield, SafetyFilter
 from .index import SafetyIndex
 from .qp import Constraints

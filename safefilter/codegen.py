@@ -50,6 +50,7 @@ log = logging.getLogger("safefilter.codegen")
 
 STATUSES: tuple[Status, ...] = ("passthrough", "projected", "infeasible")
 CFLAGS = ("-O2", "-shared", "-fPIC", "-std=c99")
+CASADI_VERSION = ca.CasadiMeta.version()
 
 
 def default_cache_dir() -> Path:
@@ -83,10 +84,9 @@ def _problem_function(filt: SafetyFilter, slots: int) -> ca.Function:
     outs = [phi, lf, lg, lower, a_in, upper]
     scatter = getattr(filt, "_scatter", None)
     if scatter is not None:
-        outs.append(sum(ca.if_else(mask[j] > 0, scatter(x, o[:, j]), 0) for j in range(slots)))
-    return ca.Function(
-        "sf_problem", [x, o, mask], [ca.densify(e) for e in outs]
-    )
+        terms = [ca.if_else(mask[j] > 0, scatter(x, o[:, j]), 0) for j in range(slots)]
+        outs.append(ca.SX(sum(terms[1:], terms[0])))
+    return ca.Function("sf_problem", [x, o, mask], [ca.densify(e) for e in outs])
 
 
 def _c_array(values: NDArray[np.float64]) -> str:
@@ -141,7 +141,9 @@ def build_library(source: str, cache_dir: Path | None = None) -> tuple[Path, boo
     """
     cc = find_compiler()
     key = hashlib.sha256(
-        "\n".join([source, cc, _compiler_id(cc), " ".join(CFLAGS), ca.__version__]).encode()
+        "\n".join(
+            [source, cc, _compiler_id(cc), " ".join(CFLAGS), ca.CasadiMeta.version()]
+        ).encode()
     ).hexdigest()[:32]
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     cache.mkdir(parents=True, exist_ok=True)
@@ -157,8 +159,9 @@ def build_library(source: str, cache_dir: Path | None = None) -> tuple[Path, boo
     with tempfile.TemporaryDirectory(dir=cache) as tmp:
         src, out = Path(tmp) / "sf_filter.c", Path(tmp) / "sf_filter.so"
         src.write_text(source)
-        proc = subprocess.run([cc, *CFLAGS, "-o", str(out), str(src), "-lm"],
-                              capture_output=True, text=True)
+        proc = subprocess.run(
+            [cc, *CFLAGS, "-o", str(out), str(src), "-lm"], capture_output=True, text=True
+        )
         if proc.returncode != 0:
             raise CodegenError(
                 f"the C compiler {cc!r} failed on the generated filter:\n{proc.stderr[-2000:]}\n"
@@ -166,7 +169,7 @@ def build_library(source: str, cache_dir: Path | None = None) -> tuple[Path, boo
             )
         digest = _sha256(out)
         os.replace(out, lib)
-    meta.write_text(json.dumps({"sha256": digest, "casadi": ca.__version__, "cc": cc}))
+    meta.write_text(json.dumps({"sha256": digest, "casadi": CASADI_VERSION, "cc": cc}))
     return lib, False
 
 
@@ -202,17 +205,29 @@ class CompiledFilter:
         self.library_path = path
         self.cache_hit = cache_hit
         self._lib = ctypes.CDLL(str(path))
-        self._lib.sf_filter.argtypes = [_P] * 8 + [_P]
-        self._lib.sf_filter.restype = ctypes.c_int
+        self._lib.sf_bind.argtypes = [_P] * 8
+        self._lib.sf_call.argtypes = [ctypes.c_int]
+        self._lib.sf_call.restype = ctypes.c_int
         self._lib.sf_batch.argtypes = [ctypes.c_int] + [_P] * 10
         self._lib.sf_batch.restype = ctypes.c_int
         n, n_o, m, k = filt.system.n_x, filt.index.n_obstacle, filt.system.n_u, max_obstacles
         self._n, self._n_o, self._m = n, n_o, m
-        self._x, self._o, self._mask = np.zeros(n), np.zeros((k, n_o)), np.zeros(k)
-        self._uref, self._u, self._slack = np.zeros(m), np.zeros(m), np.zeros(1)
-        self._phi, self._active, self._bad = np.zeros(k), np.zeros(k), np.zeros(1, np.int32)
-        self._args = [a.ctypes.data for a in (self._x, self._o, self._mask, self._uref, self._u,
-                                              self._slack, self._phi, self._active, self._bad)]
+        self._shapes = ((n,), (m,), (n_o,))
+        self._x, self._o, self._uref = np.zeros(n), np.zeros((k, n_o)), np.zeros(m)
+        self._u, self._slack, self._phi = np.zeros(m), np.zeros(1), np.zeros(k)
+        self._active, self._bad = np.zeros(k, np.bool_), np.zeros(1, np.int32)
+        self._buffers = (
+            self._x,
+            self._o,
+            self._uref,
+            self._u,
+            self._slack,
+            self._phi,
+            self._active,
+            self._bad,
+        )  # kept alive: C holds their addresses
+        self._lib.sf_bind(*(a.ctypes.data for a in self._buffers))
+        self._call = self._lib.sf_call
 
     def _raise(self, code: int, bad: int, x: NDArray, obstacles: NDArray, u_ref: NDArray) -> None:
         if code == -1:
@@ -229,7 +244,9 @@ class CompiledFilter:
                 f"no control satisfies the control bounds and the input constraints at "
                 f"x={x.tolist()}; the state is outside what the system allows."
             )
-        raise SolverError(f"the compiled QP failed (code {code}) at x={x.tolist()}; please report it.")
+        raise SolverError(
+            f"the compiled QP failed (code {code}) at x={x.tolist()}; please report it."
+        )
 
     def __call__(self, x: ArrayLike, obstacles: ArrayLike, u_ref: ArrayLike) -> FilterResult:
         """Same contract as the uncompiled filter, for up to ``max_obstacles`` obstacles."""
@@ -237,12 +254,11 @@ class CompiledFilter:
         x = np.asarray(x, dtype=float)
         obstacles = np.asarray(obstacles, dtype=float)
         u_ref = np.asarray(u_ref, dtype=float)
-        if obstacles.size == 0:
-            obstacles = obstacles.reshape(0, self._n_o)
+        if (x.shape, u_ref.shape, obstacles.shape[1:]) != self._shapes:
+            if obstacles.size == 0:
+                obstacles = obstacles.reshape(0, self._n_o)
+            self.filter.check_inputs(x, obstacles, u_ref)  # raises on a real mismatch
         k = obstacles.shape[0]
-        if x.shape != (self._n,) or u_ref.shape != (self._m,) or obstacles.ndim != 2 \
-                or obstacles.shape[1] != self._n_o:
-            self.filter.check_inputs(x, obstacles, u_ref)
         if k > self.max_obstacles:
             raise InputShapeError(
                 f"{k} obstacles passed but the filter was compiled for max_obstacles="
@@ -252,24 +268,21 @@ class CompiledFilter:
         self._x[:] = x
         self._uref[:] = u_ref
         self._o[:k] = obstacles
-        self._mask[:k] = 1.0
-        self._mask[k:] = 0.0
-        code = self._lib.sf_filter(*self._args)
+        code = self._call(k)
         if code < 0:
             self._raise(code, int(self._bad[0]), x, obstacles, u_ref)
-        return FilterResult(
-            u=self._u.copy(),
-            status=STATUSES[code],
-            slack=float(self._slack[0]),
-            phi=self._phi[:k].copy(),
-            active=self._active[:k] != 0.0,
-            solve_time=time.perf_counter() - start,
+        return FilterResult._from_fresh(
+            self._u.copy(),
+            STATUSES[code],
+            float(self._slack[0]),
+            self._phi[:k].copy(),
+            self._active[:k].copy(),
+            time.perf_counter() - start,
         )
 
-    filter_one = __call__
-
-    def batch(self, x: ArrayLike, obstacles: ArrayLike, mask: ArrayLike, u_ref: ArrayLike
-              ) -> BatchResult:
+    def batch(
+        self, x: ArrayLike, obstacles: ArrayLike, mask: ArrayLike, u_ref: ArrayLike
+    ) -> BatchResult:
         """Solve N problems in one C call.
 
         Args:
@@ -284,8 +297,12 @@ class CompiledFilter:
         oa = np.ascontiguousarray(obstacles, dtype=float)
         ma = np.ascontiguousarray(mask, dtype=float)
         ua = np.ascontiguousarray(u_ref, dtype=float)
-        expected = {"x": ((n_prob, self._n), xa), "obstacles": ((n_prob, k, self._n_o), oa),
-                    "mask": ((n_prob, k), ma), "u_ref": ((n_prob, m), ua)}
+        expected = {
+            "x": ((n_prob, self._n), xa),
+            "obstacles": ((n_prob, k, self._n_o), oa),
+            "mask": ((n_prob, k), ma),
+            "u_ref": ((n_prob, m), ua),
+        }
         for name, (shape, arr) in expected.items():
             if n_prob < 0 or arr.shape != shape:
                 raise InputShapeError(
@@ -293,10 +310,11 @@ class CompiledFilter:
                     f" (N problems, max_obstacles={k}); got {arr.shape}."
                 )
         u, slack = np.empty((n_prob, m)), np.empty(n_prob)
-        phi, active = np.empty((n_prob, k)), np.empty((n_prob, k))
+        phi, active = np.empty((n_prob, k)), np.empty((n_prob, k), np.bool_)
         status, bad = np.empty(n_prob, np.int32), np.empty(n_prob, np.int32)
-        first = self._lib.sf_batch(n_prob, *(a.ctypes.data for a in (
-            xa, oa, ma, ua, u, slack, phi, active, status, bad)))
+        first = self._lib.sf_batch(
+            n_prob, *(a.ctypes.data for a in (xa, oa, ma, ua, u, slack, phi, active, status, bad))
+        )
         if first >= 0:
             code = int(status[first])
             if code == -1:
@@ -308,7 +326,7 @@ class CompiledFilter:
                 self._raise(code, int(bad[first]), xa[first], oa[first], ua[first])
             except (UndefinedIndexError, EmptyControlSetError, SolverError) as exc:
                 raise type(exc)(f"batch problem {first}: {exc}") from None
-        return BatchResult(u, status, slack, phi, active != 0.0, time.perf_counter() - start)
+        return BatchResult(u, status, slack, phi, active, time.perf_counter() - start)
 
 
 def compile_filter(

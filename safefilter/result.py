@@ -41,6 +41,29 @@ class FilterResult:
         for arr in (self.u, self.phi, self.active):
             arr.setflags(write=False)
 
+    @classmethod
+    def _from_fresh(
+        cls,
+        u: NDArray[np.float64],
+        status: Status,
+        slack: float,
+        phi: NDArray[np.float64],
+        active: NDArray[np.bool_],
+        solve_time: float,
+    ) -> FilterResult:
+        """The compiled filter's hot path: fields set directly, arrays made read-only.
+
+        The arrays must be fresh (owned by nobody else); no other checks are made.
+        """
+        u.setflags(write=False)
+        phi.setflags(write=False)
+        active.setflags(write=False)
+        obj = cls.__new__(cls)
+        obj.__dict__.update(
+            u=u, status=status, slack=slack, phi=phi, active=active, solve_time=solve_time
+        )
+        return obj
+
     @property
     def intervened(self) -> bool:
         """True when the filter changed the reference control."""

@@ -98,8 +98,11 @@ def test_second_compile_loads_from_cache(paper_index, tmp_path):
 def test_corrupt_cache_is_rebuilt_not_loaded(paper_index, tmp_path, damage, caplog):
     path = SSA(paper_index).compile(3, cache_dir=tmp_path).library_path
     data = path.read_bytes()
-    path.write_bytes(data[: len(data) // 2] if damage == "truncate" else
-                     data[:1000] + bytes([data[1000] ^ 0xFF]) + data[1001:])
+    path.write_bytes(
+        data[: len(data) // 2]
+        if damage == "truncate"
+        else data[:1000] + bytes([data[1000] ^ 0xFF]) + data[1001:]
+    )
     source = generate_source(SSA(paper_index), 3)
     rebuilt, hit = build_library(source, tmp_path)
     assert not hit and rebuilt == path
@@ -130,7 +133,9 @@ def test_compiled_bad_input_errors(paper_index, cache):
     with pytest.raises(UndefinedIndexError, match="d = 0"):
         fast(np.zeros(4), np.zeros((1, 4)), np.zeros(2))
     with pytest.raises(InputShapeError, match="mask"):
-        fast.batch(np.zeros((2, 4)), np.zeros((2, SLOTS, 4)), np.zeros((3, SLOTS)), np.zeros((2, 2)))
+        fast.batch(
+            np.zeros((2, 4)), np.zeros((2, SLOTS, 4)), np.zeros((3, SLOTS)), np.zeros((2, 2))
+        )
     with pytest.raises(UndefinedIndexError, match="batch problem 1"):
         mask = np.zeros((2, SLOTS))
         mask[1, 0] = 1

@@ -251,7 +251,7 @@ static int sf_finite(int n, const double* v) {
 
 /* One problem. o: SF_K slots of SF_NO numbers; mask: 1 for a slot in use. */
 static int sf_one(const double* x, const double* o, const double* mask, const double* uref,
-                  double* u, double* slack, double* phi, double* active, int* bad) {
+                  double* u, double* slack, double* phi, unsigned char* active, int* bad) {
   double lf[SF_K], lg[SF_K * SF_M], lo[SF_R + 1], ain[SF_R * SF_M + 1], up[SF_R + 1];
   double s[SF_M * SF_M];
   static double a[SF_ROWS * SF_M], b[SF_ROWS], relaxed[SF_ROWS];
@@ -271,7 +271,7 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
       return SF_ERR_UNDEFINED;
     }
     active[j] = on && (SF_SELECT_ALL || phi[j] >= 0.0);
-    if (active[j] == 0.0) continue;
+    if (!active[j]) continue;
     for (int i = 0; i < SF_M; ++i) a[k * SF_M + i] = lg[j * SF_M + i];
     b[k++] = -lf[j] - SF_DECAY * phi[j];
   }
@@ -326,14 +326,28 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
   return status;
 }
 
-int sf_filter(const double* x, const double* o, const double* mask, const double* uref,
-              double* u, double* slack, double* phi, double* active, int* bad) {
-  return sf_one(x, o, mask, uref, u, slack, phi, active, bad);
+/* One problem through buffers bound once (sf_bind), the first k slots in use. */
+static const double *sf_bx, *sf_bo, *sf_bu_ref;
+static double *sf_bu, *sf_bslack, *sf_bphi;
+static unsigned char* sf_bactive;
+static int* sf_bbad;
+static double sf_bmask[SF_K];
+
+void sf_bind(const double* x, const double* o, const double* uref, double* u, double* slack,
+             double* phi, unsigned char* active, int* bad) {
+  sf_bx = x; sf_bo = o; sf_bu_ref = uref; sf_bu = u; sf_bslack = slack; sf_bphi = phi;
+  sf_bactive = active; sf_bbad = bad;
+}
+
+int sf_call(int k) {
+  for (int j = 0; j < SF_K; ++j) sf_bmask[j] = j < k;
+  return sf_one(sf_bx, sf_bo, sf_bmask, sf_bu_ref, sf_bu, sf_bslack, sf_bphi, sf_bactive, sf_bbad);
 }
 
 /* n problems, arrays stacked row by row; returns the first error's problem index or -1. */
 int sf_batch(int n, const double* x, const double* o, const double* mask, const double* uref,
-             double* u, double* slack, double* phi, double* active, int* status, int* bad) {
+             double* u, double* slack, double* phi, unsigned char* active, int* status,
+             int* bad) {
   int first_error = -1;
   for (int i = 0; i < n; ++i) {
     status[i] = sf_one(x + i * SF_N, o + i * SF_K * SF_NO, mask + i * SF_K, uref + i * SF_M,

@@ -1,0 +1,20 @@
+"""Smoke tests: each benchmark runs end to end on a tiny problem set (no timing checks)."""
+
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+def test_filter_speed_runs(capsys):
+    import filter_speed
+
+    rows = filter_speed.main(n_problems=20, n_batch=64, repeats=2)
+    assert len(rows) == 5
+    # every method solved the same problems to the same controls (cvxopt to its tolerance)
+    assert rows[0][3] < 1e-3 and all(r[3] < 1e-9 for r in rows[1:])
+    assert "| safefilter compiled, batched (N = 64) |" in capsys.readouterr().out
