@@ -1,0 +1,155 @@
+"""The paper's clustered dynamic environment as a gymnasium environment."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from .config import ClusteredConfig
+from .core import World
+
+
+def observation_space(cfg: ClusteredConfig) -> spaces.Box:
+    """Box of the 6 observed numbers (x, y, vx, vy, x - x_o, y - y_o)."""
+    width = cfg.arena_x[1] - cfg.arena_x[0]
+    span_y = max(cfg.goal_y[1], cfg.field_y[1]) - min(cfg.robot_y_min, cfg.field_y[0]) + 1.0
+    low = np.array([cfg.arena_x[0], cfg.robot_y_min, -cfg.v_max, -cfg.v_max, -width / 2, -span_y])
+    high = np.array([cfg.arena_x[1], cfg.goal_y[1] + 1.0, cfg.v_max, cfg.v_max, width / 2, span_y])
+    return spaces.Box(low, high, dtype=np.float64)
+
+
+def step_outcome(world: World, cfg: ClusteredConfig) -> dict[str, NDArray]:
+    """Everything a step reports, for all N environments (shared with the vector env)."""
+    rel, dist = world.relative()
+    obs, nearest = world.observation(rel, dist)
+    min_d = dist[np.arange(len(nearest)), nearest]
+    collision = min_d < cfg.collision_distance
+    y = world.robot[:, 1]
+    success = (y >= cfg.goal_y[0]) & (y <= cfg.goal_y[1]) & ~collision
+    reward = np.where(collision, cfg.collision_reward, np.where(success, cfg.goal_reward, 0.0))
+    return {"obs": obs, "rel": rel, "dist": dist, "min_distance": min_d,
+            "collision": collision, "success": success, "reward": reward}
+
+
+class ClusteredDynamicEnv(gym.Env[np.ndarray, np.ndarray]):
+    """A robot crosses a field of 50 moving obstacles to reach a goal band.
+
+    ## Description
+    The paper's clustered dynamic environment (Chen, Liu et al. 2021). A double-integrator
+    robot starts at the bottom of a 2 x 2 arena whose sides wrap around and must reach
+    the band y in [1.0, 1.2]. Fifty obstacles move on quadratic paths through the
+    obstacle field; one that leaves the field is replaced by a new one.
+
+    ## Action Space
+    ``Box(-0.04, 0.04, (2,))``: the acceleration, what a safety filter may apply. A
+    learning policy's range is ``policy_action_space`` (+-0.005); ``SafetyFilterWrapper``
+    exposes that range as its action space.
+
+    ## Observation Space
+    6 numbers: (x, y, vx, vy, x - x_o, y - y_o) for the nearest obstacle (wrap-aware).
+
+    ## Rewards
+    +2000 on reaching the goal, -500 on a collision, 0 otherwise.
+
+    ## Episode End
+    ``terminated`` on a collision (distance < 0.03) or on reaching the goal; the time
+    limit (1000 steps, set at registration) truncates.
+
+    ## Info
+    ``robot_state`` (4,), ``obstacles`` (K, 4): the sensed obstacles (distance < 0.18),
+    nearest first, positions as seen from the robot across the wrap boundary,
+    ``collision``, ``success``, ``cost`` (1.0 on a collision step), ``min_distance``.
+
+    ## Arguments
+    ``render_mode`` ("rgb_array" or "human") and every field of
+    :class:`envs.config.ClusteredConfig` as a keyword, with the paper's value as default.
+    """
+
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 30}
+
+    def __init__(self, render_mode: str | None = None, **config: Any) -> None:
+        self.cfg = ClusteredConfig.from_kwargs(**config)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None; "
+                f"got {render_mode!r}."
+            )
+        self.render_mode = render_mode
+        u = self.cfg.filter_u_max
+        self.action_space = spaces.Box(-u, u, (2,), dtype=np.float64)
+        p = self.cfg.policy_u_max
+        self.policy_action_space = spaces.Box(-p, p, (2,), dtype=np.float64)
+        self.observation_space = observation_space(self.cfg)
+        self.world = World(self.cfg, 1)
+        self._renderer: Any = None
+        self._started = False
+
+    @property
+    def obstacle_states(self) -> NDArray[np.float64]:
+        """All obstacles' (x, y, vx, vy) at the current step, shape (num_obstacles, 4)."""
+        return np.concatenate([self.world.obstacle_pos[0], self.world.obstacle_vel[0]], axis=1)
+
+    def _info(self, out: dict[str, NDArray]) -> dict[str, Any]:
+        dist = out["dist"][0]
+        near = np.flatnonzero(dist < self.cfg.sensing_range)
+        near = near[np.argsort(dist[near])]
+        robot = self.world.robot[0]
+        sensed = np.empty((len(near), 4))
+        sensed[:, :2] = robot[:2] - out["rel"][0, near]
+        sensed[:, 2:] = self.world.obstacle_vel[0, near]
+        collision = bool(out["collision"][0])
+        return {
+            "robot_state": robot.copy(),
+            "obstacles": sensed,
+            "collision": collision,
+            "success": bool(out["success"][0]),
+            "cost": 1.0 if collision else 0.0,
+            "min_distance": float(out["min_distance"][0]),
+        }
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float64], dict[str, Any]]:
+        super().reset(seed=seed)
+        key = self.np_random.integers(0, 2**63, dtype=np.uint64)
+        self.world.reset(np.array([0]), np.array([key], dtype=np.uint64))
+        self._started = True
+        out = step_outcome(self.world, self.cfg)
+        if self.render_mode == "human":
+            self.render()
+        return out["obs"][0], self._info(out)
+
+    def step(
+        self, action: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], float, bool, bool, dict[str, Any]]:
+        if not self._started:
+            raise RuntimeError("call reset() before step().")
+        u = np.asarray(action, dtype=np.float64).reshape(1, 2)
+        if not np.all(np.isfinite(u)):
+            raise ValueError(f"action must be finite; got {action!r}.")
+        self.world.step(u)
+        out = step_outcome(self.world, self.cfg)
+        info = self._info(out)
+        terminated = info["collision"] or info["success"]
+        if self.render_mode == "human":
+            self.render()
+        return out["obs"][0], float(out["reward"][0]), terminated, False, info
+
+    def render(self) -> NDArray[np.uint8] | None:
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode=...")
+            return None
+        from .render import Renderer
+
+        if self._renderer is None:
+            self._renderer = Renderer(self.cfg, human=self.render_mode == "human")
+        return self._renderer.draw(self.world.robot[0], self.world.obstacle_pos[0])
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

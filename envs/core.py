@@ -1,0 +1,175 @@
+"""The clustered dynamic world for N environments at once, with array operations only.
+
+The single and the vector environment both run this code (the single one with N = 1),
+so they agree step for step. Obstacles draw their paths from a counter-based random
+stream: the numbers of obstacle slot j's n-th spawn in an environment are a hash of
+(that environment's episode key, j, n, draw index). An environment's episode key comes
+from its own ``np_random`` at reset, so the episode depends only on that generator, not
+on how many environments run beside it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .config import ClusteredConfig
+
+_M1, _M2, _M3 = np.uint64(0x9E3779B97F4A7C15), np.uint64(0xBF58476D1CE4E5B9), np.uint64(
+    0x94D049BB133111EB
+)
+_S30, _S27, _S31, _S11 = (np.uint64(s) for s in (30, 27, 31, 11))
+SPAWN_TRIES = 16
+"""Candidate positions drawn per spawn; the first one clear of the robot is used."""
+
+
+def _mix(z: NDArray[np.uint64]) -> NDArray[np.uint64]:
+    """SplitMix64's finaliser (wrapping uint64 arithmetic)."""
+    z = (z ^ (z >> _S30)) * _M2
+    z = (z ^ (z >> _S27)) * _M3
+    return z ^ (z >> _S31)
+
+
+def uniforms(key: NDArray[np.uint64], slot: NDArray, count: NDArray, draws: int) -> NDArray:
+    """``draws`` uniforms in [0, 1) for each (key, slot, count); shape (..., draws)."""
+    with np.errstate(over="ignore"):
+        base = _mix(key * _M1 + _mix(slot.astype(np.uint64) * _M1 + count.astype(np.uint64)))
+        z = _mix(base[..., None] + (np.arange(1, draws + 1, dtype=np.uint64) * _M1))
+    return (z >> _S11).astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
+def wrap_dx(dx: NDArray[np.float64], width: float) -> NDArray[np.float64]:
+    """The x offset to the nearest periodic image: into [-width/2, width/2)."""
+    half = 0.5 * width
+    return (dx + half) % width - half
+
+
+class World:
+    """State of N clustered dynamic environments.
+
+    Attributes:
+        robot: (N, 4) robot states (x, y, vx, vy).
+        t: (N,) the step count of each environment's episode.
+        a, b, c: (N, n, 2) obstacle path coefficients; t0: (N, n) their spawn steps.
+        obstacle_pos, obstacle_vel: (N, n, 2) the obstacles now. They are advanced
+            incrementally, ``x(s+1) = x(s) + v(s) + a`` and ``v(s+1) = v(s) + 2a``, which
+            is the path x(s) = a s^2 + b s + c up to rounding.
+        key: (N,) episode keys; spawns: (N, n) spawn counters per obstacle slot.
+    """
+
+    def __init__(self, cfg: ClusteredConfig, num_envs: int) -> None:
+        self.cfg = cfg
+        n, k = num_envs, cfg.num_obstacles
+        self.width = cfg.arena_x[1] - cfg.arena_x[0]
+        self.robot = np.zeros((n, 4))
+        self.t = np.zeros(n, dtype=np.int64)
+        self.a, self.b, self.c = np.zeros((n, k, 2)), np.zeros((n, k, 2)), np.zeros((n, k, 2))
+        self.t0 = np.zeros((n, k))
+        self.key = np.zeros(n, dtype=np.uint64)
+        self.spawns = np.zeros((n, k), dtype=np.uint64)
+        self.slot = np.broadcast_to(np.arange(k, dtype=np.uint64), (n, k))
+        self.obstacle_pos = np.zeros((n, k, 2))
+        self.obstacle_vel = np.zeros((n, k, 2))
+        self._two_a = np.zeros((n, k, 2))
+        self._lo = np.array([cfg.field_x[0], cfg.field_y[0]])
+        self._hi = np.array([cfg.field_x[1], cfg.field_y[1]])
+
+    # -- obstacles ----------------------------------------------------------------
+    def _spawn(self, env: NDArray[np.intp], slot: NDArray[np.intp], t0: NDArray,
+               centre: NDArray[np.float64], clearance: float) -> None:
+        """Draw new paths for the given (env, slot) pairs, c clear of ``centre`` (M, 2)."""
+        cfg = self.cfg
+        u = uniforms(self.key[env], slot, self.spawns[env, slot], 8 + 2 * SPAWN_TRIES)
+        self.spawns[env, slot] += np.uint64(1)
+        sign = np.where(u[:, 2:4] < 0.5, -1.0, 1.0)
+        b = sign * (cfg.b_range[0] + (cfg.b_range[1] - cfg.b_range[0]) * u[:, 0:2])
+        sign = np.where(u[:, 6:8] < 0.5, -1.0, 1.0)
+        a = sign * (cfg.a_range[0] + (cfg.a_range[1] - cfg.a_range[0]) * u[:, 4:6])
+        cand = u[:, 8:].reshape(-1, SPAWN_TRIES, 2)
+        cand = np.stack(
+            [cfg.field_x[0] + (cfg.field_x[1] - cfg.field_x[0]) * cand[..., 0],
+             cfg.field_y[0] + (cfg.field_y[1] - cfg.field_y[0]) * cand[..., 1]], axis=-1)
+        rel = cand - centre[:, None, :]
+        rel[..., 0] = wrap_dx(rel[..., 0], self.width)
+        dist = np.hypot(rel[..., 0], rel[..., 1])
+        ok = dist >= clearance
+        pick = np.where(ok.any(axis=1), ok.argmax(axis=1), dist.argmax(axis=1))
+        self.a[env, slot], self.b[env, slot] = a, b
+        self.c[env, slot] = cand[np.arange(len(pick)), pick]
+        self.t0[env, slot] = t0
+
+    def _set_paths(self, env: NDArray[np.intp], slot: NDArray[np.intp]) -> None:
+        """Positions and velocities of the given obstacles from their path at step t."""
+        s = (self.t[env] - self.t0[env, slot])[:, None]
+        a, b = self.a[env, slot], self.b[env, slot]
+        self.obstacle_pos[env, slot] = (a * s + b) * s + self.c[env, slot]
+        self.obstacle_vel[env, slot] = 2.0 * a * s + b
+        self._two_a[env, slot] = 2.0 * a
+
+    def _respawn_outside(self, envs: NDArray[np.bool_] | None = None) -> None:
+        """Replace the obstacles that left the field (only in ``envs`` where given)."""
+        pos = self.obstacle_pos
+        if (pos.min(axis=(0, 1)) >= self._lo).all() and (pos.max(axis=(0, 1)) <= self._hi).all():
+            return
+        out = ((pos < self._lo) | (pos > self._hi)).any(axis=2)
+        if envs is not None:
+            out &= envs[:, None]
+        env, slot = np.nonzero(out)
+        if len(env):
+            self._spawn(env, slot, self.t[env], self.robot[env, :2], self.cfg.spawn_clearance)
+            self._set_paths(env, slot)
+
+    def reset(self, envs: NDArray[np.intp], keys: NDArray[np.uint64]) -> None:
+        """Start new episodes in the given environments with the given episode keys."""
+        cfg = self.cfg
+        k = cfg.num_obstacles
+        self.key[envs] = keys
+        self.t[envs] = 0
+        self.spawns[envs] = 0
+        self.robot[envs] = [cfg.robot_start[0], cfg.robot_start[1], 0.0, 0.0]
+        env = np.repeat(envs, k)
+        slot = np.tile(np.arange(k), len(envs))
+        self._spawn(env, slot, -float(cfg.initial_age), np.tile(cfg.robot_start, (len(env), 1)),
+                    cfg.spawn_clearance_start)
+        self._set_paths(env, slot)
+        chosen = np.zeros(len(self.t), dtype=bool)
+        chosen[envs] = True
+        self._respawn_outside(chosen)
+
+    # -- one step -------------------------------------------------------------------
+    def step(self, u: NDArray[np.float64]) -> None:
+        """Advance every environment by one step under accelerations u (N, 2)."""
+        cfg = self.cfg
+        r = self.robot
+        v = r[:, 2:]  # np.clip is slow on small arrays; minimum/maximum are not
+        v += np.maximum(np.minimum(u, cfg.filter_u_max), -cfg.filter_u_max)
+        np.minimum(v, cfg.v_max, out=v)
+        np.maximum(v, -cfg.v_max, out=v)
+        r[:, :2] += v
+        x = r[:, 0]
+        if x.min() < cfg.arena_x[0] or x.max() >= cfg.arena_x[1]:  # wrap only those outside
+            out = (x < cfg.arena_x[0]) | (x >= cfg.arena_x[1])
+            x[out] = (x[out] - cfg.arena_x[0]) % self.width + cfg.arena_x[0]
+        np.maximum(r[:, 1], cfg.robot_y_min, out=r[:, 1])
+        self.t += 1
+        pos, vel = self.obstacle_pos, self.obstacle_vel
+        pos += vel
+        pos += self.a
+        vel += self._two_a
+        self._respawn_outside()
+
+    def relative(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Robot minus obstacle positions (N, n, 2), x wrapped, and distances (N, n)."""
+        rel = self.robot[:, None, :2] - self.obstacle_pos
+        dx = rel[..., 0]
+        half = 0.5 * self.width
+        if dx.min() < -half or dx.max() >= half:  # only those outside, so N envs agree with 1
+            out = (dx < -half) | (dx >= half)
+            dx[out] = wrap_dx(dx[out], self.width)
+        return rel, np.hypot(rel[..., 0], rel[..., 1])
+
+    def observation(self, rel: NDArray, dist: NDArray) -> tuple[NDArray, NDArray]:
+        """The paper's 6 numbers per env and the index of the nearest obstacle."""
+        nearest = dist.argmin(axis=1)
+        idx = np.arange(len(nearest))
+        return np.concatenate([self.robot, rel[idx, nearest]], axis=1), nearest

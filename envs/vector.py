@@ -1,0 +1,118 @@
+"""N clustered dynamic environments stepped together with array operations."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+from numpy.typing import NDArray
+
+from .clustered import observation_space, step_outcome
+from .config import ClusteredConfig
+from .core import World
+
+
+class ClusteredDynamicVectorEnv(VectorEnv):
+    """``num_envs`` copies of :class:`envs.ClusteredDynamicEnv` in one set of arrays.
+
+    Sub-environment i seeded with s behaves exactly as a single environment seeded with
+    s (``reset(seed=s)`` seeds sub-environment i with ``s + i``, as gymnasium does).
+    Autoreset follows gymnasium's ``NEXT_STEP`` mode: the step after an episode ends
+    resets that sub-environment, ignores its action and returns reward 0. The time limit
+    (``max_episode_steps``) truncates, as gymnasium's ``TimeLimit`` does (a step that
+    terminates at the limit is also truncated).
+
+    ``info`` holds arrays with a leading ``num_envs`` axis: ``robot_state`` (N, 4),
+    ``obstacles`` (N, max_sensed, 4): the sensed obstacles nearest first, wrap applied,
+    zero-padded, ``obstacles_mask`` (N, max_sensed), ``num_sensed`` (N,) (may exceed
+    max_sensed: the farther ones are then left out), ``collision``, ``success``,
+    ``cost``, ``min_distance``.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int, max_episode_steps: int = 1000, **config: Any) -> None:
+        if num_envs < 1 or max_episode_steps < 1:
+            raise ValueError(
+                f"num_envs and max_episode_steps must be positive; got {num_envs}, "
+                f"{max_episode_steps}."
+            )
+        self.cfg = ClusteredConfig.from_kwargs(**config)
+        self.num_envs = num_envs
+        self.max_episode_steps = max_episode_steps
+        u, p = self.cfg.filter_u_max, self.cfg.policy_u_max
+        self.single_action_space = spaces.Box(-u, u, (2,), dtype=np.float64)
+        self.single_policy_action_space = spaces.Box(-p, p, (2,), dtype=np.float64)
+        self.single_observation_space = observation_space(self.cfg)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.policy_action_space = batch_space(self.single_policy_action_space, num_envs)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.world = World(self.cfg, num_envs)
+        self._rngs: list[np.random.Generator] = []
+        self._needs_reset = np.zeros(num_envs, dtype=bool)
+        self._started = False
+
+    def _reset_envs(self, envs: NDArray[np.intp]) -> None:
+        keys = np.array([self._rngs[i].integers(0, 2**63, dtype=np.uint64) for i in envs],
+                        dtype=np.uint64)
+        self.world.reset(envs, keys)
+
+    def reset(self, *, seed: int | list[int | None] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[NDArray, dict[str, Any]]:
+        if seed is None or isinstance(seed, int):
+            seeds = [None if seed is None else seed + i for i in range(self.num_envs)]
+        else:
+            if len(seed) != self.num_envs:
+                raise ValueError(f"seed must have {self.num_envs} entries; got {len(seed)}.")
+            seeds = list(seed)
+        self._rngs = [seeding.np_random(s)[0] for s in seeds]
+        self._reset_envs(np.arange(self.num_envs))
+        self._needs_reset[:] = False
+        self._started = True
+        out = step_outcome(self.world, self.cfg)
+        return out["obs"], self._info(out)
+
+    def step(self, actions: NDArray[np.float64]
+             ) -> tuple[NDArray, NDArray, NDArray, NDArray, dict[str, Any]]:
+        if not self._started:
+            raise RuntimeError("call reset() before step().")
+        u = np.asarray(actions, dtype=np.float64)
+        if u.shape != (self.num_envs, 2) or not np.all(np.isfinite(u)):
+            raise ValueError(f"actions must be finite with shape ({self.num_envs}, 2); got {u.shape}.")
+        resetting = self._needs_reset.copy()
+        self.world.step(u)
+        if resetting.any():
+            self._reset_envs(np.flatnonzero(resetting))
+        out = step_outcome(self.world, self.cfg)
+        terminated = (out["collision"] | out["success"]) & ~resetting
+        truncated = (self.world.t >= self.max_episode_steps) & ~resetting  # as TimeLimit
+        reward = np.where(resetting, 0.0, out["reward"])
+        self._needs_reset = terminated | truncated
+        return out["obs"], reward, terminated, truncated, self._info(out)
+
+    def _info(self, out: dict[str, NDArray]) -> dict[str, Any]:
+        k = self.cfg.max_sensed
+        dist = out["dist"]
+        order = np.argsort(dist, axis=1, kind="stable")[:, :k]
+        rows = np.arange(self.num_envs)[:, None]
+        near_d = dist[rows, order]
+        mask = near_d < self.cfg.sensing_range
+        sensed = np.zeros((self.num_envs, order.shape[1], 4))
+        sensed[..., :2] = self.world.robot[:, None, :2] - out["rel"][rows, order]
+        sensed[..., 2:] = self.world.obstacle_vel[rows, order]
+        sensed[~mask] = 0.0
+        collision = out["collision"]
+        return {
+            "robot_state": self.world.robot.copy(),
+            "obstacles": sensed,
+            "obstacles_mask": mask,
+            "num_sensed": np.sum(dist < self.cfg.sensing_range, axis=1),
+            "collision": collision,
+            "success": out["success"],
+            "cost": collision.astype(np.float64),
+            "min_distance": out["min_distance"],
+        }

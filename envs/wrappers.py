@@ -1,0 +1,141 @@
+"""Put any safefilter filter in front of a clustered dynamic environment (single or vector)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import VectorEnv, VectorWrapper
+from numpy.typing import NDArray
+
+STATUS_CODES = {"passthrough": 0, "projected": 1, "infeasible": 2}
+
+
+class SafetyFilterWrapper(gym.Wrapper):
+    """Filters every action through ``filt(robot_state, sensed_obstacles, action)``.
+
+    The wrapper's action space is the policy's range (``policy_action_space``); the
+    environment receives the filter's control, which may use the filter's full range.
+    ``info`` gains ``u_ref`` (the policy's action), ``u_applied``, ``filter_status``,
+    ``slack``, and the per-episode counts ``interventions`` (steps the filter changed the
+    action) and ``infeasible_steps``. With a compiled filter of ``max_obstacles`` slots,
+    only the nearest that many sensed obstacles are passed; ``obstacles_dropped`` counts
+    the rest.
+
+    Given a vector environment, this returns a :class:`SafetyFilterVectorWrapper`.
+    """
+
+    def __new__(cls, env: Any, filt: Any) -> Any:
+        if isinstance(env, VectorEnv):
+            return SafetyFilterVectorWrapper(env, filt)
+        return super().__new__(cls)
+
+    def __init__(self, env: gym.Env, filt: Any) -> None:
+        super().__init__(env)
+        self.filter = filt
+        self.action_space = env.unwrapped.policy_action_space
+        self._slots = getattr(filt, "max_obstacles", None)
+        self._state: dict[str, Any] = {}
+        self.interventions = 0
+        self.infeasible_steps = 0
+
+    def reset(self, **kwargs: Any) -> tuple[NDArray, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._state = info
+        self.interventions = self.infeasible_steps = 0
+        info.update(interventions=0, infeasible_steps=0)
+        return obs, info
+
+    def step(self, action: NDArray) -> tuple[NDArray, float, bool, bool, dict[str, Any]]:
+        if not self._state:
+            raise RuntimeError("call reset() before step().")
+        obstacles = self._state["obstacles"]
+        dropped = 0
+        if self._slots is not None and len(obstacles) > self._slots:
+            dropped = len(obstacles) - self._slots
+            obstacles = obstacles[: self._slots]  # nearest first
+        result = self.filter(self._state["robot_state"], obstacles, action)
+        obs, reward, terminated, truncated, info = self.env.step(result.u)
+        self.interventions += result.status != "passthrough"
+        self.infeasible_steps += result.status == "infeasible"
+        self._state = info
+        info.update(
+            u_ref=np.asarray(action, dtype=float),
+            u_applied=result.u,
+            filter_status=result.status,
+            slack=result.slack,
+            interventions=self.interventions,
+            infeasible_steps=self.infeasible_steps,
+            obstacles_dropped=dropped,
+        )
+        return obs, reward, terminated, truncated, info
+
+
+class SafetyFilterVectorWrapper(VectorWrapper):
+    """The vector form of :class:`SafetyFilterWrapper`.
+
+    A compiled filter (with ``batch``) filters all environments in one C call; another
+    filter is called once per environment. ``info["filter_status"]`` holds codes
+    0 passthrough, 1 projected, 2 infeasible; the counters are per episode (N,) arrays.
+    """
+
+    def __init__(self, env: VectorEnv, filt: Any) -> None:
+        super().__init__(env)
+        self.filter = filt
+        base = env.unwrapped
+        self.action_space = base.policy_action_space
+        self.single_action_space = base.single_policy_action_space
+        n = env.num_envs
+        self.interventions = np.zeros(n, dtype=np.int64)
+        self.infeasible_steps = np.zeros(n, dtype=np.int64)
+        self._ended = np.zeros(n, dtype=bool)
+        self._info: dict[str, Any] = {}
+
+    def reset(self, **kwargs: Any) -> tuple[NDArray, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._info = info
+        self.interventions[:] = 0
+        self.infeasible_steps[:] = 0
+        self._ended[:] = False
+        info.update(interventions=self.interventions.copy(),
+                    infeasible_steps=self.infeasible_steps.copy())
+        return obs, info
+
+    def _filter(self, action: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        info = self._info
+        x, obs, mask = info["robot_state"], info["obstacles"], info["obstacles_mask"]
+        if hasattr(self.filter, "batch"):
+            slots = self.filter.max_obstacles
+            k = obs.shape[1]
+            if k >= slots:
+                obs, mask = obs[:, :slots], mask[:, :slots]
+            else:
+                obs = np.concatenate([obs, np.zeros((len(x), slots - k, 4))], axis=1)
+                mask = np.concatenate([mask, np.zeros((len(x), slots - k), bool)], axis=1)
+            res = self.filter.batch(x, obs, mask, action)
+            return res.u, res.status_code.astype(np.int64), res.slack
+        u = np.empty_like(action)
+        codes, slack = np.empty(len(x), dtype=np.int64), np.empty(len(x))
+        for i in range(len(x)):
+            r = self.filter(x[i], obs[i][mask[i]], action[i])
+            u[i], codes[i], slack[i] = r.u, STATUS_CODES[r.status], r.slack
+        return u, codes, slack
+
+    def step(self, actions: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray, dict[str, Any]]:
+        if not self._info:
+            raise RuntimeError("call reset() before step().")
+        actions = np.asarray(actions, dtype=float)
+        u, codes, slack = self._filter(actions)
+        codes[self._ended] = 0  # these sub-environments reset now; their action is ignored
+        self.interventions[self._ended] = 0
+        self.infeasible_steps[self._ended] = 0
+        obs, reward, terminated, truncated, info = self.env.step(u)
+        self.interventions += codes != 0
+        self.infeasible_steps += codes == 2
+        self._ended = terminated | truncated
+        self._info = info
+        info.update(u_ref=actions, u_applied=u, filter_status=codes, slack=slack,
+                    interventions=self.interventions.copy(),
+                    infeasible_steps=self.infeasible_steps.copy())
+        return obs, reward, terminated, truncated, info

@@ -1,0 +1,128 @@
+"""The safety-filter wrapper (single and vector env) and the pictures."""
+
+import shutil
+
+import gymnasium as gym
+import matplotlib.image as mpimg
+import numpy as np
+import pytest
+
+from envs import (
+    ClusteredDynamicEnv,
+    ClusteredDynamicVectorEnv,
+    SafetyFilterVectorWrapper,
+    SafetyFilterWrapper,
+    plot_trajectory,
+    record_episode,
+)
+from safefilter import SSA, ControlAffineSystem, ObstacleModel, SafetyIndex
+
+
+@pytest.fixture(scope="module")
+def ssa():
+    system = ControlAffineSystem.double_integrator(2, u_max=0.04, v_max=0.02)
+    index = SafetyIndex.distance(system, ObstacleModel.constant_velocity(2), 0.12, 1.0)
+    return SSA(index, eta=0.5)
+
+
+def _head_on(env):
+    """Robot moving up at full speed, an obstacle just ahead moving down."""
+    w = env.unwrapped.world
+    w.obstacle_pos[:] = [0.9, 0.9]
+    w.obstacle_vel[:] = 0.0
+    w.a[:] = 0.0
+    w._two_a[:] = 0.0
+    w.robot[0] = [0.0, -0.3, 0.0, 0.02]
+    w.obstacle_pos[0, 0] = [0.0, -0.16]
+    w.obstacle_vel[0, 0] = [0.0, -0.005]
+
+
+def test_wrapper_acts_and_counts(ssa):
+    env = SafetyFilterWrapper(ClusteredDynamicEnv(), ssa)
+    assert env.action_space.high.tolist() == [0.005, 0.005]
+    _, info = env.reset(seed=0)
+    assert info["interventions"] == 0 and info["infeasible_steps"] == 0
+    _head_on(env)
+    env.step(np.zeros(2))  # refresh the wrapper's view of the constructed state
+    state = env._state
+    action = np.array([0.0, 0.005])
+    expected = ssa(state["robot_state"], state["obstacles"], action)
+    assert expected.status == "projected"
+    _, _, _, _, info = env.step(action)
+    np.testing.assert_array_equal(info["u_ref"], action)
+    np.testing.assert_array_equal(info["u_applied"], expected.u)
+    assert info["filter_status"] == "projected" and info["slack"] == 0.0
+    assert info["u_applied"][1] < 0  # braking, beyond the policy's own range
+    assert info["interventions"] == env.interventions >= 1
+    assert info["infeasible_steps"] == 0
+    env.reset(seed=1)
+    assert env.interventions == 0
+
+
+def test_wrapper_counts_infeasible_steps(ssa):
+    env = SafetyFilterWrapper(ClusteredDynamicEnv(), ssa)
+    env.reset(seed=0)
+    w = env.unwrapped.world
+    w.obstacle_pos[:] = [0.9, 0.9]
+    w.obstacle_vel[:] = 0.0
+    w.a[:] = 0.0
+    w._two_a[:] = 0.0
+    w.robot[0] = [0.0, 0.0, 0.0, 0.0]
+    w.obstacle_pos[0, :4] = [[0.05, 0], [-0.05, 0], [0, 0.05], [0, -0.05]]
+    w.obstacle_vel[0, :4] = [[-0.02, 0], [0.02, 0], [0, -0.02], [0, 0.02]]
+    env.step(np.zeros(2))
+    _, _, _, _, info = env.step(np.zeros(2))
+    assert info["filter_status"] == "infeasible" and info["slack"] > 0
+    assert info["infeasible_steps"] >= 1
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+def test_vector_wrapper_compiled_equals_uncompiled(ssa, tmp_path):
+    fast = ssa.compile(max_obstacles=8, cache_dir=tmp_path)
+    runs = []
+    for filt in (fast, ssa):
+        env = SafetyFilterWrapper(ClusteredDynamicVectorEnv(4, max_episode_steps=150), filt)
+        assert isinstance(env, SafetyFilterVectorWrapper)
+        obs, _ = env.reset(seed=9)
+        rng = np.random.default_rng(0)
+        trace = []
+        for _ in range(400):
+            a = rng.uniform(-0.005, 0.005, (4, 2)) + [0, 0.004]
+            obs, r, te, tr, info = env.step(a)
+            trace.append((obs, info["u_applied"], info["filter_status"], info["interventions"]))
+        runs.append(trace)
+        assert info["interventions"].max() > 0
+    for (o1, u1, s1, c1), (o2, u2, s2, c2) in zip(*runs, strict=True):
+        np.testing.assert_allclose(u1, u2, atol=1e-9)
+        np.testing.assert_array_equal(s1, s2)
+        np.testing.assert_array_equal(c1, c2)
+
+
+def test_vector_wrapper_resets_counters_with_the_episode(ssa):
+    env = SafetyFilterWrapper(ClusteredDynamicVectorEnv(2, max_episode_steps=30), ssa)
+    env.reset(seed=0)
+    for _ in range(30):
+        *_, te, tr, info = env.step(np.zeros((2, 2)))
+    assert tr.all()
+    *_, info = env.step(np.zeros((2, 2)))  # the autoreset step
+    assert (info["interventions"] == 0).all() and (info["filter_status"] == 0).all()
+
+
+def test_rgb_array_frame():
+    env = gym.make("ClusteredDynamic-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+    assert len(np.unique(frame.reshape(-1, 3), axis=0)) > 5  # something was drawn
+    env.close()
+
+
+def test_trajectory_picture(ssa, tmp_path):
+    env = SafetyFilterWrapper(gym.make("ClusteredDynamic-v0"), ssa)
+    episode = record_episode(env, lambda obs: np.array([0.0, 0.005]), seed=2, max_steps=200)
+    assert episode.robot.shape == (len(episode.acted), 2)
+    assert episode.obstacles.shape == (len(episode.acted), 50, 2)
+    assert episode.acted.any()
+    path = plot_trajectory(episode, tmp_path / "traj.png")
+    image = mpimg.imread(path)
+    assert image.shape[0] > 300 and image.shape[1] > 300
