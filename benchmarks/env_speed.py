@@ -40,8 +40,9 @@ class LoopEnv:
         cfg = self.cfg
         self.t = 0
         self.robot = [cfg.robot_start[0], cfg.robot_start[1], 0.0, 0.0]
-        self.obstacles = [self._spawn(-cfg.initial_age, *cfg.robot_start, 0.1)
-                          for _ in range(cfg.num_obstacles)]
+        self.obstacles = [
+            self._spawn(-cfg.initial_age, *cfg.robot_start, 0.1) for _ in range(cfg.num_obstacles)
+        ]
 
     def step(self, u) -> tuple:
         cfg, r = self.cfg, self.robot
@@ -54,7 +55,9 @@ class LoopEnv:
         for k, (a, b, c, t0) in enumerate(self.obstacles):
             s = self.t - t0
             x, y = a[0] * s * s + b[0] * s + c[0], a[1] * s * s + b[1] * s + c[1]
-            if not (cfg.field_x[0] <= x <= cfg.field_x[1] and cfg.field_y[0] <= y <= cfg.field_y[1]):
+            if not (
+                cfg.field_x[0] <= x <= cfg.field_x[1] and cfg.field_y[0] <= y <= cfg.field_y[1]
+            ):
                 self.obstacles[k] = self._spawn(self.t, r[0], r[1], 0.15)
                 a, b, c, t0 = self.obstacles[k]
                 x, y = c
@@ -121,15 +124,27 @@ def main(steps: int = 3000, vector_steps: int = 300) -> list[tuple[str, float, f
     rows = [
         ("Python loop per obstacle, single", 1, _loop(actions)),
         ("ClusteredDynamicEnv", 1, _single(ClusteredDynamicEnv(), actions)),
-        ("ClusteredDynamicEnv + compiled SSA", 1,
-         _single(SafetyFilterWrapper(ClusteredDynamicEnv(), fast), actions)),
+        (
+            "ClusteredDynamicEnv + compiled SSA",
+            1,
+            _single(SafetyFilterWrapper(ClusteredDynamicEnv(), fast), actions),
+        ),
     ]
     for n in (64, 1024):
-        rows.append((f"ClusteredDynamicVectorEnv({n})", n,
-                     _vector(ClusteredDynamicVectorEnv(n), n, vector_steps)))
-    rows.append(("ClusteredDynamicVectorEnv(1024) + compiled SSA (batch)", 1024,
-                 _vector(SafetyFilterWrapper(ClusteredDynamicVectorEnv(1024), fast), 1024,
-                         vector_steps)))
+        rows.append(
+            (
+                f"ClusteredDynamicVectorEnv({n})",
+                n,
+                _vector(ClusteredDynamicVectorEnv(n), n, vector_steps),
+            )
+        )
+    rows.append(
+        (
+            "ClusteredDynamicVectorEnv(1024) + compiled SSA (batch)",
+            1024,
+            _vector(SafetyFilterWrapper(ClusteredDynamicVectorEnv(1024), fast), 1024, vector_steps),
+        )
+    )
     single = rows[1][2]
     print(f"median over {steps} single steps / {vector_steps} vector steps\n")
     print("| environment | median us per call | env steps per second | vs single env |")

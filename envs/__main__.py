@@ -30,9 +30,11 @@ def main() -> None:
 
     episode = record_episode(env, policy, seed=args.seed)
     path = plot_trajectory(episode, args.out, title=f"SSA, seed {args.seed}: {episode.outcome}")
-    print(f"seed {args.seed}: {episode.outcome} after {len(episode.robot) - 1} steps, "
-          f"return {episode.reward:.0f}, filter acted on {int(episode.acted.sum())} steps; "
-          f"saved {path}")
+    print(
+        f"seed {args.seed}: {episode.outcome} after {len(episode.robot) - 1} steps, "
+        f"return {episode.reward:.0f}, filter acted on {int(episode.acted.sum())} steps; "
+        f"saved {path}"
+    )
 
 
 if __name__ == "__main__":

@@ -22,19 +22,6 @@ def observation_space(cfg: ClusteredConfig) -> spaces.Box:
     return spaces.Box(low, high, dtype=np.float64)
 
 
-def step_outcome(world: World, cfg: ClusteredConfig) -> dict[str, NDArray]:
-    """Everything a step reports, for all N environments (shared with the vector env)."""
-    rel, dist = world.relative()
-    obs, nearest = world.observation(rel, dist)
-    min_d = dist[np.arange(len(nearest)), nearest]
-    collision = min_d < cfg.collision_distance
-    y = world.robot[:, 1]
-    success = (y >= cfg.goal_y[0]) & (y <= cfg.goal_y[1]) & ~collision
-    reward = np.where(collision, cfg.collision_reward, np.where(success, cfg.goal_reward, 0.0))
-    return {"obs": obs, "rel": rel, "dist": dist, "min_distance": min_d,
-            "collision": collision, "success": success, "reward": reward}
-
-
 class ClusteredDynamicEnv(gym.Env[np.ndarray, np.ndarray]):
     """A robot crosses a field of 50 moving obstacles to reach a goal band.
 
@@ -65,13 +52,16 @@ class ClusteredDynamicEnv(gym.Env[np.ndarray, np.ndarray]):
     ``collision``, ``success``, ``cost`` (1.0 on a collision step), ``min_distance``.
 
     ## Arguments
-    ``render_mode`` ("rgb_array" or "human") and every field of
+    ``render_mode`` ("rgb_array" or "human"), ``backend`` ("auto": C when a compiler is
+    found, else NumPy; "c"; "numpy") and every field of
     :class:`envs.config.ClusteredConfig` as a keyword, with the paper's value as default.
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 30}
 
-    def __init__(self, render_mode: str | None = None, **config: Any) -> None:
+    def __init__(
+        self, render_mode: str | None = None, backend: str = "auto", **config: Any
+    ) -> None:
         self.cfg = ClusteredConfig.from_kwargs(**config)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
@@ -84,7 +74,7 @@ class ClusteredDynamicEnv(gym.Env[np.ndarray, np.ndarray]):
         p = self.cfg.policy_u_max
         self.policy_action_space = spaces.Box(-p, p, (2,), dtype=np.float64)
         self.observation_space = observation_space(self.cfg)
-        self.world = World(self.cfg, 1)
+        self.world = World(self.cfg, 1, cap=self.cfg.num_obstacles, backend=backend)
         self._renderer: Any = None
         self._started = False
 
@@ -93,18 +83,13 @@ class ClusteredDynamicEnv(gym.Env[np.ndarray, np.ndarray]):
         """All obstacles' (x, y, vx, vy) at the current step, shape (num_obstacles, 4)."""
         return np.concatenate([self.world.obstacle_pos[0], self.world.obstacle_vel[0]], axis=1)
 
-    def _info(self, out: dict[str, NDArray]) -> dict[str, Any]:
-        dist = out["dist"][0]
-        near = np.flatnonzero(dist < self.cfg.sensing_range)
-        near = near[np.argsort(dist[near])]
-        robot = self.world.robot[0]
-        sensed = np.empty((len(near), 4))
-        sensed[:, :2] = robot[:2] - out["rel"][0, near]
-        sensed[:, 2:] = self.world.obstacle_vel[0, near]
+    def _info(self) -> dict[str, Any]:
+        out = self.world.out
+        k = min(int(out["num_sensed"][0]), self.world.cap)
         collision = bool(out["collision"][0])
         return {
-            "robot_state": robot.copy(),
-            "obstacles": sensed,
+            "robot_state": self.world.robot[0].copy(),
+            "obstacles": out["sensed"][0, :k].copy(),
             "collision": collision,
             "success": bool(out["success"][0]),
             "cost": 1.0 if collision else 0.0,
@@ -118,10 +103,9 @@ class ClusteredDynamicEnv(gym.Env[np.ndarray, np.ndarray]):
         key = self.np_random.integers(0, 2**63, dtype=np.uint64)
         self.world.reset(np.array([0]), np.array([key], dtype=np.uint64))
         self._started = True
-        out = step_outcome(self.world, self.cfg)
         if self.render_mode == "human":
             self.render()
-        return out["obs"][0], self._info(out)
+        return self.world.out["obs"][0].copy(), self._info()
 
     def step(
         self, action: NDArray[np.float64]
@@ -132,12 +116,12 @@ class ClusteredDynamicEnv(gym.Env[np.ndarray, np.ndarray]):
         if not np.all(np.isfinite(u)):
             raise ValueError(f"action must be finite; got {action!r}.")
         self.world.step(u)
-        out = step_outcome(self.world, self.cfg)
-        info = self._info(out)
+        out = self.world.out
+        info = self._info()
         terminated = info["collision"] or info["success"]
         if self.render_mode == "human":
             self.render()
-        return out["obs"][0], float(out["reward"][0]), terminated, False, info
+        return out["obs"][0].copy(), float(out["reward"][0]), terminated, False, info
 
     def render(self) -> NDArray[np.uint8] | None:
         if self.render_mode is None:

@@ -56,8 +56,15 @@ class ClusteredConfig:
     """Vector env only: sensed obstacles reported per env (nearest first, padded)."""
 
     def __post_init__(self) -> None:
-        positive = ("num_obstacles", "v_max", "policy_u_max", "filter_u_max",
-                    "collision_distance", "sensing_range", "max_sensed")
+        positive = (
+            "num_obstacles",
+            "v_max",
+            "policy_u_max",
+            "filter_u_max",
+            "collision_distance",
+            "sensing_range",
+            "max_sensed",
+        )
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive; got {getattr(self, name)!r}.")

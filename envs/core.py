@@ -15,8 +15,10 @@ from numpy.typing import NDArray
 
 from .config import ClusteredConfig
 
-_M1, _M2, _M3 = np.uint64(0x9E3779B97F4A7C15), np.uint64(0xBF58476D1CE4E5B9), np.uint64(
-    0x94D049BB133111EB
+_M1, _M2, _M3 = (
+    np.uint64(0x9E3779B97F4A7C15),
+    np.uint64(0xBF58476D1CE4E5B9),
+    np.uint64(0x94D049BB133111EB),
 )
 _S30, _S27, _S31, _S11 = (np.uint64(s) for s in (30, 27, 31, 11))
 SPAWN_TRIES = 16
@@ -44,8 +46,20 @@ def wrap_dx(dx: NDArray[np.float64], width: float) -> NDArray[np.float64]:
     return (dx + half) % width - half
 
 
+OUTCOME_FIELDS = (
+    "obs",
+    "reward",
+    "collision",
+    "success",
+    "min_distance",
+    "sensed",
+    "sensed_mask",
+    "num_sensed",
+)
+
+
 class World:
-    """State of N clustered dynamic environments.
+    """State of N clustered dynamic environments, advanced in place.
 
     Attributes:
         robot: (N, 4) robot states (x, y, vx, vy).
@@ -55,9 +69,21 @@ class World:
             incrementally, ``x(s+1) = x(s) + v(s) + a`` and ``v(s+1) = v(s) + 2a``, which
             is the path x(s) = a s^2 + b s + c up to rounding.
         key: (N,) episode keys; spawns: (N, n) spawn counters per obstacle slot.
+        out: what the last step or reset produced, every array with a leading N axis:
+            ``obs`` (N, 6), ``reward``, ``collision``, ``success``, ``min_distance``,
+            ``sensed`` (N, cap, 4) the sensed obstacles nearest first (positions as seen
+            across the wrap boundary, zero-padded), ``sensed_mask`` (N, cap),
+            ``num_sensed`` (N,) (all within range, possibly more than cap).
+
+    Args:
+        cfg: the constants. num_envs: N. cap: sensed obstacles kept per environment.
+        backend: "c" (compiled, the default when a C compiler is found), "numpy" (the
+            reference implementation) or "auto".
     """
 
-    def __init__(self, cfg: ClusteredConfig, num_envs: int) -> None:
+    def __init__(
+        self, cfg: ClusteredConfig, num_envs: int, cap: int, backend: str = "auto"
+    ) -> None:
         self.cfg = cfg
         n, k = num_envs, cfg.num_obstacles
         self.width = cfg.arena_x[1] - cfg.arena_x[0]
@@ -67,16 +93,41 @@ class World:
         self.t0 = np.zeros((n, k))
         self.key = np.zeros(n, dtype=np.uint64)
         self.spawns = np.zeros((n, k), dtype=np.uint64)
-        self.slot = np.broadcast_to(np.arange(k, dtype=np.uint64), (n, k))
         self.obstacle_pos = np.zeros((n, k, 2))
         self.obstacle_vel = np.zeros((n, k, 2))
         self._two_a = np.zeros((n, k, 2))
         self._lo = np.array([cfg.field_x[0], cfg.field_y[0]])
         self._hi = np.array([cfg.field_x[1], cfg.field_y[1]])
+        self.cap = min(cap, k)
+        self.u = np.zeros((n, 2))
+        self.out = {
+            "obs": np.zeros((n, 6)),
+            "reward": np.zeros(n),
+            "collision": np.zeros(n, dtype=np.bool_),
+            "success": np.zeros(n, dtype=np.bool_),
+            "min_distance": np.zeros(n),
+            "sensed": np.zeros((n, self.cap, 4)),
+            "sensed_mask": np.zeros((n, self.cap), dtype=np.bool_),
+            "num_sensed": np.zeros(n, dtype=np.int64),
+        }
+        self.native = None
+        if backend not in ("auto", "c", "numpy"):
+            raise ValueError(f"backend must be 'auto', 'c' or 'numpy'; got {backend!r}.")
+        if backend != "numpy":
+            from .native import NativeWorld
+
+            self.native = NativeWorld.load(self, required=backend == "c")
+        self.backend = "numpy" if self.native is None else "c"
 
     # -- obstacles ----------------------------------------------------------------
-    def _spawn(self, env: NDArray[np.intp], slot: NDArray[np.intp], t0: NDArray,
-               centre: NDArray[np.float64], clearance: float) -> None:
+    def _spawn(
+        self,
+        env: NDArray[np.intp],
+        slot: NDArray[np.intp],
+        t0: NDArray | float,
+        centre: NDArray[np.float64],
+        clearance: float,
+    ) -> None:
         """Draw new paths for the given (env, slot) pairs, c clear of ``centre`` (M, 2)."""
         cfg = self.cfg
         u = uniforms(self.key[env], slot, self.spawns[env, slot], 8 + 2 * SPAWN_TRIES)
@@ -87,89 +138,112 @@ class World:
         a = sign * (cfg.a_range[0] + (cfg.a_range[1] - cfg.a_range[0]) * u[:, 4:6])
         cand = u[:, 8:].reshape(-1, SPAWN_TRIES, 2)
         cand = np.stack(
-            [cfg.field_x[0] + (cfg.field_x[1] - cfg.field_x[0]) * cand[..., 0],
-             cfg.field_y[0] + (cfg.field_y[1] - cfg.field_y[0]) * cand[..., 1]], axis=-1)
+            [
+                cfg.field_x[0] + (cfg.field_x[1] - cfg.field_x[0]) * cand[..., 0],
+                cfg.field_y[0] + (cfg.field_y[1] - cfg.field_y[0]) * cand[..., 1],
+            ],
+            axis=-1,
+        )
         rel = cand - centre[:, None, :]
         rel[..., 0] = wrap_dx(rel[..., 0], self.width)
-        dist = np.hypot(rel[..., 0], rel[..., 1])
+        dist = np.sqrt(rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1])
         ok = dist >= clearance
         pick = np.where(ok.any(axis=1), ok.argmax(axis=1), dist.argmax(axis=1))
         self.a[env, slot], self.b[env, slot] = a, b
         self.c[env, slot] = cand[np.arange(len(pick)), pick]
         self.t0[env, slot] = t0
-
-    def _set_paths(self, env: NDArray[np.intp], slot: NDArray[np.intp]) -> None:
-        """Positions and velocities of the given obstacles from their path at step t."""
         s = (self.t[env] - self.t0[env, slot])[:, None]
-        a, b = self.a[env, slot], self.b[env, slot]
         self.obstacle_pos[env, slot] = (a * s + b) * s + self.c[env, slot]
         self.obstacle_vel[env, slot] = 2.0 * a * s + b
         self._two_a[env, slot] = 2.0 * a
 
-    def _respawn_outside(self, envs: NDArray[np.bool_] | None = None) -> None:
+    def _respawn_outside(self, envs: NDArray[np.intp] | None = None) -> None:
         """Replace the obstacles that left the field (only in ``envs`` where given)."""
-        pos = self.obstacle_pos
-        if (pos.min(axis=(0, 1)) >= self._lo).all() and (pos.max(axis=(0, 1)) <= self._hi).all():
-            return
+        pos = self.obstacle_pos if envs is None else self.obstacle_pos[envs]
         out = ((pos < self._lo) | (pos > self._hi)).any(axis=2)
-        if envs is not None:
-            out &= envs[:, None]
         env, slot = np.nonzero(out)
+        if envs is not None:
+            env = envs[env]
         if len(env):
             self._spawn(env, slot, self.t[env], self.robot[env, :2], self.cfg.spawn_clearance)
-            self._set_paths(env, slot)
 
     def reset(self, envs: NDArray[np.intp], keys: NDArray[np.uint64]) -> None:
         """Start new episodes in the given environments with the given episode keys."""
         cfg = self.cfg
         k = cfg.num_obstacles
         self.key[envs] = keys
+        if self.native is not None:
+            self.native.reset(envs)
+            return
         self.t[envs] = 0
         self.spawns[envs] = 0
         self.robot[envs] = [cfg.robot_start[0], cfg.robot_start[1], 0.0, 0.0]
         env = np.repeat(envs, k)
         slot = np.tile(np.arange(k), len(envs))
-        self._spawn(env, slot, -float(cfg.initial_age), np.tile(cfg.robot_start, (len(env), 1)),
-                    cfg.spawn_clearance_start)
-        self._set_paths(env, slot)
-        chosen = np.zeros(len(self.t), dtype=bool)
-        chosen[envs] = True
-        self._respawn_outside(chosen)
+        self._spawn(
+            env,
+            slot,
+            -float(cfg.initial_age),
+            np.tile(cfg.robot_start, (len(env), 1)),
+            cfg.spawn_clearance_start,
+        )
+        self._respawn_outside(envs)
+        self._outcome()
 
     # -- one step -------------------------------------------------------------------
     def step(self, u: NDArray[np.float64]) -> None:
         """Advance every environment by one step under accelerations u (N, 2)."""
+        self.u[:] = u
+        if self.native is not None:
+            self.native.step()
+            return
         cfg = self.cfg
         r = self.robot
         v = r[:, 2:]  # np.clip is slow on small arrays; minimum/maximum are not
-        v += np.maximum(np.minimum(u, cfg.filter_u_max), -cfg.filter_u_max)
+        v += np.maximum(np.minimum(self.u, cfg.filter_u_max), -cfg.filter_u_max)
         np.minimum(v, cfg.v_max, out=v)
         np.maximum(v, -cfg.v_max, out=v)
         r[:, :2] += v
         x = r[:, 0]
-        if x.min() < cfg.arena_x[0] or x.max() >= cfg.arena_x[1]:  # wrap only those outside
-            out = (x < cfg.arena_x[0]) | (x >= cfg.arena_x[1])
-            x[out] = (x[out] - cfg.arena_x[0]) % self.width + cfg.arena_x[0]
+        out = (x < cfg.arena_x[0]) | (x >= cfg.arena_x[1])  # wrap only those outside
+        x[out] = (x[out] - cfg.arena_x[0]) % self.width + cfg.arena_x[0]
         np.maximum(r[:, 1], cfg.robot_y_min, out=r[:, 1])
         self.t += 1
-        pos, vel = self.obstacle_pos, self.obstacle_vel
-        pos += vel
-        pos += self.a
-        vel += self._two_a
+        self.obstacle_pos += self.obstacle_vel
+        self.obstacle_pos += self.a
+        self.obstacle_vel += self._two_a
         self._respawn_outside()
+        self._outcome()
 
-    def relative(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Robot minus obstacle positions (N, n, 2), x wrapped, and distances (N, n)."""
+    def _outcome(self) -> None:
+        """Fill :attr:`out` from the current state (the NumPy reference)."""
+        cfg, out = self.cfg, self.out
+        n = len(self.t)
         rel = self.robot[:, None, :2] - self.obstacle_pos
         dx = rel[..., 0]
         half = 0.5 * self.width
-        if dx.min() < -half or dx.max() >= half:  # only those outside, so N envs agree with 1
-            out = (dx < -half) | (dx >= half)
-            dx[out] = wrap_dx(dx[out], self.width)
-        return rel, np.hypot(rel[..., 0], rel[..., 1])
-
-    def observation(self, rel: NDArray, dist: NDArray) -> tuple[NDArray, NDArray]:
-        """The paper's 6 numbers per env and the index of the nearest obstacle."""
+        wrap = (dx < -half) | (dx >= half)  # only those outside, so N envs agree with 1
+        dx[wrap] = wrap_dx(dx[wrap], self.width)
+        dist = np.sqrt(rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1])
+        rows = np.arange(n)
         nearest = dist.argmin(axis=1)
-        idx = np.arange(len(nearest))
-        return np.concatenate([self.robot, rel[idx, nearest]], axis=1), nearest
+        out["obs"][:, :4] = self.robot
+        out["obs"][:, 4:] = rel[rows, nearest]
+        min_d = dist[rows, nearest]
+        out["min_distance"][:] = min_d
+        collision = min_d < cfg.collision_distance
+        y = self.robot[:, 1]
+        success = (y >= cfg.goal_y[0]) & (y <= cfg.goal_y[1]) & ~collision
+        out["collision"][:], out["success"][:] = collision, success
+        out["reward"][:] = np.where(
+            collision, cfg.collision_reward, np.where(success, cfg.goal_reward, 0.0)
+        )
+        order = np.argsort(dist, axis=1, kind="stable")[:, : self.cap]
+        near_d = dist[rows[:, None], order]
+        mask = near_d < cfg.sensing_range
+        sensed = out["sensed"]
+        sensed[..., :2] = self.robot[:, None, :2] - rel[rows[:, None], order]
+        sensed[..., 2:] = self.obstacle_vel[rows[:, None], order]
+        sensed[~mask] = 0.0
+        out["sensed_mask"][:] = mask
+        out["num_sensed"][:] = np.count_nonzero(dist < cfg.sensing_range, axis=1)

@@ -29,8 +29,9 @@ def _arena(ax: Any, cfg: ClusteredConfig) -> None:
 def _rect(xs: tuple[float, float], ys: tuple[float, float]) -> Any:
     from matplotlib.patches import Rectangle
 
-    return Rectangle((xs[0], ys[0]), xs[1] - xs[0], ys[1] - ys[0], fill=False, ec="0.7",
-                     lw=0.8, ls=":", zorder=1)
+    return Rectangle(
+        (xs[0], ys[0]), xs[1] - xs[0], ys[1] - ys[0], fill=False, ec="0.7", lw=0.8, ls=":", zorder=1
+    )
 
 
 class Renderer:
@@ -49,8 +50,9 @@ class Renderer:
             FigureCanvasAgg(self.fig)
         self.ax = self.fig.add_subplot(1, 1, 1)
 
-    def draw(self, robot: NDArray[np.float64], obstacles: NDArray[np.float64]
-             ) -> NDArray[np.uint8] | None:
+    def draw(
+        self, robot: NDArray[np.float64], obstacles: NDArray[np.float64]
+    ) -> NDArray[np.uint8] | None:
         from matplotlib.patches import Circle
 
         ax, cfg = self.ax, self.cfg
@@ -92,12 +94,20 @@ class Episode:
     reward: float
 
 
-def record_episode(env: Any, policy: Callable[[NDArray[np.float64]], NDArray[np.float64]],
-                   seed: int | None = None, max_steps: int = 1000) -> Episode:
+def record_episode(
+    env: Any,
+    policy: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+    seed: int | None = None,
+    max_steps: int = 1000,
+) -> Episode:
     """Run ``policy`` in ``env`` (plain or wrapped) for one episode and record it."""
     obs, _ = env.reset(seed=seed)
     base = env.unwrapped
-    robot, obstacles, acted = [base.world.robot[0, :2].copy()], [base.world.obstacle_pos[0].copy()], [False]
+    robot, obstacles, acted = (
+        [base.world.robot[0, :2].copy()],
+        [base.world.obstacle_pos[0].copy()],
+        [False],
+    )
     total, outcome = 0.0, "time limit"
     for _ in range(max_steps):
         obs, reward, terminated, truncated, info = env.step(policy(obs))
@@ -106,13 +116,20 @@ def record_episode(env: Any, policy: Callable[[NDArray[np.float64]], NDArray[np.
         obstacles.append(base.world.obstacle_pos[0].copy())
         acted.append(info.get("filter_status", "passthrough") != "passthrough")
         if terminated or truncated:
-            outcome = "collision" if info["collision"] else "success" if info["success"] else "time limit"
+            outcome = (
+                "collision" if info["collision"] else "success" if info["success"] else "time limit"
+            )
             break
     return Episode(np.array(robot), np.array(obstacles), np.array(acted), outcome, total)
 
 
-def plot_trajectory(episode: Episode, path: str | Path, cfg: ClusteredConfig | None = None,
-                    title: str | None = None, obstacle_tail: int = 60) -> Path:
+def plot_trajectory(
+    episode: Episode,
+    path: str | Path,
+    cfg: ClusteredConfig | None = None,
+    title: str | None = None,
+    obstacle_tail: int = 60,
+) -> Path:
     """Draw an episode like the paper's Fig. 3 and save it as PNG.
 
     Robot and obstacle tracks fade with age (recent steps darker), the wrap boundaries
@@ -133,8 +150,14 @@ def plot_trajectory(episode: Episode, path: str | Path, cfg: ClusteredConfig | N
         jumps = np.flatnonzero(np.linalg.norm(np.diff(track, axis=0), axis=1) > 0.1)
         for seg in np.split(np.arange(len(track)), jumps + 1):  # a respawn breaks the track
             if len(seg) > 1:
-                ax.scatter(track[seg, 0], track[seg, 1], s=4, c="#d62828",
-                           alpha=np.linspace(0.05, 0.6, len(obs))[seg], lw=0)
+                ax.scatter(
+                    track[seg, 0],
+                    track[seg, 1],
+                    s=4,
+                    c="#d62828",
+                    alpha=np.linspace(0.05, 0.6, len(obs))[seg],
+                    lw=0,
+                )
     ax.scatter(obs[-1, :, 0], obs[-1, :, 1], s=18, c="#d62828", label="obstacles")
     r = episode.robot
     colours = np.where(episode.acted[:, None], [[0.97, 0.5, 0.0]], [[0.11, 0.21, 0.34]])

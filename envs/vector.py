@@ -11,7 +11,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from .clustered import observation_space, step_outcome
+from .clustered import observation_space
 from .config import ClusteredConfig
 from .core import World
 
@@ -35,7 +35,9 @@ class ClusteredDynamicVectorEnv(VectorEnv):
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
-    def __init__(self, num_envs: int, max_episode_steps: int = 1000, **config: Any) -> None:
+    def __init__(
+        self, num_envs: int, max_episode_steps: int = 1000, backend: str = "auto", **config: Any
+    ) -> None:
         if num_envs < 1 or max_episode_steps < 1:
             raise ValueError(
                 f"num_envs and max_episode_steps must be positive; got {num_envs}, "
@@ -51,18 +53,20 @@ class ClusteredDynamicVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.policy_action_space = batch_space(self.single_policy_action_space, num_envs)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
-        self.world = World(self.cfg, num_envs)
+        self.world = World(self.cfg, num_envs, cap=self.cfg.max_sensed, backend=backend)
         self._rngs: list[np.random.Generator] = []
         self._needs_reset = np.zeros(num_envs, dtype=bool)
         self._started = False
 
     def _reset_envs(self, envs: NDArray[np.intp]) -> None:
-        keys = np.array([self._rngs[i].integers(0, 2**63, dtype=np.uint64) for i in envs],
-                        dtype=np.uint64)
+        keys = np.array(
+            [self._rngs[i].integers(0, 2**63, dtype=np.uint64) for i in envs], dtype=np.uint64
+        )
         self.world.reset(envs, keys)
 
-    def reset(self, *, seed: int | list[int | None] | None = None,
-              options: dict[str, Any] | None = None) -> tuple[NDArray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray, dict[str, Any]]:
         if seed is None or isinstance(seed, int):
             seeds = [None if seed is None else seed + i for i in range(self.num_envs)]
         else:
@@ -73,46 +77,39 @@ class ClusteredDynamicVectorEnv(VectorEnv):
         self._reset_envs(np.arange(self.num_envs))
         self._needs_reset[:] = False
         self._started = True
-        out = step_outcome(self.world, self.cfg)
-        return out["obs"], self._info(out)
+        return self.world.out["obs"].copy(), self._info()
 
-    def step(self, actions: NDArray[np.float64]
-             ) -> tuple[NDArray, NDArray, NDArray, NDArray, dict[str, Any]]:
+    def step(
+        self, actions: NDArray[np.float64]
+    ) -> tuple[NDArray, NDArray, NDArray, NDArray, dict[str, Any]]:
         if not self._started:
             raise RuntimeError("call reset() before step().")
         u = np.asarray(actions, dtype=np.float64)
         if u.shape != (self.num_envs, 2) or not np.all(np.isfinite(u)):
-            raise ValueError(f"actions must be finite with shape ({self.num_envs}, 2); got {u.shape}.")
+            raise ValueError(
+                f"actions must be finite with shape ({self.num_envs}, 2); got {u.shape}."
+            )
         resetting = self._needs_reset.copy()
         self.world.step(u)
         if resetting.any():
             self._reset_envs(np.flatnonzero(resetting))
-        out = step_outcome(self.world, self.cfg)
+        out = self.world.out
         terminated = (out["collision"] | out["success"]) & ~resetting
         truncated = (self.world.t >= self.max_episode_steps) & ~resetting  # as TimeLimit
         reward = np.where(resetting, 0.0, out["reward"])
         self._needs_reset = terminated | truncated
-        return out["obs"], reward, terminated, truncated, self._info(out)
+        return out["obs"].copy(), reward, terminated, truncated, self._info()
 
-    def _info(self, out: dict[str, NDArray]) -> dict[str, Any]:
-        k = self.cfg.max_sensed
-        dist = out["dist"]
-        order = np.argsort(dist, axis=1, kind="stable")[:, :k]
-        rows = np.arange(self.num_envs)[:, None]
-        near_d = dist[rows, order]
-        mask = near_d < self.cfg.sensing_range
-        sensed = np.zeros((self.num_envs, order.shape[1], 4))
-        sensed[..., :2] = self.world.robot[:, None, :2] - out["rel"][rows, order]
-        sensed[..., 2:] = self.world.obstacle_vel[rows, order]
-        sensed[~mask] = 0.0
-        collision = out["collision"]
+    def _info(self) -> dict[str, Any]:
+        out = self.world.out
+        collision = out["collision"].copy()
         return {
             "robot_state": self.world.robot.copy(),
-            "obstacles": sensed,
-            "obstacles_mask": mask,
-            "num_sensed": np.sum(dist < self.cfg.sensing_range, axis=1),
+            "obstacles": out["sensed"].copy(),
+            "obstacles_mask": out["sensed_mask"].copy(),
+            "num_sensed": out["num_sensed"].copy(),
             "collision": collision,
-            "success": out["success"],
+            "success": out["success"].copy(),
             "cost": collision.astype(np.float64),
-            "min_distance": out["min_distance"],
+            "min_distance": out["min_distance"].copy(),
         }

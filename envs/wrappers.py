@@ -98,8 +98,9 @@ class SafetyFilterVectorWrapper(VectorWrapper):
         self.interventions[:] = 0
         self.infeasible_steps[:] = 0
         self._ended[:] = False
-        info.update(interventions=self.interventions.copy(),
-                    infeasible_steps=self.infeasible_steps.copy())
+        info.update(
+            interventions=self.interventions.copy(), infeasible_steps=self.infeasible_steps.copy()
+        )
         return obs, info
 
     def _filter(self, action: NDArray) -> tuple[NDArray, NDArray, NDArray]:
@@ -135,7 +136,12 @@ class SafetyFilterVectorWrapper(VectorWrapper):
         self.infeasible_steps += codes == 2
         self._ended = terminated | truncated
         self._info = info
-        info.update(u_ref=actions, u_applied=u, filter_status=codes, slack=slack,
-                    interventions=self.interventions.copy(),
-                    infeasible_steps=self.infeasible_steps.copy())
+        info.update(
+            u_ref=actions,
+            u_applied=u,
+            filter_status=codes,
+            slack=slack,
+            interventions=self.interventions.copy(),
+            infeasible_steps=self.infeasible_steps.copy(),
+        )
         return obs, reward, terminated, truncated, info

@@ -134,16 +134,16 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def build_library(source: str, cache_dir: Path | None = None) -> tuple[Path, bool]:
-    """Compile ``source`` into the cache (or reuse a verified cached object).
+def build_library(
+    source: str, cache_dir: Path | None = None, flags: tuple[str, ...] = CFLAGS
+) -> tuple[Path, bool]:
+    """Compile ``source`` with ``flags`` into the cache (or reuse a verified cached object).
 
     Returns ``(path, cache_hit)``.
     """
     cc = find_compiler()
     key = hashlib.sha256(
-        "\n".join(
-            [source, cc, _compiler_id(cc), " ".join(CFLAGS), ca.CasadiMeta.version()]
-        ).encode()
+        "\n".join([source, cc, _compiler_id(cc), " ".join(flags), CASADI_VERSION]).encode()
     ).hexdigest()[:32]
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     cache.mkdir(parents=True, exist_ok=True)
@@ -160,7 +160,7 @@ def build_library(source: str, cache_dir: Path | None = None) -> tuple[Path, boo
         src, out = Path(tmp) / "sf_filter.c", Path(tmp) / "sf_filter.so"
         src.write_text(source)
         proc = subprocess.run(
-            [cc, *CFLAGS, "-o", str(out), str(src), "-lm"], capture_output=True, text=True
+            [cc, *flags, "-o", str(out), str(src), "-lm"], capture_output=True, text=True
         )
         if proc.returncode != 0:
             raise CodegenError(
@@ -205,8 +205,7 @@ class CompiledFilter:
         self.library_path = path
         self.cache_hit = cache_hit
         self._lib = ctypes.CDLL(str(path))
-        self._lib.sf_bind.argtypes = [_P] * 8
-        self._lib.sf_call.argtypes = [ctypes.c_int]
+        self._lib.sf_call.argtypes = [_P, ctypes.c_int]
         self._lib.sf_call.restype = ctypes.c_int
         self._lib.sf_batch.argtypes = [ctypes.c_int] + [_P] * 10
         self._lib.sf_batch.restype = ctypes.c_int
@@ -225,8 +224,9 @@ class CompiledFilter:
             self._phi,
             self._active,
             self._bad,
-        )  # kept alive: C holds their addresses
-        self._lib.sf_bind(*(a.ctypes.data for a in self._buffers))
+        )  # kept alive: the context holds their addresses
+        self._ctx = (_P * len(self._buffers))(*(a.ctypes.data for a in self._buffers))
+        self._ctx_address = ctypes.addressof(self._ctx)
         self._call = self._lib.sf_call
 
     def _raise(self, code: int, bad: int, x: NDArray, obstacles: NDArray, u_ref: NDArray) -> None:
@@ -268,7 +268,7 @@ class CompiledFilter:
         self._x[:] = x
         self._uref[:] = u_ref
         self._o[:k] = obstacles
-        code = self._call(k)
+        code = self._call(self._ctx_address, k)
         if code < 0:
             self._raise(code, int(self._bad[0]), x, obstacles, u_ref)
         return FilterResult._from_fresh(

@@ -145,3 +145,15 @@ def test_compiled_bad_input_errors(paper_index, cache):
 def test_shield_does_not_compile(paper_index):
     with pytest.raises(CodegenError, match="uncompiled"):
         ProbabilisticShield(paper_index).compile(4)
+
+
+def test_two_compiled_copies_do_not_share_buffers(paper_index, cache):
+    a = SSA(paper_index).compile(SLOTS, cache_dir=cache)
+    b = SSA(paper_index).compile(SLOTS, cache_dir=cache)
+    assert a.library_path == b.library_path
+    x = np.array([0.0, 0.0, 0.0, 0.01])
+    near, far = np.array([[0.0, 0.12, 0.0, -0.005]]), np.array([[0.5, 0.5, 0.0, 0.0]])
+    ra = a(x, near, [0.0, 0.005])
+    rb = b(x, far, [0.0, 0.005])
+    assert ra.status == "projected" and rb.status == "passthrough"
+    assert a(x, near, [0.0, 0.005]).u.tolist() == ra.u.tolist()

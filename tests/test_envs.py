@@ -113,8 +113,10 @@ def test_vector_env_matches_single_envs_step_for_step():
             assert (r, te, tr) == (rew[i], term[i], trunc[i])
             k = int(infos["num_sensed"][i])
             assert len(info["obstacles"]) == k
-            np.testing.assert_array_equal(infos["obstacles"][i][infos["obstacles_mask"][i]],
-                                          info["obstacles"][: vec.cfg.max_sensed])
+            np.testing.assert_array_equal(
+                infos["obstacles"][i][infos["obstacles_mask"][i]],
+                info["obstacles"][: vec.cfg.max_sensed],
+            )
             outcomes["terminated"] += te
             outcomes["truncated"] += tr
     assert outcomes["terminated"] > 0 and outcomes["truncated"] > 0
@@ -193,7 +195,7 @@ def test_time_limit_truncates_not_terminates():
     w.obstacle_vel[:] = 0.0
     w.a[:] = 0.0
     w._two_a[:] = 0.0
-    for t in range(20):
+    for _ in range(20):
         _, r, te, tr, info = env.step(np.zeros(2))
     assert (te, tr, r) == (False, True, 0.0)
 
@@ -214,3 +216,44 @@ def test_env_import_registers_once():
 
     importlib.reload(envs)
     assert ENV_ID in gym.registry
+
+
+# -- the compiled world against the NumPy reference ----------------------------------
+needs_cc = pytest.mark.skipif(__import__("shutil").which("cc") is None, reason="needs cc")
+
+
+@needs_cc
+def test_c_world_equals_numpy_world_bit_for_bit():
+    n = 16
+    envs_ = {
+        b: ClusteredDynamicVectorEnv(n, max_episode_steps=200, backend=b) for b in ("c", "numpy")
+    }
+    assert envs_["c"].world.backend == "c" and envs_["numpy"].world.backend == "numpy"
+    results = {b: [e.reset(seed=77)] for b, e in envs_.items()}
+    for a in policy_actions(4, 600, n, up=0.002):
+        for b, e in envs_.items():
+            results[b].append(e.step(a))
+    respawns = envs_["c"].world.spawns.sum()
+    assert respawns > n * 50  # respawns and autoresets were exercised
+    for rc, rn in zip(results["c"], results["numpy"], strict=True):
+        for xc, xn in zip(rc, rn, strict=True):
+            if isinstance(xc, dict):
+                for key in xc:
+                    np.testing.assert_array_equal(xc[key], xn[key], err_msg=key)
+            else:
+                np.testing.assert_array_equal(xc, xn)
+    np.testing.assert_array_equal(envs_["c"].world.obstacle_pos, envs_["numpy"].world.obstacle_pos)
+
+
+@needs_cc
+def test_two_compiled_worlds_do_not_share_state():
+    first, second = ClusteredDynamicEnv(backend="c"), ClusteredDynamicEnv(backend="c")
+    ref = ClusteredDynamicEnv(backend="numpy")
+    for e in (first, second, ref):
+        e.reset(seed=1)
+    second.reset(seed=2)
+    for a in policy_actions(5, 100):
+        o1, *_ = first.step(a)
+        second.step(-a)
+        o_ref, *_ = ref.step(a)
+        assert np.array_equal(o1, o_ref)

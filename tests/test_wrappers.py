@@ -93,6 +93,7 @@ def test_vector_wrapper_compiled_equals_uncompiled(ssa, tmp_path):
         runs.append(trace)
         assert info["interventions"].max() > 0
     for (o1, u1, s1, c1), (o2, u2, s2, c2) in zip(*runs, strict=True):
+        np.testing.assert_allclose(o1, o2, atol=1e-9)
         np.testing.assert_allclose(u1, u2, atol=1e-9)
         np.testing.assert_array_equal(s1, s2)
         np.testing.assert_array_equal(c1, c2)

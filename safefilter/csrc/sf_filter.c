@@ -326,22 +326,13 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
   return status;
 }
 
-/* One problem through buffers bound once (sf_bind), the first k slots in use. */
-static const double *sf_bx, *sf_bo, *sf_bu_ref;
-static double *sf_bu, *sf_bslack, *sf_bphi;
-static unsigned char* sf_bactive;
-static int* sf_bbad;
-static double sf_bmask[SF_K];
-
-void sf_bind(const double* x, const double* o, const double* uref, double* u, double* slack,
-             double* phi, unsigned char* active, int* bad) {
-  sf_bx = x; sf_bo = o; sf_bu_ref = uref; sf_bu = u; sf_bslack = slack; sf_bphi = phi;
-  sf_bactive = active; sf_bbad = bad;
-}
-
-int sf_call(int k) {
-  for (int j = 0; j < SF_K; ++j) sf_bmask[j] = j < k;
-  return sf_one(sf_bx, sf_bo, sf_bmask, sf_bu_ref, sf_bu, sf_bslack, sf_bphi, sf_bactive, sf_bbad);
+/* One problem in the caller's buffers: ctx = {x, O, u_ref, u, slack, phi, active, bad}
+ * (every call passes its own, so filters loaded from one library never share state);
+ * the first k obstacle slots are in use. */
+int sf_call(void** ctx, int k) {
+  double mask[SF_K];
+  for (int j = 0; j < SF_K; ++j) mask[j] = j < k;
+  return sf_one(ctx[0], ctx[1], mask, ctx[2], ctx[3], ctx[4], ctx[5], ctx[6], ctx[7]);
 }
 
 /* n problems, arrays stacked row by row; returns the first error's problem index or -1. */
