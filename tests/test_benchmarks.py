@@ -18,3 +18,11 @@ def test_filter_speed_runs(capsys):
     # every method solved the same problems to the same controls (cvxopt to its tolerance)
     assert rows[0][3] < 1e-3 and all(r[3] < 1e-9 for r in rows[1:])
     assert "| safefilter compiled, batched (N = 64) |" in capsys.readouterr().out
+
+
+def test_env_speed_runs(capsys):
+    import env_speed
+
+    rows = env_speed.main(steps=50, vector_steps=3)
+    assert len(rows) == 6 and all(r[2] > 0 for r in rows)
+    assert "ClusteredDynamicVectorEnv(1024)" in capsys.readouterr().out

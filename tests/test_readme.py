@@ -22,14 +22,16 @@ ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 
 
-def test_snippet_runs_as_written(capsys):
+def test_snippets_run_as_written(capsys):
     blocks = re.findall(r"```python\n(.*?)```", README, flags=re.S)
-    assert blocks, "README has no python snippet"
+    assert len(blocks) >= 3, "README lost a python snippet"
     namespace: dict = {}
-    exec(compile(blocks[0], "README.md", "exec"), namespace)
-    result = namespace["result"]
-    assert result.status == "projected"
+    for block in blocks:  # in order, sharing names, as a reader would type them
+        exec(compile(block, "README.md", "exec"), namespace)
+    assert namespace["result"].status == "projected"
     assert "projected" in capsys.readouterr().out
+    assert (namespace["batch"].status == "projected").all()
+    assert namespace["info"]["interventions"] >= 0
 
 
 def test_ci_runs_the_readme_test_command():
