@@ -59,8 +59,9 @@ class Renderer:
         ax.clear()
         _arena(ax, cfg)
         ax.scatter(obstacles[:, 0], obstacles[:, 1], s=12, c="#d62828", zorder=2)
-        ax.add_patch(Circle(robot[:2], cfg.sensing_range, fill=False, ec="#457b9d", lw=0.8))
-        ax.add_patch(Circle(robot[:2], cfg.collision_distance, color="#1d3557", zorder=3))
+        centre = (float(robot[0]), float(robot[1]))
+        ax.add_patch(Circle(centre, cfg.sensing_range, fill=False, ec="#457b9d", lw=0.8))
+        ax.add_patch(Circle(centre, cfg.collision_distance, color="#1d3557", zorder=3))
         ax.set_title(f"robot ({robot[0]:+.2f}, {robot[1]:+.2f})")
         self.fig.canvas.draw()
         if self.human:
@@ -155,7 +156,7 @@ def plot_trajectory(
                     track[seg, 1],
                     s=4,
                     c="#d62828",
-                    alpha=np.linspace(0.05, 0.6, len(obs))[seg],
+                    alpha=np.linspace(0.05, 0.6, len(obs))[seg],  # type: ignore[arg-type]
                     lw=0,
                 )
     ax.scatter(obs[-1, :, 0], obs[-1, :, 1], s=18, c="#d62828", label="obstacles")

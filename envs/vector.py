@@ -94,7 +94,7 @@ class ClusteredDynamicVectorEnv(VectorEnv):
         if resetting.any():
             self._reset_envs(np.flatnonzero(resetting))
         out = self.world.out
-        terminated = (out["collision"] | out["success"]) & ~resetting
+        terminated = np.logical_or(out["collision"], out["success"]) & ~resetting
         truncated = (self.world.t >= self.max_episode_steps) & ~resetting  # as TimeLimit
         reward = np.where(resetting, 0.0, out["reward"])
         self._needs_reset = terminated | truncated

@@ -34,7 +34,8 @@ class SafetyFilterWrapper(gym.Wrapper):
     def __init__(self, env: gym.Env, filt: Any) -> None:
         super().__init__(env)
         self.filter = filt
-        self.action_space = env.unwrapped.policy_action_space
+        # the learner's range where the environment declares one (ClusteredDynamicEnv does)
+        self.action_space = getattr(env.unwrapped, "policy_action_space", env.action_space)
         self._slots = getattr(filt, "max_obstacles", None)
         self._state: dict[str, Any] = {}
         self.interventions = 0
@@ -69,7 +70,7 @@ class SafetyFilterWrapper(gym.Wrapper):
             infeasible_steps=self.infeasible_steps,
             obstacles_dropped=dropped,
         )
-        return obs, reward, terminated, truncated, info
+        return obs, float(reward), terminated, truncated, info
 
 
 class SafetyFilterVectorWrapper(VectorWrapper):
@@ -84,8 +85,10 @@ class SafetyFilterVectorWrapper(VectorWrapper):
         super().__init__(env)
         self.filter = filt
         base = env.unwrapped
-        self.action_space = base.policy_action_space
-        self.single_action_space = base.single_policy_action_space
+        self.action_space = getattr(base, "policy_action_space", env.action_space)
+        self.single_action_space = getattr(
+            base, "single_policy_action_space", env.single_action_space
+        )
         n = env.num_envs
         self.interventions = np.zeros(n, dtype=np.int64)
         self.infeasible_steps = np.zeros(n, dtype=np.int64)

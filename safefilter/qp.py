@@ -21,6 +21,7 @@ loosened without the result saying so.
 from __future__ import annotations
 
 import itertools
+import logging
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
@@ -30,10 +31,14 @@ from numpy.typing import NDArray
 from .errors import EmptyControlSetError, SolverError
 from .result import Status
 
+log = logging.getLogger("safefilter.qp")
+
 FEAS_TOL = 1e-12
 """Violation (of a row scaled to unit norm) below which a row counts as met."""
 INFEASIBLE_TOL = 1e-12
-"""Phase-one optimum above which the problem is reported infeasible."""
+"""Phase-one optimum (relative to the rows' size) above which the problem is infeasible."""
+RELAX_TOL = 1e-12
+"""Relative widening of the rows relaxed to t*, so round-off cannot make them inconsistent."""
 
 
 @dataclass(frozen=True)
@@ -100,17 +105,31 @@ def solve_qp(
     a: NDArray[np.float64],
     b: NDArray[np.float64],
 ) -> NDArray[np.float64] | None:
-    """Minimize ``(u - u_ref)^T Q (u - u_ref)`` s.t. ``a u <= b``; None if infeasible.
+    """Minimize ``(u - u_ref)^T Q (u - u_ref)`` s.t. ``a u <= b``; None if inconsistent.
 
-    Goldfarb-Idnani dual active set on rows scaled to unit norm. ``Q`` must be
-    symmetric positive definite.
+    Goldfarb-Idnani dual active set on rows scaled to unit norm, its answer checked
+    against the KKT conditions; where round-off defeats it (nearly parallel rows), every
+    active set of up to m rows is tried instead, which is exact. ``Q`` must be
+    symmetric positive definite. A None is a claim the caller confirms (phase one).
     """
     rows = _normalized(a, b)
     if rows is None:
         return None
     n, rhs = -rows[0], -rows[1]  # n_i . u >= rhs_i
     q_inv = np.linalg.inv(q)
-    u = np.array(u_ref, dtype=float)
+    found = _goldfarb_idnani(q_inv, np.asarray(u_ref, dtype=float), n, rhs)
+    if found is None:
+        return None
+    u, active, lam = found
+    if _kkt_holds(q, u_ref, n, rhs, u, active, lam):
+        return u
+    log.debug("active-set QP failed its KKT check; enumerating active sets")
+    return enumerate_qp(q, u_ref, a, b)
+
+
+def _goldfarb_idnani(q_inv, u_ref, n, rhs):  # type: ignore[no-untyped-def]
+    """(u, active rows, multipliers), or None for a certificate of inconsistency."""
+    u = u_ref.copy()
     active: list[int] = []
     lam: list[float] = []
     max_iter = 10 * (len(rhs) + u.size) + 50
@@ -118,10 +137,10 @@ def solve_qp(
         slack = n @ u - rhs
         slack[active] = np.inf
         if slack.size == 0:
-            return u
+            return u, active, lam
         p = int(np.argmin(slack))
         if slack[p] >= -FEAS_TOL:
-            return u
+            return u, active, lam
         lam_p = 0.0
         n_p = n[p]
         while True:
@@ -151,10 +170,65 @@ def solve_qp(
                 lam.append(lam_p)
                 break
             del active[drop], lam[drop]
-    raise SolverError(
-        f"the QP did not converge in {max_iter} active-set steps (degenerate constraints?); "
-        "please report this with the state and obstacles that caused it."
-    )
+    return u, [], []  # out of steps: the KKT check fails and the exact method takes over
+
+
+KKT_TOL = 1e-9
+"""Relative tolerance of the check of an active-set answer."""
+
+
+def _kkt_holds(q, u_ref, n, rhs, u, active, lam) -> bool:  # type: ignore[no-untyped-def]
+    """Feasible, lam >= 0 and stationary, Q (u - u_ref) = sum_j lam_j n_j, to KKT_TOL.
+
+    Relative to |Q (u - u_ref)| alone: when huge multipliers cancel (nearly parallel
+    rows) the check fails and the exact enumeration decides instead.
+    """
+    if rhs.size and np.min(n @ u - rhs) < -KKT_TOL:
+        return False
+    grad = q @ (u - u_ref)
+    lam_a = np.asarray(lam, dtype=float)
+    resid = grad - n[active].T @ lam_a if active else grad
+    scale = float(np.linalg.norm(grad))
+    if active and np.any(lam_a < -KKT_TOL * scale):
+        return False
+    return bool(float(np.linalg.norm(resid)) <= KKT_TOL * scale + 1e-18)
+
+
+def enumerate_qp(
+    q: NDArray[np.float64],
+    u_ref: NDArray[np.float64],
+    a: NDArray[np.float64],
+    b: NDArray[np.float64],
+) -> NDArray[np.float64] | None:
+    """The QP of :func:`solve_qp` solved exactly by trying every active set of <= m rows.
+
+    For each set S of independent rows the minimiser on {n_S u = rhs_S} is computed; the
+    feasible candidate of least cost is the optimum. None when no candidate is feasible.
+    """
+    rows = _normalized(a, b)
+    if rows is None:
+        return None
+    n, rhs = -rows[0], -rows[1]
+    q_inv = np.linalg.inv(q)
+    m = u_ref.size
+    best, best_cost = None, np.inf
+    for size in range(0, min(m, len(rhs)) + 1):
+        for subset in itertools.combinations(range(len(rhs)), size):
+            if size == 0:
+                u = np.array(u_ref, dtype=float)
+            else:
+                ns = n[list(subset)]
+                mat = ns @ q_inv @ ns.T
+                if abs(np.linalg.det(mat)) <= 1e-12:
+                    continue
+                mu = np.linalg.solve(mat, rhs[list(subset)] - ns @ u_ref)
+                u = u_ref + q_inv @ ns.T @ mu
+            if rhs.size and np.min(n @ u - rhs) < -1e-10:
+                continue
+            cost = float((u - u_ref) @ q @ (u - u_ref))
+            if cost < best_cost:
+                best, best_cost = u, cost
+    return best
 
 
 @lru_cache(maxsize=256)
@@ -215,15 +289,31 @@ def project(q: NDArray[np.float64], u_ref: NDArray[np.float64], c: Constraints) 
         min_violation(c)  # raises EmptyControlSetError with the hard rows
         raise SolverError("the control set is non-empty but the QP reported it infeasible.")
     t_star, u_vertex = min_violation(c)
-    margin = FEAS_TOL * (1.0 + abs(t_star))
-    relaxed = np.concatenate([c.safety_b + max(t_star, 0.0) + margin, c.hard_b])
-    u = solve_qp(q, u_ref, a, relaxed)
-    if u is None:
+    scale = _row_scale(c, t_star)
+    u = None
+    for widen in (1.0, 1e2, 1e4):  # the relaxed rows are tight at t*: allow round-off
+        relaxed = np.concatenate(
+            [c.safety_b + max(t_star, 0.0) + widen * RELAX_TOL * scale, c.hard_b]
+        )
+        u = solve_qp(q, u_ref, a, relaxed)
+        if u is None:
+            u = enumerate_qp(q, u_ref, a, relaxed)
+        if u is not None:
+            break
+    if u is None:  # not seen in testing; the vertex attains t* but may not be the closest
+        log.warning("least-violating QP failed at t*=%.3g; using the phase-one vertex", t_star)
         u = u_vertex
     u = _into_box(u, c)
-    if t_star <= INFEASIBLE_TOL:
+    if t_star <= INFEASIBLE_TOL * scale:
         return Projection(u, "projected", 0.0)
     return Projection(u, "infeasible", t_star)
+
+
+def _row_scale(c: Constraints, t_star: float) -> float:
+    """The size of the safety rows' numbers, for tolerances relative to them."""
+    u_big = float(np.max(np.maximum(np.abs(c.u_min), np.abs(c.u_max))))
+    rows = np.abs(c.safety_b) + np.abs(c.safety_A).sum(axis=1) * u_big
+    return 1.0 + abs(t_star) + float(rows.max())
 
 
 def _into_box(u: NDArray[np.float64], c: Constraints) -> NDArray[np.float64]:

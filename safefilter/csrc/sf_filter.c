@@ -20,6 +20,8 @@
 
 #define SF_FEAS_TOL 1e-12
 #define SF_INFEASIBLE_TOL 1e-12
+#define SF_RELAX_TOL 1e-12
+#define SF_KKT_TOL 1e-9
 #define SF_ROWS (SF_K + 2 * SF_M + 2 * SF_R)
 #define SF_L (SF_M + 1)
 
@@ -69,25 +71,28 @@ static void sf_matvec(const double* q, const double* v, double* out) { /* q: SF_
   for (int i = 0; i < SF_M; ++i) out[i] = sf_dot(SF_M, q + i * SF_M, v);
 }
 
-/* Goldfarb-Idnani: minimize (u-uref)^T Q (u-uref) s.t. a u <= b (nrows x SF_M).
- * Returns 1 with u set, 0 when the rows are inconsistent, -1 without convergence. */
-static int sf_qp(const double* qinv, const double* uref, int nrows, const double* a,
-                 const double* b, double* u) {
-  static double n[SF_ROWS][SF_M];
-  static double rhs[SF_ROWS];
-  int nk = 0;
+/* Rows a u <= b scaled to unit norm and flipped to n u >= rhs; 0 when a zero row is
+ * violated (no u meets it). */
+static int sf_normalize(int nrows, const double* a, const double* b, double n[][SF_M],
+                        double* rhs, int* nk) {
+  *nk = 0;
   for (int i = 0; i < nrows; ++i) {
     double nrm = sqrt(sf_dot(SF_M, a + i * SF_M, a + i * SF_M));
     if (!(nrm > 1e-300)) {
       if (b[i] < -SF_FEAS_TOL) return 0;
       continue;
     }
-    for (int j = 0; j < SF_M; ++j) n[nk][j] = -a[i * SF_M + j] / nrm;
-    rhs[nk++] = -b[i] / nrm;
+    for (int j = 0; j < SF_M; ++j) n[*nk][j] = -a[i * SF_M + j] / nrm;
+    rhs[(*nk)++] = -b[i] / nrm;
   }
+  return 1;
+}
+
+/* Goldfarb-Idnani on normalised rows. Returns 1 with u, the active set and its
+ * multipliers; 0 for a certificate of inconsistency; -1 when out of steps. */
+static int sf_gi(const double* qinv, const double* uref, int nk, double n[][SF_M],
+                 const double* rhs, double* u, int* act, double* lam, int* na_out) {
   memcpy(u, uref, sizeof(double) * SF_M);
-  int act[SF_L];
-  double lam[SF_L];
   int na = 0;
   int max_iter = 10 * (nk + SF_M) + 50;
   for (int it = 0; it < max_iter; ++it) {
@@ -100,7 +105,7 @@ static int sf_qp(const double* qinv, const double* uref, int nrows, const double
       double s = sf_dot(SF_M, n[i], u) - rhs[i];
       if (s < smin) { smin = s; p = i; }
     }
-    if (p < 0 || smin >= -SF_FEAS_TOL) return 1;
+    if (p < 0 || smin >= -SF_FEAS_TOL) { *na_out = na; return 1; }
     double lam_p = 0.0;
     const double* np_ = n[p];
     for (;;) {
@@ -129,7 +134,7 @@ static int sf_qp(const double* qinv, const double* uref, int nrows, const double
         if (r[j] > 1e-12 * rmax && lam[j] / r[j] < t1) { t1 = lam[j] / r[j]; drop = j; }
       double zn = sf_dot(SF_M, z, np_);
       double t2 = INFINITY;
-      if (na < SF_M + 1 && zn > 1e-10 * sf_dot(SF_M, np_, qn))
+      if (na < SF_L && zn > 1e-10 * sf_dot(SF_M, np_, qn))
         t2 = -(sf_dot(SF_M, np_, u) - rhs[p]) / zn;
       if (isinf(t1) && isinf(t2)) return 0;
       double t = t1 < t2 ? t1 : t2;
@@ -146,6 +151,96 @@ static int sf_qp(const double* qinv, const double* uref, int nrows, const double
     }
   }
   return -1;
+}
+
+/* Feasible, lam >= 0 and Q (u - uref) = sum_j lam_j n_j, relative to |Q (u - uref)|. */
+static int sf_kkt(const double* q, const double* uref, int nk, double n[][SF_M],
+                  const double* rhs, const double* u, const int* act, const double* lam,
+                  int na) {
+  for (int i = 0; i < nk; ++i)
+    if (sf_dot(SF_M, n[i], u) - rhs[i] < -SF_KKT_TOL) return 0;
+  double d[SF_M], grad[SF_M], res2 = 0.0, g2 = 0.0;
+  for (int i = 0; i < SF_M; ++i) d[i] = u[i] - uref[i];
+  sf_matvec(q, d, grad);
+  for (int i = 0; i < SF_M; ++i) {
+    double r = grad[i];
+    for (int j = 0; j < na; ++j) r -= n[act[j]][i] * lam[j];
+    res2 += r * r;
+    g2 += grad[i] * grad[i];
+  }
+  double scale = sqrt(g2);
+  for (int j = 0; j < na; ++j)
+    if (lam[j] < -SF_KKT_TOL * scale) return 0;
+  return sqrt(res2) <= SF_KKT_TOL * scale + 1e-18;
+}
+
+/* The exact fallback: the least-cost feasible minimiser over every active set of up to
+ * SF_M rows, in the order of Python's itertools.combinations. 1 with u, 0 if none. */
+static int sf_enum(const double* q, const double* qinv, const double* uref, int nk,
+                   double n[][SF_M], const double* rhs, double* u) {
+  double best = INFINITY;
+  int found = 0;
+  for (int size = 0; size <= (nk < SF_M ? nk : SF_M); ++size) {
+    int c[SF_M];
+    for (int j = 0; j < size; ++j) c[j] = j;
+    for (;;) {
+      double cand[SF_M];
+      int ok = 1;
+      memcpy(cand, uref, sizeof(double) * SF_M);
+      if (size > 0) {
+        double mat[SF_M * SF_M], mu[SF_M], qn[SF_M][SF_M];
+        for (int j = 0; j < size; ++j) sf_matvec(qinv, n[c[j]], qn[j]);
+        for (int j = 0; j < size; ++j) {
+          for (int l = 0; l < size; ++l) mat[j * size + l] = sf_dot(SF_M, n[c[j]], qn[l]);
+          mu[j] = rhs[c[j]] - sf_dot(SF_M, n[c[j]], uref);
+        }
+        if (sf_gauss(size, mat, mu) <= 1e-12) ok = 0;
+        if (ok)
+          for (int i = 0; i < SF_M; ++i)
+            for (int j = 0; j < size; ++j) cand[i] += qn[j][i] * mu[j];
+      }
+      for (int i = 0; i < nk && ok; ++i) ok = sf_dot(SF_M, n[i], cand) - rhs[i] >= -1e-10;
+      if (ok) {
+        double d[SF_M], qd[SF_M];
+        for (int i = 0; i < SF_M; ++i) d[i] = cand[i] - uref[i];
+        sf_matvec(q, d, qd);
+        double cost = sf_dot(SF_M, d, qd);
+        if (cost < best) { best = cost; memcpy(u, cand, sizeof(double) * SF_M); found = 1; }
+      }
+      int j = size - 1; /* next combination */
+      while (j >= 0 && c[j] == nk - size + j) --j;
+      if (j < 0) break;
+      ++c[j];
+      for (int l = j + 1; l < size; ++l) c[l] = c[l - 1] + 1;
+    }
+  }
+  return found;
+}
+
+/* minimize (u-uref)^T Q (u-uref) s.t. a u <= b: active set, checked, else enumerated.
+ * Returns 1 with u; 0 when the active-set method certifies the rows inconsistent. */
+static int sf_qp(const double* q, const double* qinv, const double* uref, int nrows,
+                 const double* a, const double* b, double* u) {
+  static double n[SF_ROWS][SF_M];
+  static double rhs[SF_ROWS];
+  int nk, act[SF_L], na = 0;
+  double lam[SF_L];
+  if (!sf_normalize(nrows, a, b, n, rhs, &nk)) return 0;
+  int rc = sf_gi(qinv, uref, nk, n, rhs, u, act, lam, &na);
+  if (rc == 0) return 0;
+  if (rc == 1 && sf_kkt(q, uref, nk, n, rhs, u, act, lam, na)) return 1;
+  return sf_enum(q, qinv, uref, nk, n, rhs, u);
+}
+
+/* sf_enum on raw rows (the fallback when the active-set method claims inconsistency of
+ * rows that phase one found consistent). */
+static int sf_qp_enum(const double* q, const double* qinv, const double* uref, int nrows,
+                      const double* a, const double* b, double* u) {
+  static double n[SF_ROWS][SF_M];
+  static double rhs[SF_ROWS];
+  int nk;
+  if (!sf_normalize(nrows, a, b, n, rhs, &nk)) return 0;
+  return sf_enum(q, qinv, uref, nk, n, rhs, u);
 }
 
 /* Phase one: t* = min over u in U of max_i (S_i u - s_i), by enumerating the vertices of
@@ -197,10 +292,10 @@ static int sf_phase_one(int k, const double* sa, const double* sb, int nh, const
 }
 
 #if SF_ADAPTED
-/* Q^{-1} of the adapted metric from the scatter matrix s (column-major): Jacobi
+/* Q and Q^{-1} of the adapted metric from the scatter matrix s (column-major): Jacobi
  * eigenvalues w, normalised by the largest and floored at SF_MIN_EIG; identity if
  * the largest is not positive. */
-static void sf_adapted_qinv(const double* s, double* qinv) {
+static void sf_adapted_metric(const double* s, double* q, double* qinv) {
   double a[SF_M][SF_M], v[SF_M][SF_M];
   for (int i = 0; i < SF_M; ++i)
     for (int j = 0; j < SF_M; ++j) { a[i][j] = s[j * SF_M + i]; v[i][j] = i == j; }
@@ -235,10 +330,15 @@ static void sf_adapted_qinv(const double* s, double* qinv) {
   for (int i = 0; i < SF_M; ++i) wmax = fmax(wmax, a[i][i]);
   for (int i = 0; i < SF_M; ++i)
     for (int j = 0; j < SF_M; ++j) {
-      double sum = 0.0;
+      double sum = 0.0, sum_inv = 0.0;
       if (wmax > 0.0)
-        for (int k = 0; k < SF_M; ++k) sum += v[i][k] * v[j][k] / fmax(a[k][k] / wmax, SF_MIN_EIG);
-      qinv[i * SF_M + j] = wmax > 0.0 ? sum : (double)(i == j);
+        for (int k = 0; k < SF_M; ++k) {
+          double w = fmax(a[k][k] / wmax, SF_MIN_EIG);
+          sum += v[i][k] * v[j][k] * w;
+          sum_inv += v[i][k] * v[j][k] / w;
+        }
+      q[i * SF_M + j] = wmax > 0.0 ? sum : (double)(i == j);
+      qinv[i * SF_M + j] = wmax > 0.0 ? sum_inv : (double)(i == j);
     }
 }
 #endif
@@ -300,24 +400,34 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
     memcpy(u, uref, sizeof(double) * SF_M);
     return SF_PASSTHROUGH;
   }
-  double qinv[SF_M * SF_M];
+  double q[SF_M * SF_M], qinv[SF_M * SF_M];
 #if SF_ADAPTED
-  sf_adapted_qinv(s, qinv);
+  sf_adapted_metric(s, q, qinv);
 #else
-  for (int i = 0; i < SF_M * SF_M; ++i) qinv[i] = (i % (SF_M + 1)) == 0;
+  for (int i = 0; i < SF_M * SF_M; ++i) q[i] = qinv[i] = (i % (SF_M + 1)) == 0;
 #endif
   int status = SF_PROJECTED;
-  int rc = sf_qp(qinv, uref, nrows, a, b, u);
-  if (rc < 0) return SF_ERR_SOLVER;
-  if (rc == 0) {
+  if (!sf_qp(q, qinv, uref, nrows, a, b, u)) {
     double tstar, uvert[SF_M];
     if (k == 0 || !sf_phase_one(k, a, b, nh, ha, hb, &tstar, uvert)) return SF_ERR_EMPTY;
-    double margin = SF_FEAS_TOL * (1.0 + fabs(tstar));
-    for (int i = 0; i < nrows; ++i) relaxed[i] = i < k ? b[i] + fmax(tstar, 0.0) + margin : b[i];
-    rc = sf_qp(qinv, uref, nrows, a, relaxed, u);
-    if (rc < 0) return SF_ERR_SOLVER;
-    if (rc == 0) memcpy(u, uvert, sizeof(double) * SF_M);
-    if (tstar > SF_INFEASIBLE_TOL) {
+    double ubig = 0.0, scale = 0.0;
+    for (int i = 0; i < SF_M; ++i) ubig = fmax(ubig, fmax(fabs(sf_umin[i]), fabs(sf_umax[i])));
+    for (int i = 0; i < k; ++i) {
+      double row = fabs(b[i]);
+      for (int l = 0; l < SF_M; ++l) row += fabs(a[i * SF_M + l]) * ubig;
+      scale = fmax(scale, row);
+    }
+    scale += 1.0 + fabs(tstar);
+    double widen = 1.0;
+    int found = 0;
+    for (int attempt = 0; attempt < 3 && !found; ++attempt, widen *= 1e2) {
+      for (int i = 0; i < nrows; ++i)
+        relaxed[i] = i < k ? b[i] + fmax(tstar, 0.0) + widen * SF_RELAX_TOL * scale : b[i];
+      found = sf_qp(q, qinv, uref, nrows, a, relaxed, u) ||
+              sf_qp_enum(q, qinv, uref, nrows, a, relaxed, u);
+    }
+    if (!found) memcpy(u, uvert, sizeof(double) * SF_M);
+    if (tstar > SF_INFEASIBLE_TOL * scale) {
       status = SF_INFEASIBLE;
       *slack = tstar;
     }

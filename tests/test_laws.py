@@ -1,0 +1,135 @@
+"""The filters' laws (verify/laws.py) as hypothesis properties, for every filter,
+uncompiled and compiled. Profile: HYPOTHESIS_PROFILE=fast (default) or ci."""
+
+import shutil
+
+import casadi as ca
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+import verify.strategies as vs
+from safefilter import (
+    CBF,
+    SSA,
+    AdaptedSSA,
+    ControlAffineSystem,
+    LinearCBF,
+    ObstacleModel,
+    ProbabilisticShield,
+    SafetyIndex,
+)
+from verify.certify import certify
+from verify.laws import check_laws, rollout
+
+HAS_CC = shutil.which("cc") is not None
+FILTERS = ["ssa", "adapted", "cbf", "linear_cbf"]
+
+
+@pytest.fixture(scope="module")
+def built(paper_system, obstacle, paper_index, tmp_path_factory):
+    filters = {
+        "ssa": SSA(paper_index, eta=0.5),
+        "adapted": AdaptedSSA(paper_index, eta=0.5),
+        "cbf": CBF(paper_index, gamma=0.5),
+        "linear_cbf": LinearCBF(paper_system, obstacle),
+    }
+    cache = tmp_path_factory.mktemp("laws_cache")
+    compiled = (
+        {k: f.compile(max_obstacles=5, cache_dir=cache) for k, f in filters.items()}
+        if HAS_CC
+        else {}
+    )
+    return filters, compiled
+
+
+@pytest.mark.parametrize(
+    "compiled",
+    [False, pytest.param(True, marks=pytest.mark.skipif(not HAS_CC, reason="needs a C compiler"))],
+)
+@pytest.mark.parametrize("name", FILTERS)
+@given(scene=vs.scenes(max_obstacles=5))
+def test_laws_1_to_4(built, name, compiled, scene):
+    x, obs, u_ref = scene
+    filt = built[0][name]
+    run = built[1][name] if compiled else filt
+    result = run(x, obs, u_ref)
+    again = run(x, obs, u_ref)  # and a call is a function of its arguments
+    assert np.array_equal(again.u, result.u) and again.status == result.status
+    c, phi, active = filt.constraints(x, obs)
+    np.testing.assert_array_equal(result.active, active)
+    check_laws(filt.metric(x, obs), u_ref, c, result)
+
+
+@given(scene=vs.scenes(max_obstacles=5))
+def test_shield_stays_in_the_control_set_and_passes_through(paper_index, scene):
+    x, obs, u_ref = scene
+    shield = ProbabilisticShield(paper_index)
+    r = shield(x, obs, u_ref)
+    c, phi, active = shield.constraints(x, obs)
+    assert c.hard_violation(r.u) <= 1e-12
+    if not active.any() and c.hard_violation(u_ref) <= 0:
+        assert r.status == "passthrough" and np.array_equal(r.u, u_ref)
+
+
+# -- 5. forward invariance under a certified index ---------------------------------------
+U_MAX, REL_V, D_HIGH = 0.1, 0.05, 0.3
+
+
+@pytest.fixture(scope="module")
+def certified():
+    """The paper's index with |u| <= 0.1 and no velocity bound, proved valid for relative
+    speeds up to 0.05 per axis and 0.03 <= d <= 0.3 (every phi >= 0 state at such speeds)."""
+    system = ControlAffineSystem.double_integrator(2, u_max=U_MAX, v_max=None)
+    obstacle = ObstacleModel.constant_velocity(2)
+    index = SafetyIndex.distance(system, obstacle, d_min=0.12, k=1.0)
+    x, o = system.state, obstacle.state
+    d = ca.norm_2(x[:2] - o[:2])
+    cert = certify(
+        index,
+        ([0, 0, -REL_V, -REL_V], [0, 0, REL_V, REL_V]),
+        ([-D_HIGH, -D_HIGH, 0, 0], [D_HIGH, D_HIGH, 0, 0]),
+        0.5,
+        where=[d - 0.03, D_HIGH - d],
+        max_boxes=5_000_000,
+    )
+    assert cert.status == "proved"
+    filt = SSA(index, eta=0.5)
+    fast = filt.compile(max_obstacles=4) if HAS_CC else filt
+    phi = ca.Function("phi", [x, o], [index.phi])
+    return fast, phi
+
+
+@given(start=st.data())
+def test_law_5_forward_invariance(certified, start):
+    fast, phi = certified
+    x0, obs0 = start.draw(vs.safe_starts(phi, d_min=0.12, n_obstacles=1))
+    v_goal = np.array(start.draw(st.sampled_from([(0.0, 0.0), (0.0, 0.01), (0.01, -0.01)])))
+
+    def policy(x):  # track a velocity, within the policy's authority
+        return np.clip(0.5 * (v_goal - x[2:]), -0.005, 0.005)
+
+    run = rollout(fast, phi, x0, obs0, policy, duration=30.0, dt=0.02)
+    rel_v = run.robot[:, 2:] - obs0[0, 2:]
+    assert np.abs(rel_v).max() <= REL_V, "left the certified region; widen the certificate"
+    assert "infeasible" not in run.status
+    assert run.phi.max() <= 2e-4, f"phi reached {run.phi.max():.3g}"
+    assert run.distance.min() >= 0.12 - 1e-4, f"d fell to {run.distance.min():.4f}"
+
+
+# -- 6. no silent collision -----------------------------------------------------------
+@given(start=st.data())
+def test_law_6_no_silent_collision(paper_index, start):
+    phi = ca.Function(
+        "phi", [paper_index.system.state, paper_index.obstacle.state], [paper_index.phi]
+    )
+    x0, obs0 = start.draw(vs.safe_starts(phi, d_min=0.12, n_obstacles=3, obstacle_speed=0.02))
+    filt = SSA(paper_index, eta=0.5)
+    fast = filt.compile(max_obstacles=3) if HAS_CC else filt
+    run = rollout(fast, phi, x0, obs0, np.zeros(2), duration=40.0, dt=0.05)
+    below = np.flatnonzero(run.distance.min(axis=1) < 0.12 - 1e-4)
+    if below.size:
+        assert "infeasible" in run.status[: below[0]], (
+            f"d fell below d_min at step {below[0]} with no infeasible report before"
+        )

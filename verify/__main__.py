@@ -1,0 +1,120 @@
+"""``python -m verify certify ...``: prove or refute that the paper's index admits a safe control.
+
+The claim: for every robot state and every obstacle within the sensing range (and beyond
+the collision distance) with phi >= 0, some control in U(x) gives phi_dot <= -eta phi.
+The robot sits at the origin (phi depends on the relative position only). Without a
+velocity bound the control set is the same everywhere, phi depends on the relative
+velocity only, and the claim is checked over relative velocities (robot box minus
+obstacle box) with the obstacle at rest: the same set of states, two fewer dimensions.
+
+Examples:
+  python -m verify certify                      # the paper's parameters and bounds
+  python -m verify certify --v-max 0            # no velocity bound
+  python -m verify certify --k 0.05 --v-max 0   # an invalid choice of k
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import casadi as ca
+
+from safefilter import SSA, ControlAffineSystem, ObstacleModel, SafetyIndex
+
+from .certify import certify
+from .falsify import falsify
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m verify",
+        description=__doc__.split("\n")[0],
+        epilog=__doc__.split("\n", 2)[2],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    for name in ("certify", "falsify"):
+        c = sub.add_parser(name, help=f"{name} the paper's index")
+        c.add_argument("--d-min", type=float, default=0.12, help="index d_min (0.12)")
+        c.add_argument("--k", type=float, default=1.0, help="index k (1.0)")
+        c.add_argument("--eta", type=float, default=0.5, help="decay rate eta (0.5)")
+        c.add_argument("--u-max", type=float, default=0.04, help="control bound (0.04)")
+        c.add_argument(
+            "--v-max",
+            type=float,
+            default=0.02,
+            help="velocity bound |v + u| <= v_max, 0 for none (0.02)",
+        )
+        c.add_argument("--robot-speed", type=float, default=0.02, help="|v_robot| per axis")
+        c.add_argument("--obstacle-speed", type=float, default=0.02, help="|v_obst| per axis")
+        c.add_argument("--d-low", type=float, default=0.03, help="closest distance (0.03)")
+        c.add_argument("--d-high", type=float, default=0.18, help="sensing range (0.18)")
+        c.add_argument("--max-boxes", type=int, default=20_000_000, help="certify budget")
+        c.add_argument("--seed", type=int, default=0, help="falsify seed")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    v_max = args.v_max if args.v_max > 0 else None
+    system = ControlAffineSystem.double_integrator(2, u_max=args.u_max, v_max=v_max)
+    obstacle = ObstacleModel.constant_velocity(2)
+    index = SafetyIndex.distance(system, obstacle, d_min=args.d_min, k=args.k)
+    x, o = system.state, obstacle.state
+    d = ca.norm_2(x[:2] - o[:2])
+    where = [d - args.d_low, args.d_high - d]
+    r, vr, vo = args.d_high, args.robot_speed, args.obstacle_speed
+    if v_max is None:  # relative velocity, obstacle at rest
+        x_box = ([0, 0, -vr - vo, -vr - vo], [0, 0, vr + vo, vr + vo])
+        o_box = ([-r, -r, 0, 0], [r, r, 0, 0])
+    else:
+        x_box = ([0, 0, -vr, -vr], [0, 0, vr, vr])
+        o_box = ([-r, -r, -vo, -vo], [r, r, vo, vo])
+    print(
+        f"claim: d_min={args.d_min}, k={args.k}, eta={args.eta}, |u| <= {args.u_max}, "
+        f"velocity bound {v_max}, |v_robot| <= {vr}, |v_obstacle| <= {vo}, "
+        f"{args.d_low} <= d <= {args.d_high}"
+    )
+    if args.command == "falsify":
+        res = falsify(SSA(index, args.eta), x_box, o_box, where=where, seed=args.seed)
+        verdict = "counterexample" if res.found else "no counterexample found"
+        print(
+            f"{verdict}: worst slack {res.slack:.3g} at x={res.x.tolist()}, "
+            f"o={res.o.tolist()} ({res.evaluated} states)"
+        )
+        return 0
+    last = [0.0]
+
+    def progress(p: dict[str, float]) -> None:
+        if p["seconds"] - last[0] >= 2.0:
+            last[0] = p["seconds"]
+            print(
+                f"  {p['boxes']:>11,.0f} boxes, {p['frontier']:>9,.0f} open, "
+                f"{100 * p['decided']:6.2f}% of the volume decided, {p['seconds']:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    start = time.perf_counter()
+    cert = certify(
+        index, x_box, o_box, args.eta, where=where, max_boxes=args.max_boxes, progress=progress
+    )
+    print(f"{cert.status} after {cert.boxes:,} boxes in {time.perf_counter() - start:.1f} s")
+    if cert.counterexample is not None:
+        cx, co = cert.counterexample
+        print(
+            f"counterexample: robot {cx.tolist()}, obstacle {co.tolist()}; with the best "
+            f"control phi_dot + eta phi = {cert.violation:.4g} > 0"
+        )
+    if cert.status == "unknown":
+        print(
+            f"{len(cert.undecided)} boxes undecided ({100 * cert.proved_fraction:.2f}% of "
+            "the volume decided); raise --max-boxes"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,198 @@
+"""Prove or refute that a safety index always admits a safe control, by interval
+branch and bound.
+
+The claim, for a box ``region`` of robot and obstacle states and optional side
+conditions ``where`` (expressions that must be >= 0 for a state to count)::
+
+    for every (x, o) in the region with phi(x, o) >= 0:
+        exists u in U(x):  L_f phi + L_g phi u <= -eta phi
+
+For a box-shaped control set ``U(x) = [ulo(x), uhi(x)]`` (the control box intersected
+with state-dependent bounds ``lower(x) <= u <= upper(x)``) the best control is known in
+closed form, so the claim is ``margin(x, o) <= 0`` with::
+
+    margin = L_f phi + eta phi + sum_i min(L_g,i ulo_i, L_g,i uhi_i)
+
+Boxes are evaluated with sound interval arithmetic (:mod:`verify.interval`): a box whose
+margin is provably <= 0 (or that provably holds no state with phi >= 0, or lies outside
+``where``) is done; otherwise its centre is tested in floating point, a violation there
+is a counterexample, and else the box is split in two along its widest side.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from safefilter import SSA, SafetyIndex
+from safefilter.qp import min_violation
+
+from .interval import IntervalFunction
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """The outcome of :func:`certify`.
+
+    Attributes:
+        status: ``"proved"``, ``"refuted"`` or ``"unknown"`` (budget spent).
+        counterexample: ``(x, o)`` where no control in U(x) meets the condition, or None.
+        violation: at the counterexample, the margin (how much phi_dot exceeds -eta phi
+            with the best control), or ``inf`` if U(x) is empty there.
+        undecided: the boxes left when the budget ran out, as (lo, hi) over (x, o).
+        boxes: boxes evaluated. proved_fraction: share of the region's volume decided.
+        seconds: wall-clock time.
+    """
+
+    status: str
+    counterexample: tuple[NDArray[np.float64], NDArray[np.float64]] | None
+    violation: float
+    undecided: list[tuple[NDArray[np.float64], NDArray[np.float64]]] = field(repr=False)
+    boxes: int
+    proved_fraction: float
+    seconds: float
+
+
+def _box_control_set(index: SafetyIndex) -> tuple[ca.SX, ca.SX]:
+    """ulo(x), uhi(x): the control box intersected with state-dependent bounds on u."""
+    sys = index.system
+    ulo, uhi = ca.SX(sys.u_min), ca.SX(sys.u_max)
+    if sys.n_input_constraints:
+        lower, a, upper = sys.input_constraint_fn(sys.state)
+        if ca.depends_on(a, sys.state) or not np.allclose(np.asarray(ca.evalf(a)), np.eye(sys.n_u)):
+            raise NotImplementedError(
+                "certify handles input constraints of the form lower(x) <= u <= upper(x) "
+                "(A = identity); this system's A differs."
+            )
+        ulo, uhi = ca.fmax(ulo, lower), ca.fmin(uhi, upper)
+    return ulo, uhi
+
+
+def margin_function(index: SafetyIndex, eta: float, where: Sequence[ca.SX] = ()) -> ca.Function:
+    """(x, o) -> [phi, margin, gap, where...]; gap > 0 means U(x) is empty."""
+    sys, obs = index.system, index.obstacle
+    ulo, uhi = _box_control_set(index)
+    lg = index.lg.T
+    best = sum(ca.fmin(lg[i] * ulo[i], lg[i] * uhi[i]) for i in range(sys.n_u))
+    margin = index.lf + eta * index.phi + best
+    gap = ca.mmax(ulo - uhi)
+    outs = [index.phi, margin, gap, *[ca.SX(w) for w in where]]
+    return ca.Function("certify_margin", [sys.state, obs.state], [ca.vertcat(*outs)])
+
+
+def certify(
+    index: SafetyIndex,
+    x_box: tuple[ArrayLike, ArrayLike],
+    o_box: tuple[ArrayLike, ArrayLike],
+    eta: float,
+    *,
+    where: Sequence[ca.SX] = (),
+    max_boxes: int = 2_000_000,
+    batch: int = 8192,
+    progress: Callable[[dict[str, float]], None] | None = None,
+) -> Certificate:
+    """Decide the claim in the module docstring over ``x_box`` x ``o_box``.
+
+    Args:
+        index: the safety index (its system's control set must be box-shaped).
+        x_box, o_box: (lo, hi) bounds of the robot and the obstacle state.
+        eta: the decay rate of the safety condition.
+        where: expressions in the two states; only states where all are >= 0 count
+            (e.g. a distance range).
+        max_boxes: budget of evaluated boxes; then the result is ``"unknown"``.
+        batch: boxes evaluated per vectorised step.
+        progress: called after every step with counts (boxes, frontier, decided share).
+    """
+    start = time.perf_counter()
+    fn = margin_function(index, eta, where)
+    ifn = IntervalFunction(fn)
+    n_x = index.system.n_x
+    lo = np.concatenate([np.asarray(x_box[0], float), np.asarray(o_box[0], float)])
+    hi = np.concatenate([np.asarray(x_box[1], float), np.asarray(o_box[1], float)])
+    if lo.shape != (ifn.n_in,) or hi.shape != lo.shape or np.any(lo > hi):
+        raise ValueError(
+            f"x_box and o_box must bound {n_x} and {ifn.n_in - n_x} states with lo <= hi; "
+            f"got lo={lo.tolist()}, hi={hi.tolist()}."
+        )
+    scale = np.where(hi > lo, hi - lo, 1.0)
+    free = hi > lo
+    total = float(np.prod(scale[free])) if free.any() else 1.0
+    filt = SSA(index, eta)
+    stack = [(lo[None, :], hi[None, :])]  # chunks of boxes; the newest is split first
+    pending = 1
+    decided = 0.0
+    boxes = 0
+    while stack and boxes < max_boxes:
+        clo, chi = stack.pop()
+        take = min(batch, len(clo), max_boxes - boxes)
+        blo, bhi = clo[:take], chi[:take]
+        if take < len(clo):
+            stack.append((clo[take:], chi[take:]))
+        pending -= take
+        boxes += take
+        olo, ohi = ifn(blo, bhi)
+        outside = np.any(ohi[:, 3:] < 0, axis=1) if ohi.shape[1] > 3 else np.zeros(take, bool)
+        done = outside | (ohi[:, 0] < 0) | ((ohi[:, 1] <= 0) & (ohi[:, 2] <= 0))
+        decided += float(np.sum(np.prod(np.where(free, bhi - blo, 1.0), axis=1)[done])) / total
+        rest_lo, rest_hi = blo[~done], bhi[~done]
+        if len(rest_lo):
+            centre = 0.5 * (rest_lo + rest_hi)
+            vals = np.asarray(fn.map(len(centre))(centre[:, :n_x].T, centre[:, n_x:].T)).T
+            counts = np.all(vals[:, 3:] >= 0, axis=1) & (vals[:, 0] >= 0)
+            bad = counts & ((vals[:, 1] > 1e-12) | (vals[:, 2] > 0))
+            for i in np.flatnonzero(bad):
+                x, o = centre[i, :n_x], centre[i, n_x:]
+                if _confirm(filt, x, o):
+                    v = float(vals[i, 1]) if vals[i, 2] <= 0 else np.inf
+                    return Certificate(
+                        "refuted", (x, o), v, [], boxes, decided, time.perf_counter() - start
+                    )
+            widths = (rest_hi - rest_lo) / scale
+            dim = np.argmax(widths, axis=1)
+            rows = np.arange(len(dim))
+            mid = 0.5 * (rest_lo[rows, dim] + rest_hi[rows, dim])
+            left_hi, right_lo = rest_hi.copy(), rest_lo.copy()
+            left_hi[rows, dim], right_lo[rows, dim] = mid, mid
+            # likely violations first: boxes with the largest margin lower bound
+            order = np.argsort(-olo[~done][:, 1], kind="stable")
+            stack.append(
+                (
+                    np.concatenate([rest_lo[order], right_lo[order]]),
+                    np.concatenate([left_hi[order], rest_hi[order]]),
+                )
+            )
+            pending += 2 * len(order)
+        if progress is not None:
+            progress(
+                {
+                    "boxes": boxes,
+                    "frontier": pending,
+                    "decided": decided,
+                    "seconds": time.perf_counter() - start,
+                }
+            )
+    seconds = time.perf_counter() - start
+    if not stack:
+        return Certificate("proved", None, -np.inf, [], boxes, 1.0, seconds)
+    undecided = [box for clo, chi in stack for box in zip(clo, chi, strict=True)]
+    return Certificate("unknown", None, np.nan, undecided, boxes, decided, seconds)
+
+
+def _confirm(filt: SSA, x: NDArray[np.float64], o: NDArray[np.float64]) -> bool:
+    """A counterexample is real when the filter's own exact LP finds no safe control."""
+    try:
+        c, phi, active = filt.constraints(x, o[None, :])
+    except ValueError:
+        return False
+    if not active.any():
+        return False
+    try:
+        t_star, _ = min_violation(c)
+    except ValueError:  # an empty control set: no control at all
+        return True
+    return t_star > 1e-12

@@ -1,0 +1,90 @@
+"""A quick search for states where a filter has no safe control, before a proof.
+
+Random states in the box (those meeting ``where``) are scored by the filter's own exact
+phase one, ``t* = min_{u in U(x)} max_i (L_f phi_i + L_g phi_i u + eta phi_i)`` for one
+obstacle; the worst ones are then improved by a shrinking random local search. A
+positive result is a real counterexample; a non-positive one proves nothing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from safefilter import EmptyControlSetError, SafetyFilter, UndefinedIndexError
+from safefilter.qp import min_violation
+
+
+@dataclass(frozen=True)
+class Falsification:
+    """The worst state found: ``slack`` > 0 means no safe control exists there."""
+
+    x: NDArray[np.float64]
+    o: NDArray[np.float64]
+    slack: float
+    evaluated: int
+
+    @property
+    def found(self) -> bool:
+        """True when a counterexample was found."""
+        return self.slack > 1e-12
+
+
+def violation(filt: SafetyFilter, x: NDArray[np.float64], o: NDArray[np.float64]) -> float:
+    """The filter's phase-one optimum at (x, o); -inf where no constraint is active."""
+    try:
+        c, _, active = filt.constraints(x, o[None, :])
+    except UndefinedIndexError:
+        return -np.inf
+    if not active.any():
+        return -np.inf
+    try:
+        return min_violation(c)[0]
+    except EmptyControlSetError:
+        return np.inf
+
+
+def falsify(
+    filt: SafetyFilter,
+    x_box: tuple[ArrayLike, ArrayLike],
+    o_box: tuple[ArrayLike, ArrayLike],
+    *,
+    where: Sequence[ca.SX] = (),
+    samples: int = 2000,
+    refine: int = 200,
+    seed: int | np.random.Generator = 0,
+) -> Falsification:
+    """Search the box for the state of largest phase-one violation (see module docstring)."""
+    rng = np.random.default_rng(seed)
+    idx = filt.index
+    lo = np.concatenate([np.asarray(x_box[0], float), np.asarray(o_box[0], float)])
+    hi = np.concatenate([np.asarray(x_box[1], float), np.asarray(o_box[1], float)])
+    n_x = idx.system.n_x
+    cond = ca.Function(
+        "where",
+        [idx.system.state, idx.obstacle.state],
+        [ca.vertcat(*[ca.SX(w) for w in where]) if where else ca.SX(1, 1)],
+    )
+
+    def score(z: NDArray[np.float64]) -> float:
+        if where and np.any(np.asarray(cond(z[:n_x], z[n_x:])) < 0):
+            return -np.inf
+        return violation(filt, z[:n_x], z[n_x:])
+
+    zs = lo + (hi - lo) * rng.uniform(size=(samples, lo.size))
+    scores = np.array([score(z) for z in zs])
+    best = int(np.argmax(scores))
+    z, s = zs[best], scores[best]
+    step = 0.1 * (hi - lo)
+    for _ in range(refine):
+        cand = np.clip(z + step * rng.normal(size=lo.size), lo, hi)
+        sc = score(cand)
+        if sc > s:
+            z, s = cand, sc
+        else:
+            step *= 0.97
+    return Falsification(z[:n_x].copy(), z[n_x:].copy(), float(s), samples + refine)

@@ -1,0 +1,176 @@
+"""The filters' laws, as checks against solvers the filters do not use.
+
+Every check raises ``AssertionError`` with the numbers when a law fails. The
+independent solvers are HiGHS for the phase-one linear program and qpOASES for the projection QP
+(both through CasADi's ``conic`` interface); the filters use neither.
+
+1. soundness: "passthrough"/"projected" results meet every constraint; u lies in U(x);
+2. exact infeasibility: "infeasible" iff the phase-one optimum t* > 0, and the slack and
+   the least-violating control's violation equal t* (it is optimal for phase one; which
+   of the phase-one optima is closest to u_ref is checked on well-conditioned problems
+   in tests/test_qp.py, since nearly parallel rows make that point ill-posed);
+3. minimality: no control in the constraint set is closer to u_ref than a projected u;
+4. passthrough: no constraint active and u_ref in U(x) gives u == u_ref exactly;
+5./6. :func:`rollout` simulates the closed loop for the invariance laws.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from safefilter import Constraints, FilterResult
+
+TOL = 1e-8
+"""Feasibility tolerance of the checks, in the units of the constraint rows."""
+BORDER = 1e-9
+"""Phase-one optima within this of 0 may be reported either way."""
+_HIGHS = {
+    "highs": {
+        "output_flag": False,
+        "primal_feasibility_tolerance": 1e-10,
+        "dual_feasibility_tolerance": 1e-10,
+    },
+    "error_on_fail": False,
+}
+_QPOASES = {"printLevel": "none", "error_on_fail": False}
+_solvers: dict[tuple[str, str, int, int], Any] = {}
+
+
+def _conic(kind: str, rows: int, cols: int, plugin: str = "highs") -> Any:
+    key = (plugin, kind, rows, cols)
+    if key not in _solvers:
+        h = ca.Sparsity(cols, cols) if kind == "lp" else ca.Sparsity.dense(cols, cols)
+        opts: dict[str, Any] = _HIGHS if plugin == "highs" else _QPOASES
+        _solvers[key] = ca.conic(kind, plugin, {"a": ca.Sparsity.dense(rows, cols), "h": h}, opts)
+    return _solvers[key]
+
+
+def independent_min_violation(c: Constraints) -> float:
+    """t* = min over u in U(x) of max_i (S_i u - s_i), by HiGHS."""
+    k, m = c.safety_b.size, c.u_min.size
+    a = np.vstack(
+        [
+            np.hstack([c.safety_A, -np.ones((k, 1))]),
+            np.hstack([c.input_A, np.zeros((c.input_b.size, 1))]),
+        ]
+    )
+    b = np.concatenate([c.safety_b, c.input_b])
+    lp = _conic("lp", a.shape[0], m + 1)
+    sol = lp(
+        g=np.r_[np.zeros(m), 1.0],
+        a=a,
+        lba=-np.inf,
+        uba=b,
+        lbx=np.r_[c.u_min, -np.inf],
+        ubx=np.r_[c.u_max, np.inf],
+    )
+    status = lp.stats()["return_status"]
+    assert status == "Optimal", f"HiGHS phase one ended with {status}"
+    return float(np.asarray(sol["x"])[-1, 0])
+
+
+def independent_projection(
+    q: NDArray[np.float64], u_ref: NDArray[np.float64], c: Constraints, relax: float = 0.0
+) -> NDArray[np.float64]:
+    """argmin (u - u_ref)^T Q (u - u_ref) s.t. S u <= s + relax, u in U(x).
+
+    By qpOASES (an exact active-set method; HiGHS's QP stops early on numbers this
+    small), and by HiGHS where qpOASES gives up.
+    """
+    a = np.vstack([c.safety_A, c.input_A])
+    b = np.concatenate([c.safety_b + relax, c.input_b])
+    m = c.u_min.size
+    if a.shape[0] == 0:
+        a, b = np.zeros((1, m)), np.ones(1)
+    statuses = []
+    for plugin in ("qpoases", "highs"):
+        qp = _conic("qp", a.shape[0], m, plugin)
+        sol = qp(h=2 * q, g=-2 * q @ u_ref, a=a, lba=-np.inf, uba=b, lbx=c.u_min, ubx=c.u_max)
+        if qp.stats()["success"]:
+            return np.asarray(sol["x"]).ravel()
+        statuses.append(f"{plugin}: {qp.stats()['return_status']}")
+    raise AssertionError(f"no independent solver solved the projection ({statuses})")
+
+
+def check_laws(
+    q: NDArray[np.float64], u_ref: NDArray[np.float64], c: Constraints, result: FilterResult
+) -> None:
+    """Laws 1-4 for one result, given the rows ``c`` and metric ``q`` it was solved with."""
+    u = result.u
+    assert np.all(np.isfinite(u)), f"u is not finite: {u}"
+    assert c.hard_violation(u) <= TOL, f"u={u} leaves U(x) by {c.hard_violation(u):.3g}"
+    t_star = independent_min_violation(c) if c.safety_b.size else -np.inf
+    if result.status == "infeasible":
+        assert t_star > -BORDER, f"reported infeasible, but HiGHS finds t*={t_star:.3g} <= 0"
+        assert abs(result.slack - t_star) <= 1e-7 * max(1.0, abs(t_star)) + 1e-10, (
+            f"slack {result.slack:.12g} differs from HiGHS's t*={t_star:.12g}"
+        )
+        viol = c.safety_violation(u)
+        assert abs(viol - t_star) <= 1e-7, f"u violates by {viol:.3g}, t*={t_star:.3g}"
+        return
+    assert t_star <= BORDER, f"reported {result.status}, but HiGHS finds t*={t_star:.3g} > 0"
+    assert result.slack == 0.0
+    assert c.safety_violation(u) <= TOL, (
+        f"{result.status} u={u} violates a safety row by {c.safety_violation(u):.3g}"
+    )
+    if result.status == "passthrough":
+        assert np.array_equal(u, u_ref), f"passthrough changed u_ref={u_ref} to {u}"
+        return
+    # minimality: no control the independent solver finds in the set is closer; costs are
+    # compared, not points, since a flat metric (adapted SSA) leaves the point ill-posed
+    best = independent_projection(q, u_ref, c)
+    if c.safety_violation(best) <= TOL and c.hard_violation(best) <= TOL:
+        cost_u, cost_best = ((v - u_ref) @ q @ (v - u_ref) for v in (u, best))
+        assert cost_u <= cost_best * (1 + 1e-6) + 1e-14, (
+            f"projected u={u} costs {cost_u:.9g}; the independent solver finds {best} "
+            f"costing {cost_best:.9g}"
+        )
+    nothing_active = c.safety_b.size == 0 or np.all(c.safety_A @ u_ref <= c.safety_b)
+    in_set = c.hard_violation(u_ref) <= 0
+    assert not (nothing_active and in_set), "u_ref met every row but was changed"
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """A closed-loop simulation: phi and distance per step and obstacle, statuses."""
+
+    phi: NDArray[np.float64]
+    distance: NDArray[np.float64]
+    status: list[str]
+    robot: NDArray[np.float64]
+
+
+def rollout(
+    filt: Any,
+    phi_fn: Any,
+    x0: NDArray[np.float64],
+    obstacles0: NDArray[np.float64],
+    policy: Any,
+    duration: float,
+    dt: float,
+) -> Rollout:
+    """Continuous time, approximated by small zero-order-hold steps.
+
+    The robot is a double integrator (exact under a constant u); obstacles move at
+    constant velocity. Every ``dt`` the filter gets ``u_ref = policy(x)`` (or ``policy``
+    itself if it is an array).
+    """
+    x, obs = x0.astype(float).copy(), obstacles0.astype(float).copy()
+    n = int(round(duration / dt))
+    phis, dists, statuses, robot = [], [], [], []
+    for _ in range(n):
+        phis.append([float(phi_fn(x, o)) for o in obs])
+        dists.append(np.linalg.norm(obs[:, :2] - x[:2], axis=1))
+        robot.append(x.copy())
+        u_ref = policy(x) if callable(policy) else policy
+        r = filt(x, obs, u_ref)
+        statuses.append(r.status)
+        x[:2] += x[2:] * dt + 0.5 * r.u * dt * dt
+        x[2:] += r.u * dt
+        obs[:, :2] += obs[:, 2:] * dt
+    return Rollout(np.array(phis), np.array(dists), statuses, np.array(robot))
