@@ -180,10 +180,11 @@ KKT_TOL = 1e-9
 def _kkt_holds(q, u_ref, n, rhs, u, active, lam) -> bool:  # type: ignore[no-untyped-def]
     """Feasible, lam >= 0 and stationary, Q (u - u_ref) = sum_j lam_j n_j, to KKT_TOL.
 
-    Relative to |Q (u - u_ref)| alone: when huge multipliers cancel (nearly parallel
-    rows) the check fails and the exact enumeration decides instead.
+    Only the active rows' feasibility is checked: the method stops only once every other
+    row holds. Stationarity is relative to |Q (u - u_ref)| alone: when huge multipliers
+    cancel (nearly parallel rows) the check fails and the exact enumeration decides.
     """
-    if rhs.size and np.min(n @ u - rhs) < -KKT_TOL:
+    if active and np.min(n[active] @ u - rhs[active]) < -KKT_TOL:
         return False
     grad = q @ (u - u_ref)
     lam_a = np.asarray(lam, dtype=float)

@@ -35,7 +35,8 @@ def test_snippets_run_as_written(capsys):
 
 
 def test_ci_runs_the_readme_test_command():
-    commands = re.findall(r"```bash\n(.*?)\n```", README, flags=re.S)
+    section = README.split("## Two commands", 1)[1].split("\n## ", 1)[0]
+    commands = re.findall(r"```bash\n(.*?)\n```", section, flags=re.S)
     assert len(commands) == 2
     assert commands[1] in (ROOT / ".ci" / "run").read_text()
 

@@ -153,12 +153,12 @@ static int sf_gi(const double* qinv, const double* uref, int nk, double n[][SF_M
   return -1;
 }
 
-/* Feasible, lam >= 0 and Q (u - uref) = sum_j lam_j n_j, relative to |Q (u - uref)|. */
-static int sf_kkt(const double* q, const double* uref, int nk, double n[][SF_M],
-                  const double* rhs, const double* u, const int* act, const double* lam,
-                  int na) {
-  for (int i = 0; i < nk; ++i)
-    if (sf_dot(SF_M, n[i], u) - rhs[i] < -SF_KKT_TOL) return 0;
+/* The active rows hold (sf_gi stops only once the others do), lam >= 0 and
+ * Q (u - uref) = sum_j lam_j n_j, relative to |Q (u - uref)|. */
+static int sf_kkt(const double* q, const double* uref, double n[][SF_M], const double* rhs,
+                  const double* u, const int* act, const double* lam, int na) {
+  for (int j = 0; j < na; ++j)
+    if (sf_dot(SF_M, n[act[j]], u) - rhs[act[j]] < -SF_KKT_TOL) return 0;
   double d[SF_M], grad[SF_M], res2 = 0.0, g2 = 0.0;
   for (int i = 0; i < SF_M; ++i) d[i] = u[i] - uref[i];
   sf_matvec(q, d, grad);
@@ -228,7 +228,7 @@ static int sf_qp(const double* q, const double* qinv, const double* uref, int nr
   if (!sf_normalize(nrows, a, b, n, rhs, &nk)) return 0;
   int rc = sf_gi(qinv, uref, nk, n, rhs, u, act, lam, &na);
   if (rc == 0) return 0;
-  if (rc == 1 && sf_kkt(q, uref, nk, n, rhs, u, act, lam, na)) return 1;
+  if (rc == 1 && sf_kkt(q, uref, n, rhs, u, act, lam, na)) return 1;
   return sf_enum(q, qinv, uref, nk, n, rhs, u);
 }
 
