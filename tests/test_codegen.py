@@ -96,18 +96,21 @@ def test_second_compile_loads_from_cache(paper_index, tmp_path):
 
 @pytest.mark.parametrize("damage", ["truncate", "flip"])
 def test_corrupt_cache_is_rebuilt_not_loaded(paper_index, tmp_path, damage, caplog):
-    path = SSA(paper_index).compile(3, cache_dir=tmp_path).library_path
+    # built, not loaded: damaging a library this process has mapped would crash it
+    source = generate_source(SSA(paper_index), 3)
+    path, hit = build_library(source, tmp_path)
+    assert not hit
     data = path.read_bytes()
     path.write_bytes(
         data[: len(data) // 2]
         if damage == "truncate"
         else data[:1000] + bytes([data[1000] ^ 0xFF]) + data[1001:]
     )
-    source = generate_source(SSA(paper_index), 3)
     rebuilt, hit = build_library(source, tmp_path)
     assert not hit and rebuilt == path
     assert rebuilt.read_bytes() == data
     assert "checksum" in caplog.text
+    assert build_library(source, tmp_path) == (path, True)
 
 
 def test_no_compiler_is_a_codegen_error(paper_index, tmp_path, monkeypatch):

@@ -2,7 +2,7 @@
 
 The function's instruction list is walked once per call; every work register holds
 two arrays (lower and upper bounds, one entry per box). Each operation's result is
-widened outward by one ulp (two for sqrt and the transcendental functions), so the
+widened outward by one ulp (two for sqrt, four for the transcendental functions), so the
 true value of every expression at every point of a box lies inside the computed
 interval despite floating-point rounding.
 """
@@ -52,15 +52,20 @@ def _sq(a: Array, b: Array) -> tuple[Array, Array]:
     return _down(lo), _up(hi)
 
 
-def _sin(a: Array, b: Array) -> tuple[Array, Array]:
-    """sin over [a, b]: endpoint values, widened, and +-1 where an extremum lies inside."""
-    lo = _down(np.minimum(np.sin(a), np.sin(b)), 2)
-    hi = _up(np.maximum(np.sin(a), np.sin(b)), 2)
-    # an extremum pi/2 + k pi inside [a, b] (tested with a margin so rounding cannot hide it)
-    k_lo = np.ceil((a - np.pi / 2) / np.pi - 1e-9)
-    k_hi = np.floor((b - np.pi / 2) / np.pi + 1e-9)
+TRANSCENDENTAL_ULPS = 4
+"""Widening after sin, cos, exp, log and non-integer powers (NumPy's vectorised versions
+are accurate to a few ulps, not correctly rounded)."""
+
+
+def _trig(a: Array, b: Array, fn, phase: float) -> tuple[Array, Array]:  # type: ignore[no-untyped-def]
+    """fn (sin or cos) over [a, b]: endpoint values, widened, and +-1 where an extremum
+    ``phase + k pi`` lies inside (found with a margin, so rounding cannot hide one)."""
+    lo = _down(np.minimum(fn(a), fn(b)), TRANSCENDENTAL_ULPS)
+    hi = _up(np.maximum(fn(a), fn(b)), TRANSCENDENTAL_ULPS)
+    k_lo = np.ceil((a - phase) / np.pi - 1e-9)
+    k_hi = np.floor((b - phase) / np.pi + 1e-9)
     has = k_hi >= k_lo
-    maxima = has & ((np.mod(k_lo, 2) == 0) | (k_hi > k_lo))
+    maxima = has & ((np.mod(k_lo, 2) == 0) | (k_hi > k_lo))  # fn = +1 at even k
     minima = has & ((np.mod(k_lo, 2) == 1) | (k_hi > k_lo))
     wide = (b - a) >= 2 * np.pi
     hi = np.where(maxima | wide, 1.0, np.minimum(hi, 1.0))
@@ -141,14 +146,15 @@ def _apply(
     if name == "OP_SIGN":
         return np.sign(a), np.sign(b)
     if name == "OP_EXP":
-        return _down(np.exp(a), 2), _up(np.exp(b), 2)
+        return _down(np.exp(a), TRANSCENDENTAL_ULPS), _up(np.exp(b), TRANSCENDENTAL_ULPS)
     if name == "OP_LOG":
         with np.errstate(divide="ignore", invalid="ignore"):
-            return _down(np.log(np.maximum(a, 0.0)), 2), _up(np.log(b), 2)
+            lo = _down(np.log(np.maximum(a, 0.0)), TRANSCENDENTAL_ULPS)
+            return lo, _up(np.log(b), TRANSCENDENTAL_ULPS)
     if name == "OP_SIN":
-        return _sin(a, b)
-    if name == "OP_COS":  # cos(x) = sin(x + pi/2), the shift rounded outward
-        return _sin(_down(a + np.pi / 2), _up(b + np.pi / 2))
+        return _trig(a, b, np.sin, np.pi / 2)
+    if name == "OP_COS":
+        return _trig(a, b, np.cos, 0.0)
     if name == "OP_INV":
         return _div(np.ones_like(a), np.ones_like(b), a, b)
     assert y is not None, name
