@@ -2,8 +2,8 @@
 
 A double-integrator robot (the paper's bounds) heads for y = 1 with a proportional
 reference control while five obstacles cross its path; each filter guards the same
-reference for the same scene. One line per filter: interventions, infeasible steps,
-closest approach and the time per call.
+reference for the same scene (SSA also compiled to C). One line per filter:
+interventions, infeasible steps, closest approach and the median time per call.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from . import (
     CBF,
     SSA,
     AdaptedSSA,
+    CodegenError,
     ControlAffineSystem,
     LinearCBF,
     ObstacleModel,
@@ -43,6 +44,10 @@ def run(seed: int = 0, steps: int = 150, n_obstacles: int = 5, sensing: float = 
         "LinearCBF": LinearCBF(system, obstacle),
         "Shield": ProbabilisticShield(index),
     }
+    try:
+        filters["SSA (C)"] = SSA(index, eta=0.5).compile(max_obstacles=max(n_obstacles, 1))
+    except CodegenError as exc:
+        print(f"(no compiled row: {exc})")
     print(f"robot from (0, -0.3) to y = 1, {n_obstacles} obstacles, seed {seed}, {steps} steps")
     print(
         f"{'filter':<12}{'acted':>7}{'infeasible':>12}{'min dist':>10}{'final y':>9}{'us/call':>9}"
