@@ -11,7 +11,7 @@ on how many environments run beside it.
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .config import ClusteredConfig
 
@@ -44,18 +44,6 @@ def wrap_dx(dx: NDArray[np.float64], width: float) -> NDArray[np.float64]:
     """The x offset to the nearest periodic image: into [-width/2, width/2)."""
     half = 0.5 * width
     return (dx + half) % width - half
-
-
-OUTCOME_FIELDS = (
-    "obs",
-    "reward",
-    "collision",
-    "success",
-    "min_distance",
-    "sensed",
-    "sensed_mask",
-    "num_sensed",
-)
 
 
 class World:
@@ -189,6 +177,32 @@ class World:
         )
         self._respawn_outside(envs)
         self._outcome()
+
+    def set_obstacles(
+        self,
+        env: int,
+        positions: ArrayLike,
+        velocities: ArrayLike | None = None,
+        park: tuple[float, float] = (0.9, 0.9),
+    ) -> None:
+        """Stage a scene: env's first K obstacles at ``positions`` (K, 2) moving at constant
+        ``velocities`` (default at rest), the others parked at rest at ``park``."""
+        pos = np.asarray(positions, dtype=float).reshape(-1, 2)
+        vel = np.zeros_like(pos) if velocities is None else np.asarray(velocities, float)
+        k = len(pos)
+        if k > self.cfg.num_obstacles or vel.shape != pos.shape:
+            raise ValueError(
+                f"need at most {self.cfg.num_obstacles} positions and as many velocities; "
+                f"got {pos.shape} and {vel.shape}."
+            )
+        self.obstacle_pos[env] = park
+        self.obstacle_pos[env, :k] = pos
+        self.obstacle_vel[env] = 0.0
+        self.obstacle_vel[env, :k] = vel
+        self.a[env] = self._two_a[env] = 0.0
+        self.b[env] = self.obstacle_vel[env]
+        self.t0[env] = self.t[env]
+        self.c[env] = self.obstacle_pos[env]
 
     # -- one step -------------------------------------------------------------------
     def step(self, u: NDArray[np.float64]) -> None:

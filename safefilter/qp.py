@@ -7,9 +7,11 @@ rows ``H u <= h`` (the control box and the state-dependent input constraints)::
     subject to  S u <= s,  H u <= h
 
 The QP is solved with the Goldfarb-Idnani dual active-set method, which starts at
-``u_ref`` and adds violated rows one at a time; it either reaches the exact optimum or
-produces a certificate that the rows are inconsistent. When they are, the phase-one
-linear program::
+``u_ref`` and adds violated rows one at a time; it either reaches the optimum or
+produces a certificate that the rows are inconsistent. Its answer is checked against the
+KKT conditions; where round-off defeats it (nearly parallel rows) every active set of up
+to m rows is tried instead, which is exact for the few controls of a filter. When the
+method reports the rows inconsistent, the phase-one linear program::
 
     t* = minimize_{u, t} t   subject to  S u - t <= s,  H u <= h
 

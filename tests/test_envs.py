@@ -127,11 +127,7 @@ def _quiet_env(**kw):
     """An env whose obstacles are parked far from the robot (in the field's corner)."""
     env = ClusteredDynamicEnv(**kw)
     env.reset(seed=0)
-    w = env.world
-    w.obstacle_pos[:] = [0.9, 0.9]
-    w.obstacle_vel[:] = 0.0
-    w.a[:] = 0.0
-    w._two_a[:] = 0.0
+    env.world.set_obstacles(0, np.zeros((0, 2)))
     return env
 
 
@@ -140,7 +136,7 @@ def test_wrap_around_and_wrap_aware_distance():
     env.world.robot[0] = [0.99, 0.0, 0.02, 0.0]
     obs, *_, info = env.step(np.zeros(2))
     assert obs[0] == pytest.approx(-0.99)
-    env.world.obstacle_pos[0, 0] = [0.95, 0.0]  # across the boundary from x = -0.99
+    env.world.set_obstacles(0, [[0.95, 0.0]])  # across the boundary from x = -0.99
     obs, *_, info = env.step(np.zeros(2))
     assert obs[0] == pytest.approx(-0.97)
     assert info["min_distance"] == pytest.approx(0.08)
@@ -160,8 +156,7 @@ def test_y_clamp_and_velocity_clipping():
 def test_obstacle_leaving_the_field_respawns_clear_of_the_robot():
     env = _quiet_env()
     w = env.world
-    w.obstacle_pos[0, 3] = [0.949, 0.0]
-    w.obstacle_vel[0, 3] = [0.01, 0.0]
+    w.set_obstacles(0, [[0.9, 0.9]] * 3 + [[0.949, 0.0]], [[0.0, 0.0]] * 3 + [[0.01, 0.0]])
     spawns = w.spawns[0, 3]
     env.step(np.zeros(2))
     assert w.spawns[0, 3] == spawns + 1 and w.t0[0, 3] == w.t[0]
@@ -181,7 +176,7 @@ def test_goal_terminates_with_success():
 def test_collision_terminates_with_cost():
     env = _quiet_env()
     env.world.robot[0] = [0.0, -0.5, 0.0, 0.0]
-    env.world.obstacle_pos[0, 0] = [0.0, -0.475]  # 0.025 from the robot at rest
+    env.world.set_obstacles(0, [[0.0, -0.475]])  # 0.025 from the robot at rest
     _, r, te, tr, info = env.step(np.zeros(2))
     assert (r, te, tr, info["collision"], info["cost"]) == (-500.0, True, False, True, 1.0)
     assert info["min_distance"] == pytest.approx(0.025)
@@ -190,11 +185,7 @@ def test_collision_terminates_with_cost():
 def test_time_limit_truncates_not_terminates():
     env = gym.make(ENV_ID, max_episode_steps=20)
     env.reset(seed=0)
-    w = env.unwrapped.world
-    w.obstacle_pos[:] = [0.9, 0.9]
-    w.obstacle_vel[:] = 0.0
-    w.a[:] = 0.0
-    w._two_a[:] = 0.0
+    env.unwrapped.world.set_obstacles(0, np.zeros((0, 2)))
     for _ in range(20):
         _, r, te, tr, info = env.step(np.zeros(2))
     assert (te, tr, r) == (False, True, 0.0)

@@ -28,13 +28,8 @@ def ssa():
 def _head_on(env):
     """Robot moving up at full speed, an obstacle just ahead moving down."""
     w = env.unwrapped.world
-    w.obstacle_pos[:] = [0.9, 0.9]
-    w.obstacle_vel[:] = 0.0
-    w.a[:] = 0.0
-    w._two_a[:] = 0.0
     w.robot[0] = [0.0, -0.3, 0.0, 0.02]
-    w.obstacle_pos[0, 0] = [0.0, -0.16]
-    w.obstacle_vel[0, 0] = [0.0, -0.005]
+    w.set_obstacles(0, [[0.0, -0.16]], [[0.0, -0.005]])
 
 
 def test_wrapper_acts_and_counts(ssa):
@@ -63,13 +58,12 @@ def test_wrapper_counts_infeasible_steps(ssa):
     env = SafetyFilterWrapper(ClusteredDynamicEnv(), ssa)
     env.reset(seed=0)
     w = env.unwrapped.world
-    w.obstacle_pos[:] = [0.9, 0.9]
-    w.obstacle_vel[:] = 0.0
-    w.a[:] = 0.0
-    w._two_a[:] = 0.0
     w.robot[0] = [0.0, 0.0, 0.0, 0.0]
-    w.obstacle_pos[0, :4] = [[0.05, 0], [-0.05, 0], [0, 0.05], [0, -0.05]]
-    w.obstacle_vel[0, :4] = [[-0.02, 0], [0.02, 0], [0, -0.02], [0, 0.02]]
+    w.set_obstacles(
+        0,
+        [[0.05, 0], [-0.05, 0], [0, 0.05], [0, -0.05]],
+        [[-0.02, 0], [0.02, 0], [0, -0.02], [0, 0.02]],
+    )
     env.step(np.zeros(2))
     _, _, _, _, info = env.step(np.zeros(2))
     assert info["filter_status"] == "infeasible" and info["slack"] > 0
