@@ -30,7 +30,7 @@ from functools import cached_property, lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import EmptyControlSetError, SolverError
+from .errors import EmptyControlSetError
 from .result import Status
 
 log = logging.getLogger("safefilter.qp")
@@ -268,12 +268,7 @@ def min_violation(c: Constraints) -> tuple[float, NDArray[np.float64]]:
     verts = np.linalg.solve(mats[regular], vecs[regular][..., None])[..., 0]
     ok = np.all(verts @ rows_n.T <= rhs_n + 1e-10, axis=1)
     if not np.any(ok):
-        raise EmptyControlSetError(
-            "no control satisfies the control bounds together with the state-dependent "
-            f"input constraints (hard rows A u <= b with A={c.hard_A.tolist()}, "
-            f"b={c.hard_b.tolist()}); the state is outside what the system allows, e.g. a "
-            "velocity beyond v_max + dt * u_max."
-        )
+        raise _empty(c)
     verts = verts[ok]
     best = int(np.argmin(verts[:, -1]))
     return float(verts[best, -1]), verts[best, :m]
@@ -288,9 +283,8 @@ def project(q: NDArray[np.float64], u_ref: NDArray[np.float64], c: Constraints) 
     u = solve_qp(q, u_ref, a, b)
     if u is not None:
         return Projection(_into_box(u, c), "projected", 0.0)
-    if c.safety_b.size == 0:
-        min_violation(c)  # raises EmptyControlSetError with the hard rows
-        raise SolverError("the control set is non-empty but the QP reported it infeasible.")
+    if c.safety_b.size == 0:  # the control set's own rows are inconsistent
+        raise _empty(c)
     t_star, u_vertex = min_violation(c)
     scale = _row_scale(c, t_star)
     u = None
@@ -310,6 +304,15 @@ def project(q: NDArray[np.float64], u_ref: NDArray[np.float64], c: Constraints) 
     if t_star <= INFEASIBLE_TOL * scale:
         return Projection(u, "projected", 0.0)
     return Projection(u, "infeasible", t_star)
+
+
+def _empty(c: Constraints) -> EmptyControlSetError:
+    return EmptyControlSetError(
+        "no control satisfies the control bounds together with the state-dependent "
+        f"input constraints (hard rows A u <= b with A={c.hard_A.tolist()}, "
+        f"b={c.hard_b.tolist()}); the state is outside what the system allows, e.g. a "
+        "velocity beyond v_max + dt * u_max."
+    )
 
 
 def _row_scale(c: Constraints, t_star: float) -> float:
