@@ -9,6 +9,7 @@ interventions, infeasible steps, closest approach and the median time per call.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 
 import numpy as np
 
@@ -18,6 +19,7 @@ from . import (
     AdaptedSSA,
     CodegenError,
     ControlAffineSystem,
+    FilterResult,
     LinearCBF,
     ObstacleModel,
     ProbabilisticShield,
@@ -36,7 +38,7 @@ def run(seed: int = 0, steps: int = 150, n_obstacles: int = 5, sensing: float = 
     system = ControlAffineSystem.double_integrator(dim=2, u_max=0.04, v_max=0.02)
     obstacle = ObstacleModel.constant_velocity(dim=2)
     index = SafetyIndex.distance(system, obstacle, d_min=0.12, k=1.0)
-    filters = {
+    filters: dict[str, Callable[..., FilterResult] | None] = {
         "none": None,
         "SSA": SSA(index, eta=0.5),
         "AdaptedSSA": AdaptedSSA(index, eta=0.5),
