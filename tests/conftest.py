@@ -6,6 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+import verify.strategies  # noqa: F401  (registers and loads the hypothesis profiles)
 from safefilter import ControlAffineSystem, ObstacleModel, SafetyIndex
 
 

@@ -1,7 +1,8 @@
 """Hypothesis strategies for the filters' laws, and the test profiles.
 
-Profiles: ``fast`` (the default: few examples, for every CI run) and ``ci`` (many
-examples, no deadline). Choose one with ``HYPOTHESIS_PROFILE=ci``.
+Profiles: ``fast`` (the default, for every CI run: 25 examples, derandomised so that
+each run checks the same ones) and ``ci`` (300 fresh examples per law, to search).
+Both have no deadline. Choose one with ``HYPOTHESIS_PROFILE=ci``.
 """
 
 from __future__ import annotations
@@ -13,7 +14,11 @@ from hypothesis import HealthCheck, assume, settings
 from hypothesis import strategies as st
 
 settings.register_profile(
-    "fast", max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+    "fast",
+    max_examples=25,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow],
 )
 settings.register_profile(
     "ci", max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow]
