@@ -335,7 +335,9 @@ def compile_filter(
     """Generate, compile (or load from the cache) and wrap ``filt``."""
     if not isinstance(max_obstacles, int) or max_obstacles < 1:
         raise CodegenError(f"max_obstacles must be a positive integer; got {max_obstacles!r}.")
-    if type(filt).filter is not _base_filter():
+    from .filters.base import SafetyFilter  # the filters import this module lazily too
+
+    if type(filt).filter is not SafetyFilter.filter:
         raise CodegenError(
             f"{type(filt).__name__} has its own decision rule that is not generated as C; "
             "use it uncompiled."
@@ -343,9 +345,3 @@ def compile_filter(
     source = generate_source(filt, max_obstacles)
     path, hit = build_library(source, None if cache_dir is None else Path(cache_dir))
     return CompiledFilter(filt, max_obstacles, path, hit)
-
-
-def _base_filter():  # type: ignore[no-untyped-def]
-    from .filters.base import SafetyFilter
-
-    return SafetyFilter.filter

@@ -96,11 +96,14 @@ def test_vector_wrapper_compiled_equals_uncompiled(ssa, tmp_path):
 def test_vector_wrapper_resets_counters_with_the_episode(ssa):
     env = SafetyFilterWrapper(ClusteredDynamicVectorEnv(2, max_episode_steps=30), ssa)
     env.reset(seed=0)
+    up = np.tile([0.0, 0.005], (2, 1))  # at full speed this breaks |v + u| <= 0.02: projected
     for _ in range(30):
-        *_, te, tr, info = env.step(np.zeros((2, 2)))
-    assert tr.all()
-    *_, info = env.step(np.zeros((2, 2)))  # the autoreset step
+        *_, te, tr, info = env.step(up)
+    assert tr.all() and (info["interventions"] > 0).all()
+    *_, info = env.step(up)  # the autoreset step: its action is ignored, counts start over
     assert (info["interventions"] == 0).all() and (info["filter_status"] == 0).all()
+    *_, info = env.step(up)
+    assert (info["interventions"] <= 1).all()
 
 
 def test_rgb_array_frame():
