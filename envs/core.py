@@ -10,6 +10,9 @@ on how many environments run beside it.
 
 from __future__ import annotations
 
+import threading
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -46,8 +49,30 @@ def wrap_dx(dx: NDArray[np.float64], width: float) -> NDArray[np.float64]:
     return (dx + half) % width - half
 
 
+class Exclusive:
+    """A guard that raises, rather than waits, when a second thread enters it."""
+
+    def __init__(self, what: str) -> None:
+        self.what = what
+        self._lock = threading.Lock()
+
+    def __enter__(self) -> None:
+        if not self._lock.acquire(blocking=False):
+            raise RuntimeError(
+                f"{self.what} is being used from two threads at once; give each thread its "
+                "own environment (separate environments are independent)."
+            )
+
+    def __exit__(self, *exc: object) -> None:
+        self._lock.release()
+
+
 class World:
     """State of N clustered dynamic environments, advanced in place.
+
+    Separate worlds share nothing (the C backend keeps no state of its own), so they may
+    be stepped from separate threads; ``guard`` makes concurrent use of one world raise.
+    A world pickles by its arrays and re-attaches the compiled step on the other side.
 
     Attributes:
         robot: (N, 4) robot states (x, y, vx, vy).
@@ -98,14 +123,29 @@ class World:
             "sensed_mask": np.zeros((n, self.cap), dtype=np.bool_),
             "num_sensed": np.zeros(n, dtype=np.int64),
         }
-        self.native = None
         if backend not in ("auto", "c", "numpy"):
             raise ValueError(f"backend must be 'auto', 'c' or 'numpy'; got {backend!r}.")
-        if backend != "numpy":
+        self._requested = backend
+        self.guard = Exclusive("this environment")
+        self._attach()
+
+    def _attach(self) -> None:
+        self.native = None
+        if self._requested != "numpy":
             from .native import NativeWorld
 
-            self.native = NativeWorld.load(self, required=backend == "c")
+            self.native = NativeWorld.load(self, required=self._requested == "c")
         self.backend = "numpy" if self.native is None else "c"
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        del state["native"], state["guard"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self.guard = Exclusive("this environment")
+        self._attach()
 
     # -- obstacles ----------------------------------------------------------------
     def _spawn(

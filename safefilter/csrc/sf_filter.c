@@ -2,10 +2,14 @@
  *
  * Compiled together with (1) a block of #defines written by safefilter/codegen.py and
  * (2) the CasADi-generated function SF_PROBLEM(x, O, mask) -> (phi, Lf, Lg, lower, A,
- * upper[, S]) for SF_K obstacle slots. Not reentrant: one call at a time per library.
+ * upper[, S]) for SF_K obstacle slots. Reentrant: nothing here is static and mutable;
+ * every scratch array lives on the caller's stack and every call gets its own buffers,
+ * so any number of threads may call one library at once.
  *
  * Status codes: 0 passthrough, 1 projected, 2 infeasible; negative codes are errors
- * that the Python side turns into exceptions.
+ * that the Python side turns into exceptions; SF_FAR asks it to solve the problem with
+ * the exact (rational) method of safefilter/qp.py, for a u_ref so far outside the control
+ * box that double rounding in the QP would show.
  */
 #include <math.h>
 #include <string.h>
@@ -17,6 +21,8 @@
 #define SF_ERR_UNDEFINED (-2)
 #define SF_ERR_EMPTY (-3)
 #define SF_ERR_SOLVER (-4)
+#define SF_FAR (-5)
+#define SF_FAR_FIELD 1e3 /* = safefilter.qp.FAR_FIELD */
 
 #define SF_FEAS_TOL 1e-12
 #define SF_INFEASIBLE_TOL 1e-12
@@ -28,8 +34,8 @@
 static const double sf_umin[SF_M] = SF_UMIN;
 static const double sf_umax[SF_M] = SF_UMAX;
 
-static casadi_int sf_iw[SF_SZ_IW + 1];
-static casadi_real sf_w[SF_SZ_W + 1];
+/* What this library was built for; codegen.py refuses a library that reports otherwise. */
+const char* sf_fingerprint(void) { return SF_FINGERPRINT; }
 
 /* Solve a x = b (n x n, row-major, overwritten) by Gaussian elimination with partial
  * pivoting; returns |det a|, 0 when singular. */
@@ -221,8 +227,8 @@ static int sf_enum(const double* q, const double* qinv, const double* uref, int 
  * Returns 1 with u; 0 when the active-set method certifies the rows inconsistent. */
 static int sf_qp(const double* q, const double* qinv, const double* uref, int nrows,
                  const double* a, const double* b, double* u) {
-  static double n[SF_ROWS][SF_M];
-  static double rhs[SF_ROWS];
+  double n[SF_ROWS][SF_M];
+  double rhs[SF_ROWS];
   int nk, act[SF_L], na = 0;
   double lam[SF_L];
   if (!sf_normalize(nrows, a, b, n, rhs, &nk)) return 0;
@@ -236,8 +242,8 @@ static int sf_qp(const double* q, const double* qinv, const double* uref, int nr
  * rows that phase one found consistent). */
 static int sf_qp_enum(const double* q, const double* qinv, const double* uref, int nrows,
                       const double* a, const double* b, double* u) {
-  static double n[SF_ROWS][SF_M];
-  static double rhs[SF_ROWS];
+  double n[SF_ROWS][SF_M];
+  double rhs[SF_ROWS];
   int nk;
   if (!sf_normalize(nrows, a, b, n, rhs, &nk)) return 0;
   return sf_enum(q, qinv, uref, nk, n, rhs, u);
@@ -247,8 +253,8 @@ static int sf_qp_enum(const double* q, const double* qinv, const double* uref, i
  * the LP in (u, t). Returns 1 with t*, u*; 0 when the hard rows alone are infeasible. */
 static int sf_phase_one(int k, const double* sa, const double* sb, int nh, const double* ha,
                         const double* hb, double* tstar, double* uvert) {
-  static double rows[SF_ROWS][SF_L];
-  static double rhs[SF_ROWS];
+  double rows[SF_ROWS][SF_L];
+  double rhs[SF_ROWS];
   int nr = k + nh;
   for (int i = 0; i < nr; ++i) {
     const double* src = i < k ? sa + i * SF_M : ha + (i - k) * SF_M;
@@ -349,12 +355,24 @@ static int sf_finite(int n, const double* v) {
   return 1;
 }
 
+/* u_ref farther from the box centre than SF_FAR_FIELD box widths (in some axis). */
+static int sf_far(const double* uref) {
+  double width = 0.0;
+  for (int i = 0; i < SF_M; ++i)
+    width = fmax(width, fmax(sf_umax[i] - sf_umin[i], fmax(fabs(sf_umax[i]), fabs(sf_umin[i]))));
+  for (int i = 0; i < SF_M; ++i)
+    if (fabs(uref[i] - 0.5 * (sf_umin[i] + sf_umax[i])) > SF_FAR_FIELD * width) return 1;
+  return 0;
+}
+
 /* One problem. o: SF_K slots of SF_NO numbers; mask: 1 for a slot in use. */
 static int sf_one(const double* x, const double* o, const double* mask, const double* uref,
                   double* u, double* slack, double* phi, unsigned char* active, int* bad) {
   double lf[SF_K], lg[SF_K * SF_M], lo[SF_R + 1], ain[SF_R * SF_M + 1], up[SF_R + 1];
   double s[SF_M * SF_M];
-  static double a[SF_ROWS * SF_M], b[SF_ROWS], relaxed[SF_ROWS];
+  double a[SF_ROWS * SF_M], b[SF_ROWS], relaxed[SF_ROWS];
+  casadi_int iw[SF_SZ_IW + 1];
+  casadi_real w[SF_SZ_W + 1];
   *bad = -1;
   *slack = 0.0;
   if (!sf_finite(SF_N, x) || !sf_finite(SF_M, uref)) return SF_ERR_NONFINITE;
@@ -362,7 +380,7 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
     if (mask[j] != 0.0 && !sf_finite(SF_NO, o + j * SF_NO)) { *bad = j; return SF_ERR_NONFINITE; }
   const casadi_real* arg[SF_SZ_ARG + 1] = {x, o, mask};
   casadi_real* res[SF_SZ_RES + 1] = {phi, lf, lg, lo, ain, up, s};
-  if (SF_PROBLEM(arg, res, sf_iw, sf_w, 0)) return SF_ERR_SOLVER;
+  if (SF_PROBLEM(arg, res, iw, w, 0)) return SF_ERR_SOLVER;
   int k = 0;
   for (int j = 0; j < SF_K; ++j) {
     int on = mask[j] != 0.0;
@@ -393,6 +411,7 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
       for (int l = 0; l < SF_M; ++l) ha[nh * SF_M + l] = (pass == 0 ? 1.0 : -1.0) * ain[l * SF_R + i];
       hb[nh++] = bound;
     }
+  if (sf_far(uref)) return SF_FAR; /* phi and active are set; the exact method does the rest */
   int nrows = k + nh;
   int pass_ok = 1;
   for (int i = 0; i < nrows && pass_ok; ++i) pass_ok = sf_dot(SF_M, a + i * SF_M, uref) <= b[i];
@@ -445,7 +464,8 @@ int sf_call(void** ctx, int k) {
   return sf_one(ctx[0], ctx[1], mask, ctx[2], ctx[3], ctx[4], ctx[5], ctx[6], ctx[7]);
 }
 
-/* n problems, arrays stacked row by row; returns the first error's problem index or -1. */
+/* n problems, arrays stacked row by row; returns the first error's problem index or -1
+ * (SF_FAR is not an error: the caller solves those problems exactly). */
 int sf_batch(int n, const double* x, const double* o, const double* mask, const double* uref,
              double* u, double* slack, double* phi, unsigned char* active, int* status,
              int* bad) {
@@ -453,7 +473,7 @@ int sf_batch(int n, const double* x, const double* o, const double* mask, const 
   for (int i = 0; i < n; ++i) {
     status[i] = sf_one(x + i * SF_N, o + i * SF_K * SF_NO, mask + i * SF_K, uref + i * SF_M,
                        u + i * SF_M, slack + i, phi + i * SF_K, active + i * SF_K, bad + i);
-    if (status[i] < 0 && first_error < 0) first_error = i;
+    if (status[i] < 0 && status[i] != SF_FAR && first_error < 0) first_error = i;
   }
   return first_error;
 }
