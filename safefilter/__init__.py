@@ -8,10 +8,12 @@ decreasing, reporting exactly when no such control exists.
 from .codegen import CompiledFilter
 from .errors import (
     CodegenError,
+    CompilerNotFoundError,
     ConfigurationError,
     EmptyControlSetError,
     IndexDefinitionError,
     InputShapeError,
+    InputTypeError,
     NonFiniteInputError,
     NotControlAffineError,
     RelativeDegreeError,
@@ -30,6 +32,7 @@ __version__ = "0.1.0"
 __all__ = [
     "CBF",
     "CodegenError",
+    "CompilerNotFoundError",
     "CompiledFilter",
     "SSA",
     "AdaptedSSA",
@@ -40,6 +43,7 @@ __all__ = [
     "FilterResult",
     "IndexDefinitionError",
     "InputShapeError",
+    "InputTypeError",
     "LinearCBF",
     "NonFiniteInputError",
     "NotControlAffineError",

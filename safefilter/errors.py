@@ -49,3 +49,11 @@ class SolverError(SafeFilterError, RuntimeError):
 
 class CodegenError(SafeFilterError, RuntimeError):
     """A filter could not be generated, compiled or loaded as C."""
+
+
+class CompilerNotFoundError(CodegenError):
+    """No C compiler was found; the uncompiled filter (or the NumPy world) still works."""
+
+
+class InputTypeError(SafeFilterError, ValueError, TypeError):
+    """A numeric argument of a filter call is not real numbers (complex, strings, objects)."""
