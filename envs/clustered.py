@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from typing import Any
 
 import gymnasium as gym
@@ -11,6 +12,35 @@ from numpy.typing import NDArray
 
 from .config import ClusteredConfig
 from .core import World
+
+
+def check_seed(seed: Any) -> int | None:
+    """``seed`` as a Python int (NumPy integers accepted) or None; anything else is refused."""
+    if seed is None:
+        return None
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, numbers.Integral):
+        raise TypeError(f"seed must be an integer or None; got {seed!r}.")
+    if seed < 0:
+        raise ValueError(f"seed must be nonnegative; got {seed}.")
+    return int(seed)
+
+
+def check_action(action: Any, shape: tuple[int, ...], what: str = "action") -> NDArray[np.float64]:
+    """``action`` as a finite float array of exactly ``shape``; a clear error otherwise."""
+    a = np.asarray(action)
+    if a.dtype.kind not in "biuf":
+        raise ValueError(f"{what} must hold real numbers; got dtype {a.dtype}: {action!r:.80}.")
+    if a.shape != shape:
+        raise ValueError(f"{what} must have shape {shape}; got shape {a.shape}: {action!r:.80}.")
+    a = a.astype(np.float64, copy=False)
+    finite = np.isfinite(a)
+    if not finite.all():
+        bad = tuple(int(i) for i in np.argwhere(~finite)[0])
+        raise ValueError(
+            f"{what} must be finite; entry {bad if len(bad) > 1 else bad[0]} is {a[bad]} "
+            "(check the policy's output)."
+        )
+    return a
 
 
 def observation_space(cfg: ClusteredConfig) -> spaces.Box:
@@ -55,6 +85,11 @@ class ClusteredDynamicEnv(gym.Env[np.ndarray, np.ndarray]):
     ``render_mode`` ("rgb_array" or "human"), ``backend`` ("auto": C when a compiler is
     found, else NumPy; "c"; "numpy") and every field of
     :class:`envs.config.ClusteredConfig` as a keyword, with the paper's value as default.
+
+    ## Threads and copies
+    Separate environments are independent and may be stepped from separate threads; one
+    environment stepped from two threads at once raises ``RuntimeError``. Environments
+    pickle and deep-copy (the compiled step re-attaches on the other side).
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 30}
@@ -99,9 +134,10 @@ class ClusteredDynamicEnv(gym.Env[np.ndarray, np.ndarray]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray[np.float64], dict[str, Any]]:
-        super().reset(seed=seed)
+        super().reset(seed=check_seed(seed))
         key = self.np_random.integers(0, 2**63, dtype=np.uint64)
-        self.world.reset(np.array([0]), np.array([key], dtype=np.uint64))
+        with self.world.guard:
+            self.world.reset(np.array([0]), np.array([key], dtype=np.uint64))
         self._started = True
         if self.render_mode == "human":
             self.render()
@@ -112,16 +148,16 @@ class ClusteredDynamicEnv(gym.Env[np.ndarray, np.ndarray]):
     ) -> tuple[NDArray[np.float64], float, bool, bool, dict[str, Any]]:
         if not self._started:
             raise RuntimeError("call reset() before step().")
-        u = np.asarray(action, dtype=np.float64).reshape(1, 2)
-        if not np.all(np.isfinite(u)):
-            raise ValueError(f"action must be finite; got {action!r}.")
-        self.world.step(u)
-        out = self.world.out
-        info = self._info()
+        u = check_action(action, (2,)).reshape(1, 2)
+        with self.world.guard:
+            self.world.step(u)
+            out = self.world.out
+            info = self._info()
+            obs, reward = out["obs"][0].copy(), float(out["reward"][0])
         terminated = info["collision"] or info["success"]
         if self.render_mode == "human":
             self.render()
-        return out["obs"][0].copy(), float(out["reward"][0]), terminated, False, info
+        return obs, reward, terminated, False, info
 
     def render(self) -> NDArray[np.uint8] | None:
         if self.render_mode is None:
@@ -132,6 +168,11 @@ class ClusteredDynamicEnv(gym.Env[np.ndarray, np.ndarray]):
         if self._renderer is None:
             self._renderer = Renderer(self.cfg, human=self.render_mode == "human")
         return self._renderer.draw(self.world.robot[0], self.world.obstacle_pos[0])
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_renderer"] = None  # a window does not travel; it reopens on render()
+        return state
 
     def close(self) -> None:
         if self._renderer is not None:

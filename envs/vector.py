@@ -11,7 +11,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from .clustered import observation_space
+from .clustered import check_action, check_seed, observation_space
 from .config import ClusteredConfig
 from .core import World
 
@@ -31,6 +31,10 @@ class ClusteredDynamicVectorEnv(VectorEnv):
     zero-padded, ``obstacles_mask`` (N, max_sensed), ``num_sensed`` (N,) (may exceed
     max_sensed: the farther ones are then left out), ``collision``, ``success``,
     ``cost``, ``min_distance``.
+
+    Separate vector environments are independent and may be stepped from separate
+    threads; one stepped from two threads at once raises ``RuntimeError``. It pickles
+    and deep-copies.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
@@ -65,16 +69,18 @@ class ClusteredDynamicVectorEnv(VectorEnv):
         self.world.reset(envs, keys)
 
     def reset(
-        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+        self, *, seed: Any = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray, dict[str, Any]]:
-        if seed is None or isinstance(seed, int):
-            seeds = [None if seed is None else seed + i for i in range(self.num_envs)]
+        if seed is None or np.ndim(seed) == 0:
+            first = check_seed(seed)
+            seeds = [None if first is None else first + i for i in range(self.num_envs)]
         else:
             if len(seed) != self.num_envs:
                 raise ValueError(f"seed must have {self.num_envs} entries; got {len(seed)}.")
-            seeds = list(seed)
+            seeds = [check_seed(s) for s in seed]
         self._rngs = [seeding.np_random(s)[0] for s in seeds]
-        self._reset_envs(np.arange(self.num_envs))
+        with self.world.guard:
+            self._reset_envs(np.arange(self.num_envs))
         self._needs_reset[:] = False
         self._started = True
         return self.world.out["obs"].copy(), self._info()
@@ -84,21 +90,18 @@ class ClusteredDynamicVectorEnv(VectorEnv):
     ) -> tuple[NDArray, NDArray, NDArray, NDArray, dict[str, Any]]:
         if not self._started:
             raise RuntimeError("call reset() before step().")
-        u = np.asarray(actions, dtype=np.float64)
-        if u.shape != (self.num_envs, 2) or not np.all(np.isfinite(u)):
-            raise ValueError(
-                f"actions must be finite with shape ({self.num_envs}, 2); got {u.shape}."
-            )
-        resetting = self._needs_reset.copy()
-        self.world.step(u)
-        if resetting.any():
-            self._reset_envs(np.flatnonzero(resetting))
-        out = self.world.out
-        terminated = np.logical_or(out["collision"], out["success"]) & ~resetting
-        truncated = (self.world.t >= self.max_episode_steps) & ~resetting  # as TimeLimit
-        reward = np.where(resetting, 0.0, out["reward"])
-        self._needs_reset = terminated | truncated
-        return out["obs"].copy(), reward, terminated, truncated, self._info()
+        u = check_action(actions, (self.num_envs, 2), "actions")
+        with self.world.guard:
+            resetting = self._needs_reset.copy()
+            self.world.step(u)
+            if resetting.any():
+                self._reset_envs(np.flatnonzero(resetting))
+            out = self.world.out
+            terminated = np.logical_or(out["collision"], out["success"]) & ~resetting
+            truncated = (self.world.t >= self.max_episode_steps) & ~resetting  # as TimeLimit
+            reward = np.where(resetting, 0.0, out["reward"])
+            self._needs_reset = terminated | truncated
+            return out["obs"].copy(), reward, terminated, truncated, self._info()
 
     def _info(self) -> dict[str, Any]:
         out = self.world.out

@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 STATUS_CODES = {"passthrough": 0, "projected": 1, "infeasible": 2}
 
 
-class SafetyFilterWrapper(gym.Wrapper):
+class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Filters every action through ``filt(robot_state, sensed_obstacles, action)``.
 
     The wrapper's action space is the policy's range (``policy_action_space``); the
@@ -26,13 +26,14 @@ class SafetyFilterWrapper(gym.Wrapper):
     Given a vector environment, this returns a :class:`SafetyFilterVectorWrapper`.
     """
 
-    def __new__(cls, env: Any, filt: Any) -> Any:
+    def __new__(cls, env: Any = None, filt: Any = None) -> Any:  # defaults: for unpickling
         if isinstance(env, VectorEnv):
             return SafetyFilterVectorWrapper(env, filt)
         return super().__new__(cls)
 
     def __init__(self, env: gym.Env, filt: Any) -> None:
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, filt=filt)  # so gym can recreate it
+        gym.Wrapper.__init__(self, env)
         self.filter = filt
         # the learner's range where the environment declares one (ClusteredDynamicEnv does)
         self.action_space = getattr(env.unwrapped, "policy_action_space", env.action_space)

@@ -79,6 +79,54 @@ class SafetyIndex:
             f"{name}_lie", [x, o], [phi, lf, lg.T], ["x", "o"], ["phi", "Lf", "Lg"]
         )
         self._maps: dict[int, ca.Function] = {}
+        self._phi_fn = ca.Function(f"{name}_expr", [x, o], [phi], ["x", "o"], ["phi"])
+        try:
+            sep = system.robot_position(obstacle.dim) - obstacle.position
+            self._separation: ca.Function | None = ca.Function(
+                "separation", [x, o], [ca.norm_inf(sep)]
+            )
+        except ConfigurationError:  # no robot position to compare with: messages say less
+            self._separation = None
+
+    def __reduce__(self) -> tuple:
+        """Pickle by the system, the obstacle model and phi as a serialised CasADi function."""
+        return (
+            _rebuild_index,
+            (self.system, self.obstacle, self._phi_fn, self.robot_only, self.name),
+        )
+
+    def undefined_message(
+        self,
+        x: NDArray[np.float64],
+        o: NDArray[np.float64],
+        phi: float,
+        lf: float,
+        lg: NDArray[np.float64],
+        which: str,
+    ) -> str:
+        """Why phi or its derivatives are not finite for obstacle ``o`` at ``x``."""
+        with np.errstate(all="ignore"):
+            sep = float(self._separation(x, o)) if self._separation is not None else np.nan
+        where = f"{which} ({o.tolist()}) at x={x.tolist()}"
+        if sep == 0.0:
+            return (
+                f"phi or its derivatives are not finite for {where}: the obstacle is exactly "
+                "at the robot's position (d = 0), where d_dot is undefined. Treat it as a "
+                "collision before calling the filter."
+            )
+        biggest = float(np.max(np.abs(np.concatenate([x, o]))))
+        if biggest > 1e100 or np.isinf(sep):
+            return (
+                f"phi or its derivatives overflow double precision for {where}: the numbers "
+                f"are as large as {biggest:.3g} (robot and obstacle {sep:.3g} apart per axis), "
+                f"so d**2 and its derivatives exceed 1.8e308 (phi={phi}, L_f phi={lf}). "
+                "Rescale the problem (other units) or drop obstacles that far away."
+            )
+        return (
+            f"phi or its derivatives are not finite for {where} (phi={phi}, L_f phi={lf}, "
+            f"L_g phi={lg.tolist()}): the index is undefined at this state; check its "
+            "expression for a division by zero or a function outside its domain."
+        )
 
     @property
     def n_obstacle(self) -> int:
@@ -129,3 +177,14 @@ class SafetyIndex:
         d_dot = ca.dot(rel_p, rel_v) / d
         phi = d_min**n - d**n - k * d_dot
         return cls(system, obstacle, phi, **kwargs)  # type: ignore[arg-type]
+
+
+def _rebuild_index(
+    system: ControlAffineSystem,
+    obstacle: ObstacleModel,
+    phi_fn: ca.Function,
+    robot_only: bool,
+    name: str,
+) -> SafetyIndex:
+    phi = phi_fn(system.state, obstacle.state)
+    return SafetyIndex(system, obstacle, phi, robot_only=robot_only, name=name)

@@ -18,6 +18,10 @@ method reports the rows inconsistent, the phase-one linear program::
 is solved exactly by enumerating its vertices, and the least-violating control is the
 point of ``{S u <= s + t*, H u <= h}`` closest to ``u_ref``. Safety rows are never
 loosened without the result saying so.
+
+Every finite ``u_ref`` gets the exact projection: one further than :data:`FAR_FIELD`
+box widths from the control box's centre is solved in exact rational arithmetic
+(:mod:`safefilter.qp_exact`), where double rounding would otherwise show.
 """
 
 from __future__ import annotations
@@ -41,6 +45,9 @@ INFEASIBLE_TOL = 1e-12
 """Phase-one optimum (relative to the rows' size) above which the problem is infeasible."""
 RELAX_TOL = 1e-12
 """Relative widening of the rows relaxed to t*, so round-off cannot make them inconsistent."""
+FAR_FIELD = 1e3
+"""A u_ref further than this many box widths from the box centre (in some axis) is
+projected exactly (the C code's SF_FAR_FIELD is the same number)."""
 
 
 @dataclass(frozen=True)
@@ -274,13 +281,29 @@ def min_violation(c: Constraints) -> tuple[float, NDArray[np.float64]]:
     return float(verts[best, -1]), verts[best, :m]
 
 
+def is_far(
+    u_ref: NDArray[np.float64], u_min: NDArray[np.float64], u_max: NDArray[np.float64]
+) -> bool:
+    """True when u_ref lies more than :data:`FAR_FIELD` box widths from the box centre."""
+    width = float(np.max(np.maximum(u_max - u_min, np.maximum(np.abs(u_max), np.abs(u_min)))))
+    return bool(np.any(np.abs(u_ref - 0.5 * (u_min + u_max)) > FAR_FIELD * width))
+
+
 def project(q: NDArray[np.float64], u_ref: NDArray[np.float64], c: Constraints) -> Projection:
     """The filter's decision for one problem (see the module docstring)."""
     a = np.vstack([c.safety_A, c.hard_A])
     b = np.concatenate([c.safety_b, c.hard_b])
-    if b.size == 0 or np.all(a @ u_ref <= b):
+    with np.errstate(over="ignore", invalid="ignore"):  # a huge u_ref may overflow a @ u_ref
+        inside = b.size == 0 or bool(np.all(a @ u_ref <= b))
+    if inside:
         return Projection(np.array(u_ref, dtype=float), "passthrough", 0.0)
-    u = solve_qp(q, u_ref, a, b)
+    if is_far(u_ref, c.u_min, c.u_max):
+        from .qp_exact import solve_qp_exact
+
+        qp = exact = solve_qp_exact
+    else:
+        qp, exact = solve_qp, enumerate_qp
+    u = qp(q, u_ref, a, b)
     if u is not None:
         return Projection(_into_box(u, c), "projected", 0.0)
     if c.safety_b.size == 0:  # the control set's own rows are inconsistent
@@ -292,9 +315,9 @@ def project(q: NDArray[np.float64], u_ref: NDArray[np.float64], c: Constraints) 
         relaxed = np.concatenate(
             [c.safety_b + max(t_star, 0.0) + widen * RELAX_TOL * scale, c.hard_b]
         )
-        u = solve_qp(q, u_ref, a, relaxed)
+        u = qp(q, u_ref, a, relaxed)
         if u is None:
-            u = enumerate_qp(q, u_ref, a, relaxed)
+            u = exact(q, u_ref, a, relaxed)
         if u is not None:
             break
     if u is None:  # not seen in testing; the vertex attains t* but may not be the closest

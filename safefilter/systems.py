@@ -114,6 +114,21 @@ class ControlAffineSystem:
             f"{name}_dynamics", [self.state], [self.f, self.g], ["x"], ["f", "g"]
         )
 
+    def __reduce__(self) -> tuple:
+        """Pickle by one CasADi function of every expression (serialised by CasADi)."""
+        x, u = self.state, self.control
+        none = ca.SX(0, 1)
+        exprs = [
+            self.f,
+            self.g,
+            *self.input_constraint_fn(x),
+            none if self.position is None else ca.SX(self.position),
+            none if self.velocity is None else ca.SX(self.velocity),
+        ]
+        fn = ca.Function("system_expressions", [x, u], exprs)
+        flags = (self.position is not None, self.velocity is not None)
+        return (_rebuild_system, (fn, self.u_min, self.u_max, flags, self.name))
+
     def _init_input_constraints(self, blocks: Sequence[InputConstraint]) -> None:
         m = self.n_u
         lows, mats, ups = [], [], []
@@ -308,6 +323,13 @@ class ObstacleModel:
             ["position", "velocity"],
         )
 
+    def __reduce__(self) -> tuple:
+        """Pickle by one CasADi function of its expressions (serialised by CasADi)."""
+        fn = ca.Function(
+            "obstacle_expressions", [self.state], [self.state_dot, self.position, self.velocity]
+        )
+        return (_rebuild_obstacle, (fn, self.dim, self.name))
+
     @property
     def n_o(self) -> int:
         """Number of entries in one obstacle's state (columns of the obstacle array)."""
@@ -325,3 +347,34 @@ class ObstacleModel:
             dim=dim,
             name=f"constant_velocity{dim}d",
         )
+
+
+def _rebuild_system(
+    fn: ca.Function,
+    u_min: NDArray[np.float64],
+    u_max: NDArray[np.float64],
+    flags: tuple[bool, bool],
+    name: str,
+) -> ControlAffineSystem:
+    x = ca.SX.sym("x", fn.size1_in(0))
+    u = ca.SX.sym("u", fn.size1_in(1))
+    f, g, low, a, up, pos, vel = fn(x, u)
+    blocks = [(low, a, up)] if low.size1() else []
+    return ControlAffineSystem(
+        x,
+        f,
+        g,
+        u_min,
+        u_max,
+        input_constraints=blocks,
+        position=pos if flags[0] else None,
+        velocity=vel if flags[1] else None,
+        control=u,
+        name=name,
+    )
+
+
+def _rebuild_obstacle(fn: ca.Function, dim: int, name: str) -> ObstacleModel:
+    o = ca.SX.sym("o", fn.size1_in(0))
+    state_dot, pos, vel = fn(o)
+    return ObstacleModel(o, state_dot, position=pos, velocity=vel, dim=dim, name=name)

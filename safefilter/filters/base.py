@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..errors import InputShapeError, NonFiniteInputError, UndefinedIndexError
+from ..errors import InputShapeError, InputTypeError, NonFiniteInputError, UndefinedIndexError
 from ..index import SafetyIndex
 from ..qp import Constraints, project
 from ..result import FilterResult
@@ -29,12 +29,34 @@ def _finite(name: str, arr: NDArray[np.float64]) -> None:
         )
 
 
+def as_real(name: str, value: ArrayLike) -> NDArray[np.float64]:
+    """``value`` as a float64 array; complex, string and object input is refused."""
+    try:
+        arr = np.asarray(value)
+    except ValueError as exc:  # ragged nested sequences
+        raise InputShapeError(f"{name} is not a rectangular array of numbers: {exc}") from None
+    if arr.dtype.kind == "c":
+        raise InputTypeError(
+            f"{name} is complex ({arr.dtype}); pass real numbers (take .real if the imaginary "
+            "part is meant to be zero)."
+        )
+    if arr.dtype.kind not in "biuf":
+        raise InputTypeError(
+            f"{name} must hold real numbers; got dtype {arr.dtype} ({value!r:.80})."
+        )
+    return arr.astype(np.float64, copy=False)
+
+
 class SafetyFilter:
     """Projects a reference control onto the controls that keep phi decreasing.
 
     Subclasses choose which obstacles are constrained (``constrain_all``), the decay rate
     and the QP metric; the call ``filter(x, obstacles, u_ref)`` (or ``filter.filter(...)``)
     is the same for all.
+
+    A filter holds no per-call state: one filter may be called from several threads at
+    once. Filters pickle and deep-copy by what defines them (their CasADi functions are
+    serialised), so process pools and Ray workers can each receive their own.
     """
 
     constrain_all: bool = False
@@ -60,11 +82,11 @@ class SafetyFilter:
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]:
         """Convert and validate; raise a clear error naming the bad value."""
         n, n_o, m = self.system.n_x, self.index.n_obstacle, self.system.n_u
-        xa = np.asarray(x, dtype=float)
+        xa = as_real("x", x)
         if xa.shape != (n,):
             raise InputShapeError(f"x must have shape ({n},); got {xa.shape}.")
-        oa = np.asarray(obstacles, dtype=float)
-        if oa.size == 0:
+        oa = as_real("obstacles", obstacles)
+        if oa.shape == (0,):  # an empty list: no obstacles
             oa = oa.reshape(0, n_o)
         if oa.ndim != 2 or oa.shape[1] != n_o:
             raise InputShapeError(
@@ -75,7 +97,7 @@ class SafetyFilter:
         _finite("obstacles", oa)
         ua = None
         if u_ref is not None:
-            ua = np.asarray(u_ref, dtype=float)
+            ua = as_real("u_ref", u_ref)
             if ua.shape != (m,):
                 raise InputShapeError(f"u_ref must have shape ({m},); got {ua.shape}.")
             _finite("u_ref", ua)
@@ -85,15 +107,15 @@ class SafetyFilter:
         self, x: NDArray[np.float64], obstacles: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """phi, L_f phi, L_g phi per obstacle; raises where they are not finite."""
-        phi, lf, lg = self.index.evaluate(x, obstacles)
+        with np.errstate(over="ignore", invalid="ignore"):
+            phi, lf, lg = self.index.evaluate(x, obstacles)
         bad = ~(np.isfinite(phi) & np.isfinite(lf) & np.all(np.isfinite(lg), axis=1))
         if np.any(bad):
             i = int(np.argmax(bad))
             raise UndefinedIndexError(
-                f"phi or its derivatives are not finite for obstacle {i} "
-                f"({obstacles[i].tolist()}) at x={x.tolist()}; for a distance index this "
-                "means the obstacle is exactly at the robot's position (d = 0), where d_dot "
-                "is undefined. Treat it as a collision before calling the filter."
+                self.index.undefined_message(
+                    x, obstacles[i], float(phi[i]), float(lf[i]), lg[i], f"obstacle {i}"
+                )
             )
         return phi, lf, lg
 
