@@ -18,8 +18,12 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     The wrapper's action space is the policy's range (``policy_action_space``); the
     environment receives the filter's control, which may use the filter's full range.
     ``info`` gains ``u_ref`` (the policy's action), ``u_applied``, ``filter_status``,
-    ``slack``, and the per-episode counts ``interventions`` (steps the filter changed the
-    action) and ``infeasible_steps``. With a compiled filter of ``max_obstacles`` slots,
+    ``slack``, ``safety_intervened`` (this step), and the per-episode counts
+    ``interventions`` (steps the filter changed the action while some obstacle was
+    constrained: :attr:`safefilter.FilterResult.safety_intervened`; a u_ref that only
+    left the control set, the robot at its speed limit pushing on, is not one),
+    ``projections`` (every step it changed the action, for any reason) and
+    ``infeasible_steps``. With a compiled filter of ``max_obstacles`` slots,
     only the nearest that many sensed obstacles are passed; ``obstacles_dropped`` counts
     the rest.
 
@@ -40,13 +44,14 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._slots = getattr(filt, "max_obstacles", None)
         self._state: dict[str, Any] = {}
         self.interventions = 0
+        self.projections = 0
         self.infeasible_steps = 0
 
     def reset(self, **kwargs: Any) -> tuple[NDArray, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
         self._state = info
-        self.interventions = self.infeasible_steps = 0
-        info.update(interventions=0, infeasible_steps=0)
+        self.interventions = self.projections = self.infeasible_steps = 0
+        info.update(interventions=0, projections=0, infeasible_steps=0)
         return obs, info
 
     def step(self, action: NDArray) -> tuple[NDArray, float, bool, bool, dict[str, Any]]:
@@ -59,7 +64,9 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             obstacles = obstacles[: self._slots]  # nearest first
         result = self.filter(self._state["robot_state"], obstacles, action)
         obs, reward, terminated, truncated, info = self.env.step(result.u)
-        self.interventions += result.status != "passthrough"
+        safety = result.safety_intervened
+        self.interventions += safety
+        self.projections += result.status != "passthrough"
         self.infeasible_steps += result.status == "infeasible"
         self._state = info
         info.update(
@@ -67,7 +74,9 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             u_applied=result.u,
             filter_status=result.status,
             slack=result.slack,
+            safety_intervened=safety,
             interventions=self.interventions,
+            projections=self.projections,
             infeasible_steps=self.infeasible_steps,
             obstacles_dropped=dropped,
         )
@@ -79,7 +88,9 @@ class SafetyFilterVectorWrapper(VectorWrapper):
 
     A compiled filter (with ``batch``) filters all environments in one C call; another
     filter is called once per environment. ``info["filter_status"]`` holds codes
-    0 passthrough, 1 projected, 2 infeasible; the counters are per episode (N,) arrays.
+    0 passthrough, 1 projected, 2 infeasible, ``info["safety_intervened"]`` the step's
+    safety interventions; the counters (as in :class:`SafetyFilterWrapper`) are per
+    episode (N,) arrays.
     """
 
     def __init__(self, env: VectorEnv, filt: Any) -> None:
@@ -92,6 +103,7 @@ class SafetyFilterVectorWrapper(VectorWrapper):
         )
         n = env.num_envs
         self.interventions = np.zeros(n, dtype=np.int64)
+        self.projections = np.zeros(n, dtype=np.int64)
         self.infeasible_steps = np.zeros(n, dtype=np.int64)
         self._ended = np.zeros(n, dtype=bool)
         self._info: dict[str, Any] = {}
@@ -100,14 +112,17 @@ class SafetyFilterVectorWrapper(VectorWrapper):
         obs, info = self.env.reset(**kwargs)
         self._info = info
         self.interventions[:] = 0
+        self.projections[:] = 0
         self.infeasible_steps[:] = 0
         self._ended[:] = False
         info.update(
-            interventions=self.interventions.copy(), infeasible_steps=self.infeasible_steps.copy()
+            interventions=self.interventions.copy(),
+            projections=self.projections.copy(),
+            infeasible_steps=self.infeasible_steps.copy(),
         )
         return obs, info
 
-    def _filter(self, action: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    def _filter(self, action: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
         info = self._info
         x, obs, mask = info["robot_state"], info["obstacles"], info["obstacles_mask"]
         if hasattr(self.filter, "batch"):
@@ -119,24 +134,29 @@ class SafetyFilterVectorWrapper(VectorWrapper):
                 obs = np.concatenate([obs, np.zeros((len(x), slots - k, 4))], axis=1)
                 mask = np.concatenate([mask, np.zeros((len(x), slots - k), bool)], axis=1)
             res = self.filter.batch(x, obs, mask, action)
-            return res.u, res.status_code.astype(np.int64), res.slack
+            return res.u, res.status_code.astype(np.int64), res.slack, res.safety_intervened
         u = np.empty_like(action)
         codes, slack = np.empty(len(x), dtype=np.int64), np.empty(len(x))
+        safety = np.empty(len(x), dtype=bool)
         for i in range(len(x)):
             r = self.filter(x[i], obs[i][mask[i]], action[i])
             u[i], codes[i], slack[i] = r.u, STATUS_CODES[r.status], r.slack
-        return u, codes, slack
+            safety[i] = r.safety_intervened
+        return u, codes, slack, safety
 
     def step(self, actions: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray, dict[str, Any]]:
         if not self._info:
             raise RuntimeError("call reset() before step().")
         actions = np.asarray(actions, dtype=float)
-        u, codes, slack = self._filter(actions)
+        u, codes, slack, safety = self._filter(actions)
         codes[self._ended] = 0  # these sub-environments reset now; their action is ignored
+        safety[self._ended] = False
         self.interventions[self._ended] = 0
+        self.projections[self._ended] = 0
         self.infeasible_steps[self._ended] = 0
         obs, reward, terminated, truncated, info = self.env.step(u)
-        self.interventions += codes != 0
+        self.interventions += safety
+        self.projections += codes != 0
         self.infeasible_steps += codes == 2
         self._ended = terminated | truncated
         self._info = info
@@ -145,7 +165,9 @@ class SafetyFilterVectorWrapper(VectorWrapper):
             u_applied=u,
             filter_status=codes,
             slack=slack,
+            safety_intervened=safety,
             interventions=self.interventions.copy(),
+            projections=self.projections.copy(),
             infeasible_steps=self.infeasible_steps.copy(),
         )
         return obs, reward, terminated, truncated, info

@@ -137,6 +137,12 @@ class BatchResult:
         """The status of each problem as a string."""
         return np.array(STATUSES)[self.status_code]
 
+    @property
+    def safety_intervened(self) -> NDArray[np.bool_]:
+        """Per problem: u_ref changed while some obstacle was constrained (see
+        :attr:`FilterResult.safety_intervened`)."""
+        return (self.status_code != 0) & self.active.any(axis=1)
+
 
 _P = ctypes.c_void_p
 

@@ -66,5 +66,17 @@ class FilterResult:
 
     @property
     def intervened(self) -> bool:
-        """True when the filter changed the reference control."""
+        """True when the filter changed the reference control (for any reason)."""
         return self.status != "passthrough"
+
+    @property
+    def safety_intervened(self) -> bool:
+        """True when the filter changed u_ref while some obstacle was constrained.
+
+        A u_ref that only leaves the control set (the robot at its speed limit pushing
+        on, no obstacle near) comes back ``"projected"`` onto U(x), but that is the
+        control set, not safety: ``intervened`` is True and this is False. This is what
+        the paper's authors count (their filter acts only when some phi > 0), and what
+        ``envs.SafetyFilterWrapper`` counts as an intervention.
+        """
+        return self.status != "passthrough" and bool(self.active.any())

@@ -233,11 +233,18 @@ class ControlAffineSystem:
         u_max: float = 0.04,
         v_max: float | None = 0.02,
         dt: float = 1.0,
+        one_step: bool = False,
     ) -> ControlAffineSystem:
         """The n-dimensional double integrator, state (p, v), control the acceleration.
 
         Defaults are the paper's filter: ``|u_i| <= 0.04`` and the next-step velocity
         bound ``-v_max <= v + dt u <= v_max`` (omit with ``v_max=None``).
+
+        ``one_step=False`` is the continuous model ``x_dot = (v, u)``. ``one_step=True``
+        is the model the paper's authors filtered with, ``x_dot = (v + dt u, u)``: the
+        one-step (``dt``) discretisation of the environment's step, in which the control
+        already moves the position in the step it is applied (``p <- p + v + dt u``), so
+        ``L_g phi`` gains a position term. Velocity for the index is ``v`` in both.
         """
         if dim < 1 or u_max <= 0 or dt <= 0 or (v_max is not None and v_max <= 0):
             raise ConfigurationError(
@@ -253,13 +260,13 @@ class ControlAffineSystem:
         return cls.from_dynamics(
             x,
             u,
-            ca.vertcat(v, u),
+            ca.vertcat(v + dt * u if one_step else v, u),
             -u_max,
             u_max,
             input_constraints=blocks,
             position=p,
             velocity=v,
-            name=f"double_integrator{dim}d",
+            name=f"double_integrator{dim}d" + ("_one_step" if one_step else ""),
         )
 
     @classmethod

@@ -124,3 +124,23 @@ def test_trajectory_picture(ssa, tmp_path):
     path = plot_trajectory(episode, tmp_path / "traj.png")
     image = mpimg.imread(path)
     assert image.shape[0] > 300 and image.shape[1] > 300
+
+
+def test_leaving_the_control_set_is_not_a_safety_intervention(ssa):
+    """At its speed limit, pushing on, with nothing near: projected onto U(x), not counted."""
+    x = np.array([0.0, -0.5, 0.0, 0.02])
+    res = ssa(x, np.zeros((0, 4)), np.array([0.0, 0.005]))
+    assert res.status == "projected" and res.intervened and not res.safety_intervened
+    env = SafetyFilterWrapper(ClusteredDynamicEnv(), ssa)
+    env.reset(seed=0)
+    w = env.unwrapped.world
+    w.set_obstacles(0, np.zeros((0, 2)))  # every obstacle parked far away
+    w.robot[0] = x
+    env.step(np.zeros(2))  # refresh the wrapper's view of the constructed state
+    _, _, _, _, info = env.step(np.array([0.0, 0.005]))
+    assert info["filter_status"] == "projected" and not info["safety_intervened"]
+    assert info["interventions"] == 0 and info["projections"] == 1
+    _head_on(env)
+    env.step(np.zeros(2))
+    _, _, _, _, info = env.step(np.array([0.0, 0.005]))
+    assert info["safety_intervened"] and info["interventions"] == 1

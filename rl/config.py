@@ -1,0 +1,140 @@
+"""The learner's and the run's constants, as frozen dataclasses with the paper's defaults.
+
+Every default is a number from ``../shared/reference-setup.md`` (the authors'
+implementation); where that file is silent, the field's docstring says what we chose.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+
+@dataclass(frozen=True)
+class TD3Config:
+    """TD3 (Fujimoto et al. 2018) as the paper's authors configured it."""
+
+    hidden: int = 256
+    """Units in each of the two hidden layers of the actor and of each critic (ReLU)."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the twin critics."""
+    discount: float = 0.99
+    """Discount factor gamma."""
+    tau: float = 0.005
+    """Polyak rate of the target networks."""
+    policy_noise: float = 0.2
+    """Target policy smoothing noise, as a fraction of the policy's action range."""
+    noise_clip: float = 0.5
+    """Clip of the smoothing noise, as a fraction of the action range."""
+    policy_delay: int = 2
+    """Critic updates per actor (and target) update."""
+    batch_size: int = 256
+    """Transitions per update."""
+    exploration_noise: float = 0.4
+    """Std of the Gaussian exploration noise, as a fraction of the action range."""
+    learning_starts: int = 1024
+    """Updates start once the buffer holds more than this many transitions; one update
+    per environment step after that. Before, the (untrained) actor acts, with noise."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity (transitions)."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One run: one learning variant, one seed, trained from scratch.
+
+    Everything that changes what a run computes is here, and hashed into
+    :meth:`config_hash`; when to stop is not (a run trained for Table I continues into
+    Table II unchanged).
+    """
+
+    variant: str = "SSA+RL"
+    """One of :data:`rl.variants.VARIANTS` (the paper's names, e.g. "LfD+SSA+RL")."""
+    seed: int = 0
+    """Seeds the networks, the noise, the buffers' sampling and the environment."""
+    robot_model: str = "one_step"
+    """The filter's model of the robot: "one_step" (x_dot = (v + u, u), the authors'
+    filter, used for the tables) or "continuous" (x_dot = (v, u))."""
+    filter_slots: int = 8
+    """Obstacle slots of the compiled filter (the nearest sensed obstacles are passed)."""
+    td3: TD3Config = field(default_factory=TD3Config)
+    """The learner."""
+    psn_std: float = 0.1
+    """PSN: std of the noise added to every actor weight at each episode start."""
+    rnd_hidden: int = 128
+    """RND: units of the two hidden layers of the target and the predictor."""
+    rnd_out: int = 64
+    """RND: output size of the target and predictor (the reference does not state it)."""
+    rnd_lr: float = 3e-4
+    """RND: Adam learning rate of the predictor (trained on each update's batch)."""
+    lfd_fraction: float = 0.4
+    """LfD: share of every batch drawn from the demonstration buffer..."""
+    lfd_min: int = 128
+    """...once it holds more than this many transitions."""
+    max_episode_steps: int = 1000
+    """The environment's time limit (a truncation, not a terminal state)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunConfig:
+        data = dict(data)
+        data["td3"] = TD3Config(**data.get("td3", {}))
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown RunConfig fields {unknown}; known: {sorted(known)}.")
+        return cls(**data)
+
+    def config_hash(self) -> str:
+        """SHA-256 (16 hex digits) of the canonical JSON of every field."""
+        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def with_seed(self, seed: int) -> RunConfig:
+        return replace(self, seed=seed)
+
+
+@dataclass(frozen=True)
+class StopRule:
+    """When a run stops. Not part of the run's identity: a run may be continued under a
+    longer rule (the Table I run becomes the Table II run)."""
+
+    min_episodes: int = 50
+    """Train at least this many episodes (the safety protocol's 50)."""
+    until_threshold: bool = False
+    """Then keep training until the mean reward of the last ``window`` episodes reaches
+    ``threshold`` (the efficiency protocol), at most ``max_episodes`` episodes."""
+    threshold: float = 1900.0
+    """The efficiency threshold on the windowed mean episode reward."""
+    window: int = 20
+    """Episodes in the efficiency window."""
+    max_episodes: int = 1000
+    """The efficiency protocol's cap; a run that reaches it "did not reach" the threshold."""
+
+    def done(self, rewards: list[float]) -> bool:
+        """Whether a run with these episode rewards (in order) has finished."""
+        n = len(rewards)
+        if n < self.min_episodes:
+            return False
+        if not self.until_threshold:
+            return True
+        return n >= self.max_episodes or threshold_episode(rewards, self) is not None
+
+
+def threshold_episode(rewards: list[float], rule: StopRule) -> int | None:
+    """The first episode count n >= window whose last ``window`` rewards average at least
+    ``threshold``, or None."""
+    w = rule.window
+    total = sum(rewards[:w])
+    for n in range(w, len(rewards) + 1):
+        if n > w:
+            total += rewards[n - 1] - rewards[n - 1 - w]
+        if total / w >= rule.threshold - 1e-9:
+            return n
+    return None

@@ -1,0 +1,294 @@
+"""The paper's experiments from the command line: ``python -m rl.experiments --help``.
+
+Protocols (``../shared/reference-setup.md``):
+
+- ``safety`` (Table I): every run trains 50 episodes; success, failure (time limit) and
+  collision rates and the mean episode reward over those 50.
+- ``efficiency`` (Table II): the same runs continue until the mean reward of their last
+  20 episodes reaches 1900 (episodes and environment steps until then), at most ``--cap``
+  episodes; a run that hits the cap is "not reached within cap".
+- ``table`` rebuilds both tables from the records alone; ``plot`` draws Fig. 4's curves.
+
+One run is one variant and one seed; a sweep runs its runs in parallel (local processes,
+one per core, or a Ray cluster with ``--ray``), skips finished runs and resumes
+unfinished ones from their checkpoints. Records go to ``OUT/records/VARIANT/seedN.jsonl``
+(commit them), checkpoints to ``--checkpoints`` (do not).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import multiprocessing
+import os
+import sys
+import time
+from concurrent.futures import Future, ProcessPoolExecutor
+from pathlib import Path
+
+from .config import RunConfig, StopRule
+from .runner import RunPaths, read_records, run
+from .variants import VARIANTS, variant
+
+QUICK_VARIANTS = ("RL", "SSA+RL", "LfD+SSA+RL")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """ "0-9" -> 0..9, "0,3,5" -> [0, 3, 5], "4" -> [4]."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if "-" in part:
+            lo, hi = part.split("-", 1)
+            seeds.extend(range(int(lo), int(hi) + 1))
+        elif part:
+            seeds.append(int(part))
+    if not seeds or min(seeds) < 0:
+        raise argparse.ArgumentTypeError(f"seeds must be nonnegative integers; got {text!r}.")
+    return seeds
+
+
+def _variants(names: list[str] | None) -> list[str]:
+    try:
+        return [variant(n).name for n in names] if names else list(VARIANTS)
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
+
+
+def _one(cfg: RunConfig, stop: StopRule, paths: RunPaths, checkpoint_seconds: float) -> int:
+    """A worker's job: one run to completion; returns its episode count."""
+    logging.basicConfig(level=logging.WARNING)
+    return len(run(cfg, stop, paths, checkpoint_seconds=checkpoint_seconds))
+
+
+def sweep(
+    configs: list[RunConfig],
+    stop: StopRule,
+    results: Path,
+    checkpoints: Path,
+    workers: int,
+    ray_address: str | None = None,
+    checkpoint_seconds: float = 60.0,
+    progress: bool = True,
+) -> None:
+    """Run every config under ``stop`` (finished ones are skipped, others resumed)."""
+    from tqdm import tqdm
+
+    jobs = [(cfg, RunPaths.of(cfg, results, checkpoints)) for cfg in configs]
+
+    def episodes(paths: RunPaths) -> list[float]:
+        return [r["reward"] for r in read_records(paths.records)[1]]
+
+    todo = [(c, p) for c, p in jobs if not stop.done(episodes(p))]
+    target = stop.max_episodes if stop.until_threshold else stop.min_episodes
+    bar = tqdm(
+        total=len(jobs) * target,
+        desc=f"{len(jobs) - len(todo)}/{len(jobs)} runs done",
+        unit="ep",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+
+    def count() -> int:
+        total = 0
+        for _, p in jobs:
+            eps = episodes(p)
+            total += target if stop.done(eps) else min(len(eps), target)
+        return total
+
+    bar.update(count())
+    if not todo:
+        bar.close()
+        return
+    futures: list[Future | object]
+    if ray_address is not None:
+        futures = _submit_ray(todo, stop, ray_address, checkpoint_seconds)
+    else:
+        ctx = multiprocessing.get_context("spawn")  # each run gets a fresh interpreter
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+        futures = [pool.submit(_one, c, stop, p, checkpoint_seconds) for c, p in todo]
+    try:
+        while True:
+            finished = _finished(futures, ray_address is not None)
+            bar.n = count()
+            done_runs = len(jobs) - len(todo) + finished
+            bar.set_description(f"{done_runs}/{len(jobs)} runs done")
+            bar.refresh()
+            if finished == len(futures):
+                break
+            time.sleep(2.0)
+        _raise_failures(futures, ray_address is not None)
+    finally:
+        bar.close()
+        if ray_address is None:
+            pool.shutdown(cancel_futures=True)
+
+
+def _submit_ray(todo, stop, address, checkpoint_seconds):  # type: ignore[no-untyped-def]
+    try:
+        import ray
+    except ImportError:
+        raise SystemExit(
+            "error: --ray needs Ray: pip install -e '.[ray]' (or pip install ray)."
+        ) from None
+    if not ray.is_initialized():
+        ray.init(address=None if address == "local" else address, log_to_driver=False)
+    remote = ray.remote(num_cpus=1)(_one)
+    return [remote.remote(c, stop, p, checkpoint_seconds) for c, p in todo]
+
+
+def _finished(futures, is_ray: bool) -> int:  # type: ignore[no-untyped-def]
+    if is_ray:
+        import ray
+
+        ready, _ = ray.wait(futures, num_returns=len(futures), timeout=0)
+        return len(ready)
+    return sum(f.done() for f in futures)
+
+
+def _raise_failures(futures, is_ray: bool) -> None:  # type: ignore[no-untyped-def]
+    if is_ray:
+        import ray
+
+        ray.get(futures)
+        return
+    for f in futures:
+        f.result()
+
+
+def _configs(args: argparse.Namespace) -> list[RunConfig]:
+    names = _variants(args.variants)
+    seeds = args.seeds
+    base = RunConfig(robot_model=args.robot_model, max_episode_steps=args.max_episode_steps)
+    from dataclasses import replace
+
+    # seed-major order: a partial sweep already holds every variant on its first seeds
+    return [replace(base, variant=n, seed=s) for s in seeds for n in names]
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m rl.experiments",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=(
+            "examples:\n"
+            "  python -m rl.experiments safety --quick          # a few minutes\n"
+            "  python -m rl.experiments safety --seeds 0-9      # Table I's runs\n"
+            "  python -m rl.experiments efficiency --seeds 0-2 --cap 300\n"
+            "  python -m rl.experiments table                   # both tables from records\n"
+            "  python -m rl.experiments plot"
+        ),
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--out", type=Path, default=Path("results"),
+        help="results directory: records under OUT/records, tables and plots in OUT "
+        "(default: results)",
+    )  # fmt: skip
+    runs = argparse.ArgumentParser(add_help=False)
+    runs.add_argument(
+        "--variants", nargs="+", metavar="NAME",
+        help=f"variants to run (default: all nine): {', '.join(VARIANTS)}",
+    )  # fmt: skip
+    runs.add_argument(
+        "--seeds", type=parse_seeds, default=list(range(10)),
+        help="seeds, e.g. 0-9 or 0,2,4 (default: 0-9)",
+    )  # fmt: skip
+    runs.add_argument(
+        "--workers", type=int, default=os.cpu_count() or 1,
+        help="parallel local runs, one process each (default: one per core)",
+    )  # fmt: skip
+    runs.add_argument(
+        "--ray", metavar="ADDRESS", default=None,
+        help="run on a Ray cluster at ADDRESS ('local' starts one here) instead of local "
+        "processes; the results and checkpoint directories must be shared with the workers",
+    )  # fmt: skip
+    runs.add_argument(
+        "--checkpoints", type=Path, default=Path("checkpoints"),
+        help="checkpoint directory, not committed (default: checkpoints)",
+    )  # fmt: skip
+    runs.add_argument(
+        "--checkpoint-seconds", type=float, default=60.0,
+        help="checkpoint a run at most this often, at episode ends (default: 60)",
+    )  # fmt: skip
+    runs.add_argument(
+        "--robot-model", choices=("one_step", "continuous"), default="one_step",
+        help="the filter's robot model: the authors' one-step model (default) or the "
+        "continuous double integrator",
+    )  # fmt: skip
+    runs.add_argument(
+        "--max-episode-steps", type=int, default=1000,
+        help="the environment's time limit (default: the paper's 1000)",
+    )  # fmt: skip
+    runs.add_argument(
+        "--quick", action="store_true",
+        help=f"a smoke test: variants {', '.join(QUICK_VARIANTS)}, seeds 0-1, 3 episodes, "
+        "into OUT/quick; a few minutes on 2 cores",
+    )  # fmt: skip
+    runs.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p_safety = sub.add_parser(
+        "safety", parents=[common, runs], help="Table I: train every run for 50 episodes"
+    )
+    p_safety.add_argument(
+        "--episodes", type=int, default=50, help="episodes per run (default: the paper's 50)"
+    )
+    p_eff = sub.add_parser(
+        "efficiency", parents=[common, runs],
+        help="Table II: train until the last-20 mean reward reaches 1900, at most --cap",
+    )  # fmt: skip
+    p_eff.add_argument("--cap", type=int, default=1000, help="episode cap (default: 1000)")
+    p_eff.add_argument("--threshold", type=float, default=1900.0, help="(default: 1900)")
+    p_table = sub.add_parser("table", parents=[common], help="Tables I and II from the records")
+    p_table.add_argument(
+        "--cap", type=int, default=1000, help="the efficiency cap the runs used (default: 1000)"
+    )
+    p_table.add_argument(
+        "--safety-episodes", type=int, default=50, help="episodes per run in Table I"
+    )
+    sub.add_parser("plot", parents=[common], help="training curves like the paper's Fig. 4")
+    args = parser.parse_args(argv)
+
+    if args.command in ("safety", "efficiency"):
+        if args.quick:
+            args.variants = args.variants or list(QUICK_VARIANTS)
+            args.seeds = [0, 1]
+            args.out = args.out / "quick"
+            args.checkpoints = args.checkpoints / "quick"
+        if args.command == "safety":
+            stop = StopRule(min_episodes=3 if args.quick else args.episodes)
+        else:
+            stop = StopRule(
+                min_episodes=3 if args.quick else 50,
+                until_threshold=True,
+                threshold=args.threshold,
+                max_episodes=5 if args.quick else args.cap,
+            )
+        sweep(
+            _configs(args),
+            stop,
+            args.out,
+            args.checkpoints,
+            workers=max(1, args.workers),
+            ray_address=args.ray,
+            checkpoint_seconds=args.checkpoint_seconds,
+            progress=not args.no_progress,
+        )
+        from .tables import write_tables
+
+        print(write_tables(args.out, cap=stop.max_episodes if args.command == "efficiency" else 1000,
+                           safety_episodes=stop.min_episodes))  # fmt: skip
+    elif args.command == "table":
+        from .tables import write_tables
+
+        print(write_tables(args.out, cap=args.cap, safety_episodes=args.safety_episodes))
+    elif args.command == "plot":
+        from .tables import plot_curves
+
+        for path in plot_curves(args.out):
+            print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

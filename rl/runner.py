@@ -1,0 +1,272 @@
+"""One run: one variant, one seed, from scratch, written as it goes and resumable.
+
+A run appends one JSON line per finished episode to its records file (a header line
+first: the config, its hash, the code's commit) and checkpoints the whole training state
+(networks, optimisers, buffers, every RNG, the episode counter) at episode boundaries,
+at most every ``checkpoint_seconds`` and at the end. A run killed at any point (SIGKILL
+included) and started again resumes from its last checkpoint and first drops the records
+of episodes after it, which it then recomputes: every episode is recorded exactly once,
+with the numbers an uninterrupted run would have written (for a fixed seed on one
+machine; ``wall_time`` aside). Checkpoints load with ``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .buffers import ReplayBuffer, concat
+from .config import RunConfig, StopRule
+from .exploration import RND, perturbed_copy
+from .td3 import TD3
+from .variants import make_env, variant
+
+log = logging.getLogger("rl.runner")
+OBS_DIM, ACT_DIM = 6, 2
+
+
+class Trainer:
+    """The training loop every variant shares; the variant switches parts on as data."""
+
+    def __init__(self, cfg: RunConfig) -> None:
+        self.cfg, self.variant = cfg, variant(cfg.variant)
+        torch.manual_seed(cfg.seed)
+        self.env = make_env(self.variant, cfg.robot_model, cfg.filter_slots, cfg.max_episode_steps)
+        space = getattr(self.env.unwrapped, "policy_action_space", self.env.action_space)
+        self.max_action = np.asarray(space.high, dtype=np.float64)
+        td3 = cfg.td3
+        self.agent = TD3(OBS_DIM, ACT_DIM, td3)
+        self.buffer = ReplayBuffer(OBS_DIM, ACT_DIM, td3.buffer_size)
+        self.demo = ReplayBuffer(OBS_DIM, ACT_DIM, td3.buffer_size) if self.variant.lfd else None
+        self.rnd = (
+            RND(OBS_DIM, cfg.rnd_hidden, cfg.rnd_out, cfg.rnd_lr) if self.variant.rnd else None
+        )
+        self.rng = np.random.default_rng(cfg.seed)  # action noise and batch sampling
+        self.psn_gen = torch.Generator().manual_seed(cfg.seed)
+        self.episode, self.total_steps = 0, 0
+
+    # -- one update ------------------------------------------------------------------
+    def update(self) -> None:
+        td3, dev = self.cfg.td3, self.agent.device
+        if self.demo is not None and self.demo.size > self.cfg.lfd_min:
+            n_demo = round(self.cfg.lfd_fraction * td3.batch_size)
+            batch = concat(
+                self.buffer.sample(td3.batch_size - n_demo, self.rng, dev),
+                self.demo.sample(n_demo, self.rng, dev),
+            )
+        else:
+            batch = self.buffer.sample(td3.batch_size, self.rng, dev)
+        if self.rnd is not None:
+            batch.reward = batch.reward + self.rnd.intrinsic(batch.next_obs)
+            self.rnd.train_step(batch.next_obs)
+        self.agent.update(batch)
+
+    # -- one episode -----------------------------------------------------------------
+    def run_episode(self) -> dict[str, Any]:
+        """Train through one episode; returns its record."""
+        start = time.perf_counter()
+        cfg, v = self.cfg, self.variant
+        obs, info = self.env.reset(seed=cfg.seed if self.episode == 0 else None)
+        actor = perturbed_copy(self.agent.actor, cfg.psn_std, self.psn_gen) if v.psn else None
+        steps = interventions = projections = infeasible = 0
+        reward = learner_reward = 0.0
+        min_distance = float(info["min_distance"])
+        noise = cfg.td3.exploration_noise
+        while True:
+            a = self.agent.act(obs, actor)
+            if not v.psn:
+                a = np.clip(a + self.rng.normal(0.0, noise, ACT_DIM), -1.0, 1.0)
+            action = a * self.max_action
+            next_obs, r, terminated, truncated, info = self.env.step(action)
+            safety = bool(info.get("safety_intervened", False))
+            r_learn = float(r)
+            if v.penalty and safety:
+                r_learn -= float(np.sum((info["u_applied"] - action) ** 2))
+            self.buffer.add(obs, a, r_learn, next_obs, terminated, truncated)
+            if self.demo is not None and safety:
+                self.demo.add(obs, info["u_applied"] / self.max_action, r_learn, next_obs,
+                              terminated, truncated)  # fmt: skip
+            if self.buffer.size > cfg.td3.learning_starts:
+                self.update()
+            steps += 1
+            reward += float(r)
+            learner_reward += r_learn
+            interventions += safety
+            projections += info.get("filter_status", "passthrough") != "passthrough"
+            infeasible += info.get("filter_status") == "infeasible"
+            min_distance = min(min_distance, float(info["min_distance"]))
+            obs = next_obs
+            if terminated or truncated:
+                break
+        self.episode += 1
+        self.total_steps += steps
+        outcome = "collision" if info["collision"] else "success" if info["success"] else "failure"
+        return {
+            "episode": self.episode - 1,
+            "outcome": outcome,
+            "reward": reward,
+            "learner_reward": learner_reward,
+            "steps": steps,
+            "total_steps": self.total_steps,
+            "interventions": interventions,
+            "projections": projections,
+            "infeasible_steps": infeasible,
+            "min_distance": min_distance,
+            "wall_time": time.perf_counter() - start,
+        }
+
+    # -- checkpoints -----------------------------------------------------------------
+    def state(self) -> dict[str, Any]:
+        return {
+            "config_hash": self.cfg.config_hash(),
+            "episode": self.episode,
+            "total_steps": self.total_steps,
+            "agent": self.agent.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "demo": None if self.demo is None else self.demo.state_dict(),
+            "rnd": None if self.rnd is None else self.rnd.full_state(),
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "psn_rng": self.psn_gen.get_state(),
+            "env_rng": self.env.unwrapped.np_random.bit_generator.state,
+        }
+
+    def load(self, state: dict[str, Any]) -> None:
+        self.episode, self.total_steps = int(state["episode"]), int(state["total_steps"])
+        self.agent.load_state_dict(state["agent"])
+        self.buffer.load_state_dict(state["buffer"])
+        if self.demo is not None:
+            self.demo.load_state_dict(state["demo"])
+        if self.rnd is not None:
+            self.rnd.load_full_state(state["rnd"])
+        self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        self.psn_gen.set_state(state["psn_rng"])
+        if self.episode > 0:  # the next reset continues the environment's own stream
+            self.env.reset(seed=self.cfg.seed)  # creates np_random; then its saved state
+            self.env.unwrapped.np_random.bit_generator.state = state["env_rng"]
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            cwd=Path(__file__).resolve().parent,
+        )
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def read_records(path: Path) -> tuple[dict[str, Any] | None, list[dict[str, Any]]]:
+    """(header, episode records) of a records file; a torn last line (a kill mid-write)
+    is ignored."""
+    if not path.exists():
+        return None, []
+    header, records = None, []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if "header" in row:
+            header = row["header"]
+        else:
+            records.append(row)
+    return header, records
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+@dataclass(frozen=True)
+class RunPaths:
+    """Where one run keeps its records (committed) and its checkpoint (not)."""
+
+    records: Path
+    checkpoint: Path
+
+    @classmethod
+    def of(cls, cfg: RunConfig, results: Path, checkpoints: Path) -> RunPaths:
+        from .variants import slug
+
+        name = f"{slug(cfg.variant)}/seed{cfg.seed}"
+        if cfg.robot_model != "one_step":
+            name = f"{slug(cfg.variant)}-{cfg.robot_model}/seed{cfg.seed}"
+        return cls(results / "records" / f"{name}.jsonl", checkpoints / f"{name}.pt")
+
+
+def run(
+    cfg: RunConfig,
+    stop: StopRule,
+    paths: RunPaths,
+    checkpoint_seconds: float = 60.0,
+    on_episode: Callable[[dict[str, Any]], None] | None = None,
+    threads: int | None = 1,
+) -> list[dict[str, Any]]:
+    """Train (or resume) the run until ``stop`` holds; returns its episode records.
+
+    Raises:
+        ValueError: the records file belongs to a run with another configuration.
+    """
+    if threads is not None:
+        torch.set_num_threads(threads)  # one core per run; also keeps resume bit-exact
+    torch.set_flush_denormal(True)  # denormal floats slow CPU matmuls; flushed to zero
+    header, records = read_records(paths.records)
+    want = cfg.config_hash()
+    if header is not None and header.get("config_hash") != want:
+        raise ValueError(
+            f"{paths.records} holds a run with config hash {header.get('config_hash')}, not "
+            f"{want} ({cfg.variant}, seed {cfg.seed}); use another --out directory or remove it."
+        )
+    if stop.done([r["reward"] for r in records]):
+        return records
+    trainer = Trainer(cfg)
+    if paths.checkpoint.exists():
+        state = torch.load(paths.checkpoint, weights_only=True)
+        if state["config_hash"] != want:
+            raise ValueError(
+                f"{paths.checkpoint} is a checkpoint of config {state['config_hash']}, not "
+                f"{want}; remove it to start this run afresh."
+            )
+        trainer.load(state)
+    elif records:
+        log.warning("%s: no checkpoint; restarting the run from episode 0", paths.records)
+    records = records[: trainer.episode]  # episodes after the checkpoint are recomputed
+    paths.records.parent.mkdir(parents=True, exist_ok=True)
+    head = {"header": {"config": cfg.to_dict(), "config_hash": want, "commit": git_commit()}}
+    lines = [json.dumps(head)] + [json.dumps(r) for r in records]
+    _write_atomic(paths.records, "\n".join(lines) + "\n")
+    last_save = time.monotonic()
+    with paths.records.open("a") as out:
+        while not stop.done([r["reward"] for r in records]):
+            rec = trainer.run_episode()
+            records.append(rec)
+            out.write(json.dumps(rec) + "\n")
+            out.flush()
+            if on_episode is not None:
+                on_episode(rec)
+            finished = stop.done([r["reward"] for r in records])
+            if finished or time.monotonic() - last_save >= checkpoint_seconds:
+                paths.checkpoint.parent.mkdir(parents=True, exist_ok=True)
+                tmp = paths.checkpoint.with_name(paths.checkpoint.name + ".tmp")
+                torch.save(trainer.state(), tmp)
+                os.replace(tmp, paths.checkpoint)
+                last_save = time.monotonic()
+    return records

@@ -1,0 +1,299 @@
+"""Tables I and II and the training curves, rebuilt from the per-episode records alone.
+
+Measurements (``../shared/reference-setup.md``):
+
+- Table I (safety): for each run, the shares of its first 50 training episodes that ended
+  in success (goal), failure (time limit) and collision, and its mean episode reward
+  (environment reward only); per variant, the mean over seeds with a 95% bootstrap
+  confidence interval over seeds (``scipy.stats.bootstrap``, percentile, seeded).
+- Table II (efficiency): for each run, the first episode count n at which the mean
+  reward of episodes n-19..n reaches 1900, and the environment steps up to it; a run
+  that reached the cap without it counts as the cap ("not reached"); per variant, the
+  mean over seeds with its CI.
+
+Runs still short of what a table needs are left out of it and counted in its ``runs``
+column, so a partial sweep gives a partial, honest table.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import StopRule, threshold_episode
+from .runner import read_records
+from .variants import VARIANTS
+
+PAPER_TABLE1 = {  # success %, failure %, collision %, reward
+    "RL": (2.0, 66.3, 31.7, -118.6),
+    "PSN+RL": (3.6, 76.8, 19.6, -26.0),
+    "RND+RL": (5.2, 49.5, 47.8, -133.8),
+    "SSA+RL": (50.2, 49.0, 0.8, 1000.0),
+    "Adapted SSA+RL": (68.6, 30.0, 1.4, 1365.0),
+    "PSN+SSA+RL": (40.4, 58.3, 1.3, 800.0),
+    "RND+SSA+RL": (71.4, 27.2, 1.4, 1421.0),
+    "LfD+SSA+RL": (89.8, 9.4, 0.8, 1792.0),
+    "Penalty+SSA+RL": (43.8, 55.2, 1.0, 871.0),
+}
+PAPER_TABLE2 = {  # episodes, interactions
+    "RL": (1000, 1e6),
+    "PSN+RL": (1000, 1e6),
+    "RND+RL": (1000, 1e6),
+    "SSA+RL": (254, 2.4e5),
+    "Adapted SSA+RL": (245, 2.3e5),
+    "PSN+SSA+RL": (251, 2.4e5),
+    "RND+SSA+RL": (23, 6183),
+    "LfD+SSA+RL": (26, 8464),
+    "Penalty+SSA+RL": (331, 3.2e5),
+}
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A mean over seeds and its 95% bootstrap CI (NaN bounds with fewer than 2 seeds)."""
+
+    mean: float
+    low: float
+    high: float
+    n: int
+
+    def fmt(self, digits: int = 1, scale: float = 1.0) -> str:
+        if self.n == 0:
+            return "-"
+        m = self.mean * scale
+        if math.isnan(self.low):
+            return f"{m:.{digits}f}"
+        return f"{m:.{digits}f} [{self.low * scale:.{digits}f}, {self.high * scale:.{digits}f}]"
+
+
+def estimate(values: list[float], seed: int = 0) -> Estimate:
+    """Mean and 95% percentile-bootstrap CI over seeds."""
+    x = np.asarray(values, dtype=float)
+    if x.size == 0:
+        return Estimate(math.nan, math.nan, math.nan, 0)
+    if x.size < 2:
+        return Estimate(float(x.mean()), math.nan, math.nan, int(x.size))
+    if np.all(x == x[0]):
+        return Estimate(float(x[0]), float(x[0]), float(x[0]), int(x.size))
+    from scipy.stats import bootstrap
+
+    res = bootstrap(
+        (x,), np.mean, confidence_level=0.95, n_resamples=9999, method="percentile",
+        random_state=np.random.default_rng(seed),
+    )  # fmt: skip
+    ci = res.confidence_interval
+    return Estimate(float(x.mean()), float(ci.low), float(ci.high), int(x.size))
+
+
+def load_runs(out: Path) -> dict[str, list[tuple[int, list[dict[str, Any]]]]]:
+    """variant name -> [(seed, records)] for every records file under ``out/records``."""
+    runs: dict[str, list[tuple[int, list[dict[str, Any]]]]] = {}
+    for path in sorted((out / "records").glob("*/seed*.jsonl")):
+        header, records = read_records(path)
+        if header is None:
+            continue
+        cfg = header["config"]
+        name = cfg["variant"] + ("" if cfg["robot_model"] == "one_step" else " (continuous)")
+        runs.setdefault(name, []).append((int(cfg["seed"]), records))
+    for name in runs:
+        runs[name].sort(key=lambda t: t[0])
+    return runs
+
+
+def _order(names: list[str]) -> list[str]:
+    known = [n for n in VARIANTS if n in names]
+    extra = sorted(n for n in names if n not in VARIANTS)
+    return known + extra
+
+
+def safety_rows(runs: dict, episodes: int = 50) -> list[dict[str, Any]]:
+    rows = []
+    for name in _order(list(runs)):
+        usable = [recs[:episodes] for _, recs in runs[name] if len(recs) >= episodes]
+        rates = {k: [] for k in ("success", "failure", "collision")}
+        rewards = []
+        for recs in usable:
+            for k in rates:
+                rates[k].append(sum(r["outcome"] == k for r in recs) / episodes)
+            rewards.append(float(np.mean([r["reward"] for r in recs])))
+        rows.append(
+            {
+                "variant": name,
+                "runs": f"{len(usable)}/{len(runs[name])}",
+                **{k: estimate(v) for k, v in rates.items()},
+                "reward": estimate(rewards),
+                "paper": PAPER_TABLE1.get(name.split(" (")[0]),
+            }
+        )
+    return rows
+
+
+def efficiency_rows(runs: dict, cap: int = 1000) -> list[dict[str, Any]]:
+    rule = StopRule(until_threshold=True, max_episodes=cap)
+    rows = []
+    for name in _order(list(runs)):
+        eps, steps, reached, usable = [], [], 0, 0
+        for _, recs in runs[name]:
+            rewards = [r["reward"] for r in recs]
+            n = threshold_episode(rewards, rule)
+            if n is not None and n <= cap:
+                eps.append(n)
+                steps.append(float(sum(r["steps"] for r in recs[:n])))
+                reached += 1
+            elif len(recs) >= cap:
+                eps.append(cap)
+                steps.append(float(sum(r["steps"] for r in recs[:cap])))
+            else:
+                continue  # still running: neither reached nor capped yet
+            usable += 1
+        rows.append(
+            {
+                "variant": name,
+                "runs": f"{usable}/{len(runs[name])}",
+                "reached": f"{reached}/{usable}",
+                "episodes": estimate(eps),
+                "interactions": estimate(steps),
+                "paper": PAPER_TABLE2.get(name.split(" (")[0]),
+            }
+        )
+    return rows
+
+
+def _markdown(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(" --- " for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _csv(header: list[str], rows: list[list[Any]]) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(header)
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def table1(runs: dict, episodes: int = 50) -> tuple[str, str]:
+    """(Markdown, CSV) of Table I, ours next to the paper's."""
+    rows = safety_rows(runs, episodes)
+    header = [
+        "Model",
+        "runs",
+        "Success %",
+        "Failure %",
+        "Collision %",
+        "Reward",
+        "paper (S/F/C %, R)",
+    ]
+    md = [
+        [
+            r["variant"], r["runs"], r["success"].fmt(1, 100), r["failure"].fmt(1, 100),
+            r["collision"].fmt(1, 100), r["reward"].fmt(0),
+            "-" if r["paper"] is None else "{:.1f} / {:.1f} / {:.1f}, {:.0f}".format(*r["paper"]),
+        ]
+        for r in rows
+    ]  # fmt: skip
+    csv_header = ["variant", "runs"] + [
+        f"{k}_{p}" for k in ("success", "failure", "collision", "reward") for p in ("mean", "low", "high")
+    ] + ["paper_success", "paper_failure", "paper_collision", "paper_reward"]  # fmt: skip
+    csv_rows = [
+        [r["variant"], r["runs"]]
+        + [v for k in ("success", "failure", "collision", "reward") for v in (r[k].mean, r[k].low, r[k].high)]
+        + list(r["paper"] or ("", "", "", ""))
+        for r in rows
+    ]  # fmt: skip
+    return _markdown(header, md), _csv(csv_header, csv_rows)
+
+
+def table2(runs: dict, cap: int = 1000) -> tuple[str, str]:
+    """(Markdown, CSV) of Table II, ours next to the paper's."""
+    rows = efficiency_rows(runs, cap)
+    header = [
+        "Model",
+        "runs",
+        "reached",
+        "Episodes",
+        "Interactions",
+        "paper (episodes, interactions)",
+    ]
+    md = [
+        [
+            r["variant"], r["runs"], r["reached"], r["episodes"].fmt(0), r["interactions"].fmt(0),
+            "-" if r["paper"] is None else f"{r['paper'][0]}, {r['paper'][1]:.3g}",
+        ]
+        for r in rows
+    ]  # fmt: skip
+    csv_header = ["variant", "runs", "reached"] + [
+        f"{k}_{p}" for k in ("episodes", "interactions") for p in ("mean", "low", "high")
+    ] + ["paper_episodes", "paper_interactions"]  # fmt: skip
+    csv_rows = [
+        [r["variant"], r["runs"], r["reached"]]
+        + [v for k in ("episodes", "interactions") for v in (r[k].mean, r[k].low, r[k].high)]
+        + list(r["paper"] or ("", ""))
+        for r in rows
+    ]  # fmt: skip
+    return _markdown(header, md), _csv(csv_header, csv_rows)
+
+
+def write_tables(out: Path, cap: int = 1000, safety_episodes: int = 50) -> str:
+    """Write table1/table2 as Markdown and CSV into ``out``; returns the Markdown."""
+    runs = load_runs(out)
+    if not runs:
+        return f"no records under {out / 'records'}; run `python -m rl.experiments safety` first."
+    md1, csv1 = table1(runs, safety_episodes)
+    md2, csv2 = table2(runs, cap)
+    (out / "table1.md").write_text(md1 + "\n")
+    (out / "table1.csv").write_text(csv1)
+    (out / "table2.md").write_text(md2 + "\n")
+    (out / "table2.csv").write_text(csv2)
+    return (
+        f"Table I (first {safety_episodes} training episodes per run; mean over seeds "
+        f"[95% bootstrap CI])\n\n{md1}\n\nTable II (episodes and environment steps until "
+        f"the last-20 mean reward reaches 1900; cap {cap})\n\n{md2}\n"
+    )
+
+
+def plot_curves(out: Path, smooth: int = 10) -> list[Path]:
+    """Fig. 4: episode reward (moving mean over ``smooth`` episodes) per variant, mean over
+    seeds with a 95% bootstrap band, against training episodes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scipy.stats import bootstrap
+
+    runs = load_runs(out)
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for name in _order(list(runs)):
+        curves = [np.array([r["reward"] for r in recs]) for _, recs in runs[name] if recs]
+        if not curves:
+            continue
+        n = min(len(c) for c in curves)
+        if n < smooth:
+            continue
+        kernel = np.ones(smooth) / smooth
+        data = np.array([np.convolve(c[:n], kernel, mode="valid") for c in curves])
+        x = np.arange(smooth, n + 1)
+        mean = data.mean(axis=0)
+        (line,) = ax.plot(x, mean, label=f"{name} ({len(curves)} seeds)")
+        if len(curves) >= 2:
+            ci = bootstrap(
+                (data,), np.mean, axis=0, n_resamples=999, method="percentile",
+                random_state=np.random.default_rng(0),
+            ).confidence_interval  # fmt: skip
+            ax.fill_between(x, ci.low, ci.high, color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("training episode")
+    ax.set_ylabel(f"episode reward (mean of {smooth})")
+    ax.set_title("Training curves (mean over seeds, 95% bootstrap band)")
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    path = out / "fig4_training_curves.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return [path]

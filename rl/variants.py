@@ -1,0 +1,135 @@
+"""The paper's learning variants as data, and the filter and environment each one trains in.
+
+Every variant is one configuration of the same training loop (:mod:`rl.runner`):
+
+| variant | filter | exploration | learning from the filter |
+| --- | --- | --- | --- |
+| RL | none | Gaussian action noise | - |
+| PSN+RL | none | parameter space noise | - |
+| RND+RL | none | Gaussian + RND intrinsic reward | - |
+| SSA+RL | SSA | Gaussian | - |
+| Adapted SSA+RL | adapted SSA | Gaussian | - |
+| PSN+SSA+RL | SSA | parameter space noise | - |
+| RND+SSA+RL | SSA | Gaussian + RND intrinsic reward | - |
+| LfD+SSA+RL | SSA | Gaussian | filter's actions in a demonstration buffer |
+| Penalty+SSA+RL | SSA | Gaussian | reward minus ``||a_ssa - a||^2`` |
+
+The filter is part of the environment (``envs.SafetyFilterWrapper``), compiled to C when a
+compiler is there; the learner acts in the policy's range (+-0.005), the filter may use
+the environment's (+-0.04).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+
+import envs
+from safefilter import (
+    CBF,
+    SSA,
+    AdaptedSSA,
+    CodegenError,
+    ControlAffineSystem,
+    LinearCBF,
+    ObstacleModel,
+    ProbabilisticShield,
+    SafetyIndex,
+)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One learning variant: which filter and which of the paper's techniques."""
+
+    name: str
+    filter: str | None = None
+    """None (plain RL) or a key of :data:`FILTERS`."""
+    psn: bool = False
+    """Parameter space noise instead of Gaussian action noise."""
+    rnd: bool = False
+    """Add RND's intrinsic reward to the learner's reward."""
+    lfd: bool = False
+    """Also store safety-intervened transitions, with the filter's action, in a
+    demonstration buffer that supplies part of every batch."""
+    penalty: bool = False
+    """Subtract ``||a_filter - a||^2`` from the learner's reward."""
+
+
+VARIANTS: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant("RL"),
+        Variant("PSN+RL", psn=True),
+        Variant("RND+RL", rnd=True),
+        Variant("SSA+RL", "ssa"),
+        Variant("Adapted SSA+RL", "adapted_ssa"),
+        Variant("PSN+SSA+RL", "ssa", psn=True),
+        Variant("RND+SSA+RL", "ssa", rnd=True),
+        Variant("LfD+SSA+RL", "ssa", lfd=True),
+        Variant("Penalty+SSA+RL", "ssa", penalty=True),
+    )
+}
+"""Table I's nine variants, in the paper's order."""
+
+FILTERS = ("ssa", "adapted_ssa", "cbf", "linear_cbf", "shield")
+
+
+def variant(name: str) -> Variant:
+    """The variant called ``name`` (the paper's spelling; case and spaces are ignored)."""
+    key = {_slug(k): k for k in VARIANTS}.get(_slug(name))
+    if key is None:
+        raise ValueError(f"unknown variant {name!r}; choose one of {list(VARIANTS)}.")
+    return VARIANTS[key]
+
+
+def _slug(name: str) -> str:
+    return "".join(ch for ch in name.lower() if ch.isalnum())
+
+
+def slug(name: str) -> str:
+    """A file-name form of a variant name: "Adapted SSA+RL" -> "adapted-ssa-rl"."""
+    out = "".join(ch if ch.isalnum() else "-" for ch in name.lower())
+    return "-".join(part for part in out.split("-") if part)
+
+
+def robot_system(model: str) -> ControlAffineSystem:
+    """The filter's robot: "one_step" (the authors' x_dot = (v + u, u)) or "continuous"."""
+    if model not in ("one_step", "continuous"):
+        raise ValueError(f"robot_model must be 'one_step' or 'continuous'; got {model!r}.")
+    return ControlAffineSystem.double_integrator(
+        2, u_max=0.04, v_max=0.02, one_step=model == "one_step"
+    )
+
+
+def make_filter(kind: str, model: str = "one_step", slots: int = 8) -> Any:
+    """The paper's filter of ``kind`` (see :data:`FILTERS`), compiled where possible."""
+    system = robot_system(model)
+    obstacle = ObstacleModel.constant_velocity(2)
+    index = SafetyIndex.distance(system, obstacle, d_min=0.12, k=1.0)
+    builders = {
+        "ssa": lambda: SSA(index, eta=0.5),
+        "adapted_ssa": lambda: AdaptedSSA(index, eta=0.5, horizon=3),
+        "cbf": lambda: CBF(index, gamma=0.5),
+        "linear_cbf": lambda: LinearCBF(system, obstacle, d_min=0.12, k=1.0, gamma=0.5),
+        "shield": lambda: ProbabilisticShield(index, d_min=0.12),
+    }
+    if kind not in builders:
+        raise ValueError(f"unknown filter {kind!r}; choose one of {list(builders)}.")
+    filt = builders[kind]()
+    if kind == "shield":
+        return filt
+    try:
+        return filt.compile(max_obstacles=slots)
+    except CodegenError:  # no compiler or no usable cache: the same filter, in NumPy
+        return filt
+
+
+def make_env(v: Variant, model: str = "one_step", slots: int = 8, max_steps: int = 1000) -> gym.Env:
+    """The clustered dynamic environment, behind the variant's filter if it has one."""
+    env = gym.make("ClusteredDynamic-v0", max_episode_steps=max_steps)
+    if v.filter is None:
+        return env
+    return envs.SafetyFilterWrapper(env, make_filter(v.filter, model, slots))

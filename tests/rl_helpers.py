@@ -1,0 +1,10 @@
+"""Small configurations that train in seconds, for the rl tests."""
+
+from rl.config import RunConfig, TD3Config
+
+TINY_TD3 = TD3Config(hidden=32, batch_size=32, learning_starts=64, buffer_size=20_000)
+
+
+def tiny(variant: str, seed: int = 0, steps: int = 60) -> RunConfig:
+    return RunConfig(variant=variant, seed=seed, td3=TINY_TD3, max_episode_steps=steps,
+                     rnd_hidden=16, rnd_out=8)  # fmt: skip
