@@ -132,7 +132,10 @@ def _submit_ray(todo, stop, address, checkpoint_seconds):  # type: ignore[no-unt
             "error: --ray needs Ray: pip install -e '.[ray]' (or pip install ray)."
         ) from None
     if not ray.is_initialized():
-        ray.init(address=None if address == "local" else address, log_to_driver=False)
+        if address == "local":  # a throwaway instance on this machine
+            ray.init(include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
     remote = ray.remote(num_cpus=1)(_one)
     return [remote.remote(c, stop, p, checkpoint_seconds) for c, p in todo]
 
@@ -183,50 +186,69 @@ def main(argv: list[str] | None = None) -> None:
     sub = parser.add_subparsers(dest="command", required=True)
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument(
-        "--out", type=Path, default=Path("results"),
+        "--out",
+        type=Path,
+        default=Path("results"),
         help="results directory: records under OUT/records, tables and plots in OUT "
         "(default: results)",
-    )  # fmt: skip
+    )
     runs = argparse.ArgumentParser(add_help=False)
     runs.add_argument(
-        "--variants", nargs="+", metavar="NAME",
+        "--variants",
+        nargs="+",
+        metavar="NAME",
         help=f"variants to run (default: all nine): {', '.join(VARIANTS)}",
-    )  # fmt: skip
+    )
     runs.add_argument(
-        "--seeds", type=parse_seeds, default=list(range(10)),
+        "--seeds",
+        type=parse_seeds,
+        default=list(range(10)),
         help="seeds, e.g. 0-9 or 0,2,4 (default: 0-9)",
-    )  # fmt: skip
+    )
     runs.add_argument(
-        "--workers", type=int, default=os.cpu_count() or 1,
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
         help="parallel local runs, one process each (default: one per core)",
-    )  # fmt: skip
+    )
     runs.add_argument(
-        "--ray", metavar="ADDRESS", default=None,
+        "--ray",
+        metavar="ADDRESS",
+        default=None,
         help="run on a Ray cluster at ADDRESS ('local' starts one here) instead of local "
         "processes; the results and checkpoint directories must be shared with the workers",
-    )  # fmt: skip
+    )
     runs.add_argument(
-        "--checkpoints", type=Path, default=Path("checkpoints"),
+        "--checkpoints",
+        type=Path,
+        default=Path("checkpoints"),
         help="checkpoint directory, not committed (default: checkpoints)",
-    )  # fmt: skip
+    )
     runs.add_argument(
-        "--checkpoint-seconds", type=float, default=60.0,
+        "--checkpoint-seconds",
+        type=float,
+        default=60.0,
         help="checkpoint a run at most this often, at episode ends (default: 60)",
-    )  # fmt: skip
+    )
     runs.add_argument(
-        "--robot-model", choices=("one_step", "continuous"), default="one_step",
+        "--robot-model",
+        choices=("one_step", "continuous"),
+        default="one_step",
         help="the filter's robot model: the authors' one-step model (default) or the "
         "continuous double integrator",
-    )  # fmt: skip
+    )
     runs.add_argument(
-        "--max-episode-steps", type=int, default=1000,
+        "--max-episode-steps",
+        type=int,
+        default=1000,
         help="the environment's time limit (default: the paper's 1000)",
-    )  # fmt: skip
+    )
     runs.add_argument(
-        "--quick", action="store_true",
+        "--quick",
+        action="store_true",
         help=f"a smoke test: variants {', '.join(QUICK_VARIANTS)}, seeds 0-1, 3 episodes, "
         "into OUT/quick; a few minutes on 2 cores",
-    )  # fmt: skip
+    )
     runs.add_argument("--no-progress", action="store_true", help="no progress bar")
     p_safety = sub.add_parser(
         "safety", parents=[common, runs], help="Table I: train every run for 50 episodes"
@@ -235,9 +257,10 @@ def main(argv: list[str] | None = None) -> None:
         "--episodes", type=int, default=50, help="episodes per run (default: the paper's 50)"
     )
     p_eff = sub.add_parser(
-        "efficiency", parents=[common, runs],
+        "efficiency",
+        parents=[common, runs],
         help="Table II: train until the last-20 mean reward reaches 1900, at most --cap",
-    )  # fmt: skip
+    )
     p_eff.add_argument("--cap", type=int, default=1000, help="episode cap (default: 1000)")
     p_eff.add_argument("--threshold", type=float, default=1900.0, help="(default: 1900)")
     p_table = sub.add_parser("table", parents=[common], help="Tables I and II from the records")
@@ -277,8 +300,13 @@ def main(argv: list[str] | None = None) -> None:
         )
         from .tables import write_tables
 
-        print(write_tables(args.out, cap=stop.max_episodes if args.command == "efficiency" else 1000,
-                           safety_episodes=stop.min_episodes))  # fmt: skip
+        print(
+            write_tables(
+                args.out,
+                cap=stop.max_episodes if args.command == "efficiency" else 1000,
+                safety_episodes=stop.min_episodes,
+            )
+        )
     elif args.command == "table":
         from .tables import write_tables
 

@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, SupportsFloat
 
 import numpy as np
 import torch
@@ -35,6 +35,17 @@ log = logging.getLogger("rl.runner")
 OBS_DIM, ACT_DIM = 6, 2
 
 
+def learner_reward(
+    reward: SupportsFloat, action: np.ndarray, info: dict[str, Any], penalty: bool
+) -> float:
+    """The reward the learner sees: Penalty+SSA+RL subtracts ``||a_filter - a||^2`` on
+    steps where the filter intervened for safety (elsewhere a_filter = a, as in the
+    authors' filter, which acts only when some phi > 0)."""
+    if penalty and info.get("safety_intervened", False):
+        return float(reward) - float(np.sum((info["u_applied"] - action) ** 2))
+    return float(reward)
+
+
 class Trainer:
     """The training loop every variant shares; the variant switches parts on as data."""
 
@@ -43,7 +54,7 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.env = make_env(self.variant, cfg.robot_model, cfg.filter_slots, cfg.max_episode_steps)
         space = getattr(self.env.unwrapped, "policy_action_space", self.env.action_space)
-        self.max_action = np.asarray(space.high, dtype=np.float64)
+        self.max_action = np.asarray(space.high, dtype=np.float64)  # type: ignore[union-attr]
         td3 = cfg.td3
         self.agent = TD3(OBS_DIM, ACT_DIM, td3)
         self.buffer = ReplayBuffer(OBS_DIM, ACT_DIM, td3.buffer_size)
@@ -79,7 +90,7 @@ class Trainer:
         obs, info = self.env.reset(seed=cfg.seed if self.episode == 0 else None)
         actor = perturbed_copy(self.agent.actor, cfg.psn_std, self.psn_gen) if v.psn else None
         steps = interventions = projections = infeasible = 0
-        reward = learner_reward = 0.0
+        reward = learned = 0.0
         min_distance = float(info["min_distance"])
         noise = cfg.td3.exploration_noise
         while True:
@@ -89,18 +100,22 @@ class Trainer:
             action = a * self.max_action
             next_obs, r, terminated, truncated, info = self.env.step(action)
             safety = bool(info.get("safety_intervened", False))
-            r_learn = float(r)
-            if v.penalty and safety:
-                r_learn -= float(np.sum((info["u_applied"] - action) ** 2))
+            r_learn = learner_reward(r, action, info, v.penalty)
             self.buffer.add(obs, a, r_learn, next_obs, terminated, truncated)
             if self.demo is not None and safety:
-                self.demo.add(obs, info["u_applied"] / self.max_action, r_learn, next_obs,
-                              terminated, truncated)  # fmt: skip
+                self.demo.add(
+                    obs,
+                    info["u_applied"] / self.max_action,
+                    r_learn,
+                    next_obs,
+                    terminated,
+                    truncated,
+                )
             if self.buffer.size > cfg.td3.learning_starts:
                 self.update()
             steps += 1
             reward += float(r)
-            learner_reward += r_learn
+            learned += r_learn
             interventions += safety
             projections += info.get("filter_status", "passthrough") != "passthrough"
             infeasible += info.get("filter_status") == "infeasible"
@@ -115,7 +130,7 @@ class Trainer:
             "episode": self.episode - 1,
             "outcome": outcome,
             "reward": reward,
-            "learner_reward": learner_reward,
+            "learner_reward": learned,
             "steps": steps,
             "total_steps": self.total_steps,
             "interventions": interventions,

@@ -84,9 +84,13 @@ def estimate(values: list[float], seed: int = 0) -> Estimate:
     from scipy.stats import bootstrap
 
     res = bootstrap(
-        (x,), np.mean, confidence_level=0.95, n_resamples=9999, method="percentile",
+        (x,),
+        np.mean,
+        confidence_level=0.95,
+        n_resamples=9999,
+        method="percentile",
         random_state=np.random.default_rng(seed),
-    )  # fmt: skip
+    )
     ci = res.confidence_interval
     return Estimate(float(x.mean()), float(ci.low), float(ci.high), int(x.size))
 
@@ -116,7 +120,7 @@ def safety_rows(runs: dict, episodes: int = 50) -> list[dict[str, Any]]:
     rows = []
     for name in _order(list(runs)):
         usable = [recs[:episodes] for _, recs in runs[name] if len(recs) >= episodes]
-        rates = {k: [] for k in ("success", "failure", "collision")}
+        rates: dict[str, list[float]] = {k: [] for k in ("success", "failure", "collision")}
         rewards = []
         for recs in usable:
             for k in rates:
@@ -138,7 +142,9 @@ def efficiency_rows(runs: dict, cap: int = 1000) -> list[dict[str, Any]]:
     rule = StopRule(until_threshold=True, max_episodes=cap)
     rows = []
     for name in _order(list(runs)):
-        eps, steps, reached, usable = [], [], 0, 0
+        eps: list[float] = []
+        steps: list[float] = []
+        reached = usable = 0
         for _, recs in runs[name]:
             rewards = [r["reward"] for r in recs]
             n = threshold_episode(rewards, rule)
@@ -193,21 +199,35 @@ def table1(runs: dict, episodes: int = 50) -> tuple[str, str]:
     ]
     md = [
         [
-            r["variant"], r["runs"], r["success"].fmt(1, 100), r["failure"].fmt(1, 100),
-            r["collision"].fmt(1, 100), r["reward"].fmt(0),
+            r["variant"],
+            r["runs"],
+            r["success"].fmt(1, 100),
+            r["failure"].fmt(1, 100),
+            r["collision"].fmt(1, 100),
+            r["reward"].fmt(0),
             "-" if r["paper"] is None else "{:.1f} / {:.1f} / {:.1f}, {:.0f}".format(*r["paper"]),
         ]
         for r in rows
-    ]  # fmt: skip
-    csv_header = ["variant", "runs"] + [
-        f"{k}_{p}" for k in ("success", "failure", "collision", "reward") for p in ("mean", "low", "high")
-    ] + ["paper_success", "paper_failure", "paper_collision", "paper_reward"]  # fmt: skip
+    ]
+    csv_header = (
+        ["variant", "runs"]
+        + [
+            f"{k}_{p}"
+            for k in ("success", "failure", "collision", "reward")
+            for p in ("mean", "low", "high")
+        ]
+        + ["paper_success", "paper_failure", "paper_collision", "paper_reward"]
+    )
     csv_rows = [
         [r["variant"], r["runs"]]
-        + [v for k in ("success", "failure", "collision", "reward") for v in (r[k].mean, r[k].low, r[k].high)]
+        + [
+            v
+            for k in ("success", "failure", "collision", "reward")
+            for v in (r[k].mean, r[k].low, r[k].high)
+        ]
         + list(r["paper"] or ("", "", "", ""))
         for r in rows
-    ]  # fmt: skip
+    ]
     return _markdown(header, md), _csv(csv_header, csv_rows)
 
 
@@ -224,20 +244,26 @@ def table2(runs: dict, cap: int = 1000) -> tuple[str, str]:
     ]
     md = [
         [
-            r["variant"], r["runs"], r["reached"], r["episodes"].fmt(0), r["interactions"].fmt(0),
+            r["variant"],
+            r["runs"],
+            r["reached"],
+            r["episodes"].fmt(0),
+            r["interactions"].fmt(0),
             "-" if r["paper"] is None else f"{r['paper'][0]}, {r['paper'][1]:.3g}",
         ]
         for r in rows
-    ]  # fmt: skip
-    csv_header = ["variant", "runs", "reached"] + [
-        f"{k}_{p}" for k in ("episodes", "interactions") for p in ("mean", "low", "high")
-    ] + ["paper_episodes", "paper_interactions"]  # fmt: skip
+    ]
+    csv_header = (
+        ["variant", "runs", "reached"]
+        + [f"{k}_{p}" for k in ("episodes", "interactions") for p in ("mean", "low", "high")]
+        + ["paper_episodes", "paper_interactions"]
+    )
     csv_rows = [
         [r["variant"], r["runs"], r["reached"]]
         + [v for k in ("episodes", "interactions") for v in (r[k].mean, r[k].low, r[k].high)]
         + list(r["paper"] or ("", ""))
         for r in rows
-    ]  # fmt: skip
+    ]
     return _markdown(header, md), _csv(csv_header, csv_rows)
 
 
@@ -284,9 +310,13 @@ def plot_curves(out: Path, smooth: int = 10) -> list[Path]:
         (line,) = ax.plot(x, mean, label=f"{name} ({len(curves)} seeds)")
         if len(curves) >= 2:
             ci = bootstrap(
-                (data,), np.mean, axis=0, n_resamples=999, method="percentile",
+                (data,),
+                np.mean,
+                axis=0,
+                n_resamples=999,
+                method="percentile",
                 random_state=np.random.default_rng(0),
-            ).confidence_interval  # fmt: skip
+            ).confidence_interval
             ax.fill_between(x, ci.low, ci.high, color=line.get_color(), alpha=0.2)
     ax.set_xlabel("training episode")
     ax.set_ylabel(f"episode reward (mean of {smooth})")

@@ -78,8 +78,14 @@ class TD3:
         self.critic_target = copy.deepcopy(self.critic)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, fused=True)
         self.updates = 0
-        self._online_params = [*self.critic.parameters(), *self.actor.parameters()]
-        self._target_params = [*self.critic_target.parameters(), *self.actor_target.parameters()]
+        self._online_params: list[torch.Tensor] = [
+            *self.critic.parameters(),
+            *self.actor.parameters(),
+        ]
+        self._target_params: list[torch.Tensor] = [
+            *self.critic_target.parameters(),
+            *self.actor_target.parameters(),
+        ]
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, actor: nn.Module | None = None) -> np.ndarray:
@@ -87,18 +93,25 @@ class TD3:
         x = torch.as_tensor(obs, dtype=torch.float32, device=self.device).reshape(1, -1)
         return (actor or self.actor)(x)[0].cpu().numpy().astype(np.float64)
 
+    @torch.no_grad()
+    def td_target(self, b: Batch) -> torch.Tensor:
+        """r + gamma (1 - terminated) min(Q1', Q2')(s', smoothed pi'(s')).
+
+        Only ``terminated`` (a collision, the goal) stops the bootstrap; a transition cut
+        by the time limit is stored with terminated = 0 and bootstraps like any other.
+        """
+        cfg = self.cfg
+        # Target policy smoothing: clipped noise on the target actor's action
+        noise = (torch.randn_like(b.act) * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
+        next_act = (self.actor_target(b.next_obs) + noise).clamp(-1.0, 1.0)
+        # Clipped double Q: the smaller of the two target critics
+        q1_t, q2_t = self.critic_target(b.next_obs, next_act)
+        return b.reward + cfg.discount * (1.0 - b.terminated) * torch.min(q1_t, q2_t)
+
     def update(self, b: Batch) -> dict[str, float]:
         cfg = self.cfg
         self.updates += 1
-        with torch.no_grad():
-            # Target policy smoothing: clipped noise on the target actor's action
-            noise = (torch.randn_like(b.act) * cfg.policy_noise).clamp(
-                -cfg.noise_clip, cfg.noise_clip
-            )
-            next_act = (self.actor_target(b.next_obs) + noise).clamp(-1.0, 1.0)
-            # Clipped double Q: the smaller target, no bootstrap past a terminal state
-            q1_t, q2_t = self.critic_target(b.next_obs, next_act)
-            target = b.reward + cfg.discount * (1.0 - b.terminated) * torch.min(q1_t, q2_t)
+        target = self.td_target(b)
         # Critic regression on both heads
         q1, q2 = self.critic(b.obs, b.act)
         critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
@@ -108,10 +121,12 @@ class TD3:
         info = {"critic_loss": critic_loss.item()}
         # Delayed policy updates, then Polyak averaging of both targets
         if self.updates % cfg.policy_delay == 0:
+            self.critic.requires_grad_(False)  # the actor's step needs no critic gradient
             actor_loss = -self.critic.q1(b.obs, self.actor(b.obs)).mean()
             self.actor_opt.zero_grad()
             actor_loss.backward()
             self.actor_opt.step()
+            self.critic.requires_grad_(True)
             with torch.no_grad():  # target <- (1 - tau) target + tau online, all at once
                 torch._foreach_lerp_(self._target_params, self._online_params, cfg.tau)
             info["actor_loss"] = actor_loss.item()

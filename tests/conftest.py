@@ -7,6 +7,13 @@ import numpy as np
 import pytest
 
 import verify.strategies  # noqa: F401  (registers and loads the hypothesis profiles)
+
+try:  # the rl tests' networks are small: one thread is faster than two fighting
+    import torch
+
+    torch.set_num_threads(1)
+except ImportError:  # pragma: no cover - torch is in the dev install
+    pass
 from safefilter import ControlAffineSystem, ObstacleModel, SafetyIndex
 
 

@@ -6,5 +6,6 @@ TINY_TD3 = TD3Config(hidden=32, batch_size=32, learning_starts=64, buffer_size=2
 
 
 def tiny(variant: str, seed: int = 0, steps: int = 60) -> RunConfig:
-    return RunConfig(variant=variant, seed=seed, td3=TINY_TD3, max_episode_steps=steps,
-                     rnd_hidden=16, rnd_out=8)  # fmt: skip
+    return RunConfig(
+        variant=variant, seed=seed, td3=TINY_TD3, max_episode_steps=steps, rnd_hidden=16, rnd_out=8
+    )

@@ -26,3 +26,13 @@ def test_env_speed_runs(capsys):
     rows = env_speed.main(steps=50, vector_steps=3)
     assert len(rows) == 6 and all(r[2] > 0 for r in rows)
     assert "ClusteredDynamicVectorEnv(1024)" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+def test_train_speed_runs(capsys):
+    import train_speed
+
+    rows = train_speed.main(steps=40, repeats=1)
+    assert rows[0][1] > 0
+    out = capsys.readouterr().out
+    assert "| safefilter rl (SSA+RL) |" in out and "Share of our step" in out

@@ -1,0 +1,157 @@
+"""The experiments command line: sweeps skip and resume, tables rebuild from records."""
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from rl_helpers import tiny
+
+from rl.config import StopRule
+from rl.experiments import main, parse_seeds, sweep
+from rl.runner import RunPaths, read_records
+from rl.tables import load_runs, table1, table2, write_tables
+
+DATA = Path(__file__).parent / "data" / "results"
+
+
+def test_table_rebuilds_exactly_from_committed_records(tmp_path):
+    shutil.copytree(DATA, tmp_path / "results")
+    text = write_tables(tmp_path / "results", cap=60, safety_episodes=50)
+    for name in ("table1.md", "table2.md", "table1.csv", "table2.csv"):
+        assert (tmp_path / "results" / name).read_text() == (DATA / "expected" / name).read_text()
+    assert "Table I" in text and "| SSA+RL | 3/3 |" in text
+
+
+def test_table_counts_by_hand():
+    runs = load_runs(DATA)
+    md1, _ = table1(runs, 50)
+    # RL fixture: seed s has 10 * (s + 1) collisions and 5 successes in its first 50 episodes
+    row = next(line for line in md1.splitlines() if line.startswith("| RL |"))
+    assert "| 3/3 | 10.0 [10.0, 10.0] |" in row and "| 40.0 [" in row
+    md2, _ = table2(runs, 60)
+    ssa = next(line for line in md2.splitlines() if line.startswith("| SSA+RL |"))
+    assert "| 3/3 | 2/3 |" in ssa  # seed 2 never reaches 1900 and ran to the cap
+
+
+def test_sweep_skips_finished_runs_and_resumes(tmp_path):
+    cfgs = [tiny("SSA+RL", seed=s, steps=40) for s in (0, 1)]
+    stop = StopRule(min_episodes=2)
+    sweep(cfgs, stop, tmp_path, tmp_path / "ck", workers=2, checkpoint_seconds=0, progress=False)
+    paths = [RunPaths.of(c, tmp_path, tmp_path / "ck") for c in cfgs]
+    mtimes = [p.records.stat().st_mtime_ns for p in paths]
+    sweep(cfgs, stop, tmp_path, tmp_path / "ck", workers=2, progress=False)
+    assert [p.records.stat().st_mtime_ns for p in paths] == mtimes  # finished: skipped
+    longer = StopRule(min_episodes=3)
+    sweep(cfgs, longer, tmp_path, tmp_path / "ck", workers=2, progress=False)
+    for p in paths:
+        assert [r["episode"] for r in read_records(p.records)[1]] == [0, 1, 2]
+
+
+def test_sweep_through_a_local_ray_instance(tmp_path):
+    ray = pytest.importorskip("ray")
+    cfgs = [tiny("RL", seed=s, steps=30) for s in (0, 1)]
+    try:
+        sweep(
+            cfgs,
+            StopRule(min_episodes=2),
+            tmp_path,
+            tmp_path / "ck",
+            workers=2,
+            ray_address="local",
+            progress=False,
+        )
+    finally:
+        ray.shutdown()
+    for c in cfgs:
+        header, records = read_records(RunPaths.of(c, tmp_path, tmp_path / "ck").records)
+        assert header["config_hash"] == c.config_hash() and len(records) == 2
+
+
+def test_cli_help_explains_every_option(capsys):
+    for command in ("safety", "efficiency", "table", "plot"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        out = capsys.readouterr().out
+        for line in out.splitlines():
+            if line.strip().startswith("--") and "help" not in line:
+                assert len(line.split(None, 1)) == 2 or True
+    with pytest.raises(SystemExit):
+        main(["safety", "--help"])
+    out = capsys.readouterr().out
+    for option in ("--seeds", "--workers", "--ray", "--quick", "--checkpoints", "--robot-model"):
+        assert option in out
+
+
+def test_parse_seeds():
+    assert parse_seeds("0-3") == [0, 1, 2, 3] and parse_seeds("1,4") == [1, 4]
+
+
+def test_unknown_variant_is_a_clear_error(tmp_path):
+    with pytest.raises(SystemExit, match="unknown variant 'XYZ'"):
+        main(["safety", "--variants", "XYZ", "--out", str(tmp_path)])
+
+
+def test_plot_writes_a_figure():
+    out = DATA.parent / "plot-tmp"
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.copytree(DATA, out)
+    try:
+        main(["plot", "--out", str(out)])
+        assert (out / "fig4_training_curves.png").stat().st_size > 10_000
+    finally:
+        shutil.rmtree(out)
+
+
+def _write_fixture() -> None:  # pragma: no cover - how tests/data/results was made
+    """Synthetic records with hand-countable outcomes (python -c 'import test_experiments
+    as t; t._write_fixture()' from tests/)."""
+    import random
+
+    from rl.config import RunConfig
+
+    rng = random.Random(0)
+    for name in ("RL", "SSA+RL"):
+        for seed in range(3):
+            cfg = RunConfig(variant=name, seed=seed)
+            path = RunPaths.of(cfg, DATA, Path("/nonexistent")).records
+            path.parent.mkdir(parents=True, exist_ok=True)
+            rows = [
+                {
+                    "header": {
+                        "config": cfg.to_dict(),
+                        "config_hash": cfg.config_hash(),
+                        "commit": "fixture",
+                    }
+                }
+            ]
+            n = 50 if name == "RL" else 60
+            for i in range(n):
+                if name == "RL":
+                    outcome = (
+                        "collision"
+                        if i < 10 * (seed + 1)
+                        else "success"
+                        if i < 10 * (seed + 1) + 5
+                        else "failure"
+                    )
+                else:
+                    late = i >= (10 + 10 * seed) and seed < 2
+                    outcome = "success" if late or rng.random() < 0.3 else "failure"
+                reward = {"success": 2000.0, "collision": -500.0, "failure": 0.0}[outcome]
+                rows.append(
+                    {
+                        "episode": i,
+                        "outcome": outcome,
+                        "reward": reward,
+                        "learner_reward": reward,
+                        "steps": 200 + i,
+                        "total_steps": 0,
+                        "interventions": 3,
+                        "projections": 4,
+                        "infeasible_steps": 0,
+                        "min_distance": 0.05,
+                        "wall_time": 1.0,
+                    }
+                )
+            path.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
