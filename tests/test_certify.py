@@ -98,7 +98,7 @@ def test_cli_reports_the_outcome():
         text=True,
         timeout=300,
     )
-    assert out.returncode == 0, out.stderr
+    assert out.returncode == 1, out.stderr  # 1: refuted (see python -m verify --help)
     assert "refuted" in out.stdout and "counterexample" in out.stdout
 
 

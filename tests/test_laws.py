@@ -101,21 +101,44 @@ def certified():
     return fast, phi
 
 
-@given(start=st.data())
-def test_law_5_forward_invariance(certified, start):
+DT = 0.02
+D_TOL = np.sqrt(2) * REL_V * DT
+"""The law holds in continuous time; the rollout holds each control for DT (zero-order
+hold), so between two filter calls robot and obstacle can close by up to |v_rel| DT
+before the next call reacts: the distance may dip that far below d_min (the dip tends
+to 0 with DT; the first example below dips 1.0e-4)."""
+
+
+def _law_5(certified, x0, obs0, v_goal):
     fast, phi = certified
-    x0, obs0 = start.draw(vs.safe_starts(phi, d_min=0.12, n_obstacles=1))
-    v_goal = np.array(start.draw(st.sampled_from([(0.0, 0.0), (0.0, 0.01), (0.01, -0.01)])))
 
     def policy(x):  # track a velocity, within the policy's authority
         return np.clip(0.5 * (v_goal - x[2:]), -0.005, 0.005)
 
-    run = rollout(fast, phi, x0, obs0, policy, duration=30.0, dt=0.02)
+    run = rollout(fast, phi, x0, obs0, policy, duration=30.0, dt=DT)
     rel_v = run.robot[:, 2:] - obs0[0, 2:]
     assert np.abs(rel_v).max() <= REL_V, "left the certified region; widen the certificate"
     assert "infeasible" not in run.status
     assert run.phi.max() <= 2e-4, f"phi reached {run.phi.max():.3g}"
-    assert run.distance.min() >= 0.12 - 1e-4, f"d fell to {run.distance.min():.4f}"
+    assert run.distance.min() >= 0.12 - D_TOL, f"d fell to {run.distance.min():.4f}"
+    return run
+
+
+def test_law_5_zero_order_hold_example(certified):
+    """Found by the ci profile: d dips to 0.11990 (1.0e-4 below d_min) at DT = 0.02, and
+    the dip shrinks with DT: a discretisation effect, not a certificate failure."""
+    x0 = np.array([0.0, 0.0, -0.0078125, 0.0])
+    obs0 = np.array([[-0.01083541, 0.12648988, 0.0, 0.0]])
+    run = _law_5(certified, x0, obs0, np.array([0.0, 0.01]))
+    assert 0.12 - D_TOL < run.distance.min() < 0.12
+
+
+@given(start=st.data())
+def test_law_5_forward_invariance(certified, start):
+    _, phi = certified
+    x0, obs0 = start.draw(vs.safe_starts(phi, d_min=0.12, n_obstacles=1))
+    v_goal = np.array(start.draw(st.sampled_from([(0.0, 0.0), (0.0, 0.01), (0.01, -0.01)])))
+    _law_5(certified, x0, obs0, v_goal)
 
 
 # -- 6. no silent collision -----------------------------------------------------------

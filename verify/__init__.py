@@ -1,4 +1,13 @@
-"""verify: hypothesis strategies, the filters' laws, the interval certificate.
+"""verify: the filters' laws as properties, the interval certificate, falsification.
 
-Planned (issue 5); nothing is implemented here yet.
+- :func:`certify` proves or refutes, by sound interval branch and bound, that every state
+  in a box with phi >= 0 admits a control with phi_dot <= -eta phi (:class:`Certificate`).
+- :func:`falsify` searches for a counterexample by sampling (:class:`Falsification`).
+- :mod:`verify.laws` and :mod:`verify.strategies`: the filters' laws and hypothesis
+  strategies; ``python -m verify`` is the command line.
 """
+
+from .certify import Certificate, UnsupportedControlSet, certify
+from .falsify import Falsification, falsify
+
+__all__ = ["Certificate", "Falsification", "UnsupportedControlSet", "certify", "falsify"]

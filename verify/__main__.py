@@ -7,6 +7,9 @@ velocity bound the control set is the same everywhere, phi depends on the relati
 velocity only, and the claim is checked over relative velocities (robot box minus
 obstacle box) with the obstacle at rest: the same set of states, two fewer dimensions.
 
+Exit codes: 0 proved (falsify: no counterexample found), 1 refuted (a counterexample),
+2 unknown (the budget ran out), 64 a usage error (a bad option value).
+
 Examples:
   python -m verify certify                      # the paper's parameters and bounds
   python -m verify certify --v-max 0            # no velocity bound
@@ -16,6 +19,7 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 
@@ -28,7 +32,7 @@ from .falsify import falsify
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="python -m verify",
         description=__doc__.split("\n")[0],
         epilog=__doc__.split("\n", 2)[2],
@@ -56,8 +60,45 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+PROVED, REFUTED, UNKNOWN, USAGE = 0, 1, 2, 64
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.print_usage(sys.stderr)
+        self.exit(USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _check(args: argparse.Namespace) -> str | None:
+    """The first bad option value, as a message naming it and the fix; None if all good."""
+    values = {k: v for k, v in vars(args).items() if isinstance(v, float)}
+    for name, value in values.items():
+        if not math.isfinite(value):
+            return f"--{name.replace('_', '-')} must be a finite number; got {value}."
+    positive = ("d_min", "eta", "u_max", "d_high")
+    nonneg = ("k", "v_max", "robot_speed", "obstacle_speed", "d_low")
+    for name in positive:
+        if values[name] <= 0:
+            return f"--{name.replace('_', '-')} must be positive; got {values[name]}."
+    for name in nonneg:
+        if values[name] < 0:
+            return f"--{name.replace('_', '-')} must be >= 0; got {values[name]}."
+    if args.d_low >= args.d_high:
+        return (
+            f"the distance range is empty: --d-low {args.d_low} must be below --d-high "
+            f"{args.d_high}."
+        )
+    if args.max_boxes < 1:
+        return f"--max-boxes must be positive; got {args.max_boxes}."
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    problem = _check(args)
+    if problem is not None:
+        parser.error(problem)
     v_max = args.v_max if args.v_max > 0 else None
     system = ControlAffineSystem.double_integrator(2, u_max=args.u_max, v_max=v_max)
     obstacle = ObstacleModel.constant_velocity(2)
@@ -84,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{verdict}: worst slack {res.slack:.3g} at x={res.x.tolist()}, "
             f"o={res.o.tolist()} ({res.evaluated} states)"
         )
-        return 0
+        return REFUTED if res.found else PROVED
     last = [0.0]
 
     def progress(p: dict[str, float]) -> None:
@@ -104,16 +145,22 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{cert.status} after {cert.boxes:,} boxes in {time.perf_counter() - start:.1f} s")
     if cert.counterexample is not None:
         cx, co = cert.counterexample
+        frame = (
+            " (relative coordinates: the robot's velocity is robot minus obstacle, the "
+            "obstacle at rest)"
+            if v_max is None
+            else ""
+        )
         print(
-            f"counterexample: robot {cx.tolist()}, obstacle {co.tolist()}; with the best "
-            f"control phi_dot + eta phi = {cert.violation:.4g} > 0"
+            f"counterexample: robot {cx.tolist()}, obstacle {co.tolist()}{frame}; with the "
+            f"best control phi_dot + eta phi = {cert.violation:.4g} > 0"
         )
     if cert.status == "unknown":
         print(
             f"{len(cert.undecided)} boxes undecided ({100 * cert.proved_fraction:.2f}% of "
             "the volume decided); raise --max-boxes"
         )
-    return 0
+    return {"proved": PROVED, "refuted": REFUTED}.get(cert.status, UNKNOWN)
 
 
 if __name__ == "__main__":

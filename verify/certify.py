@@ -7,11 +7,19 @@ conditions ``where`` (expressions that must be >= 0 for a state to count)::
     for every (x, o) in the region with phi(x, o) >= 0:
         exists u in U(x):  L_f phi + L_g phi u <= -eta phi
 
-For a box-shaped control set ``U(x) = [ulo(x), uhi(x)]`` (the control box intersected
-with state-dependent bounds ``lower(x) <= u <= upper(x)``) the best control is known in
+For a box-shaped control set ``U(x) = [ulo(x), uhi(x)]`` the best control is known in
 closed form, so the claim is ``margin(x, o) <= 0`` with::
 
     margin = L_f phi + eta phi + sum_i min(L_g,i ulo_i, L_g,i uhi_i)
+
+U(x) is read from the system exactly: the control box, then every row of the input
+constraints ``lower(x) <= A(x) u <= upper(x)``. The structure of ``A`` is decided
+symbolically: a row with one structurally nonzero entry, a constant ``c``, bounds that
+control (``lower/c <= u_j <= upper/c``, flipped for ``c < 0``; several rows on one control
+intersect); a row with none is a condition on x alone (``lower <= 0 <= upper``, else U(x)
+is empty there). A row that couples controls, or a coefficient that depends on the
+state, makes U(x) a general polytope, which ``certify`` refuses
+(:class:`UnsupportedControlSet`) rather than read it wrongly.
 
 Boxes are evaluated with sound interval arithmetic (:mod:`verify.interval`): a box whose
 margin is provably <= 0 (or that provably holds no state with phi >= 0, or lies outside
@@ -58,29 +66,57 @@ class Certificate:
     seconds: float
 
 
-def _box_control_set(index: SafetyIndex) -> tuple[ca.SX, ca.SX]:
-    """ulo(x), uhi(x): the control box intersected with state-dependent bounds on u."""
+class UnsupportedControlSet(ValueError):
+    """U(x) is not a box per control, so the closed-form best control does not apply."""
+
+
+def _box_control_set(index: SafetyIndex) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """``(ulo(x), uhi(x), empty(x))``: per-control bounds from every row, and conditions
+    that must be <= 0 for U(x) to be nonempty (from rows that involve no control)."""
     sys = index.system
-    ulo, uhi = ca.SX(sys.u_min), ca.SX(sys.u_max)
+    m = sys.n_u
+    ulo = [ca.SX(float(v)) for v in sys.u_min]
+    uhi = [ca.SX(float(v)) for v in sys.u_max]
+    empty = [ca.SX(-1.0)]
     if sys.n_input_constraints:
         lower, a, upper = sys.input_constraint_fn(sys.state)
-        if ca.depends_on(a, sys.state) or not np.allclose(np.asarray(ca.evalf(a)), np.eye(sys.n_u)):
-            raise NotImplementedError(
-                "certify handles input constraints of the form lower(x) <= u <= upper(x) "
-                "(A = identity); this system's A differs."
-            )
-        ulo, uhi = ca.fmax(ulo, lower), ca.fmin(uhi, upper)
-    return ulo, uhi
+        for r in range(a.size1()):
+            entries = [(j, ca.SX(a[r, j])) for j in range(m)]
+            cols = [(j, e) for j, e in entries if not e.is_zero()]
+            if any(ca.depends_on(e, sys.state) for _, e in cols):
+                raise UnsupportedControlSet(
+                    f"input constraint row {r} has a state-dependent coefficient "
+                    f"(A[{r}] = {a[r, :]}); certify reads U(x) exactly only for constant "
+                    "rows that each bound one control. Use falsify for this system."
+                )
+            values = [(j, float(ca.evalf(e))) for j, e in cols]
+            values = [(j, c) for j, c in values if c != 0.0]
+            if len(values) > 1:
+                raise UnsupportedControlSet(
+                    f"input constraint row {r} couples controls {[j for j, _ in values]} "
+                    f"(A[{r}] = {a[r, :]}), so U(x) is a general polytope; certify reads "
+                    "U(x) exactly only when every row bounds one control "
+                    "(lower(x) <= c u_j <= upper(x)). Use falsify for this system."
+                )
+            if not values:  # 0 in [lower, upper] or no control at all
+                empty += [ca.SX(lower[r]), -ca.SX(upper[r])]
+                continue
+            j, c = values[0]
+            lo_r, hi_r = lower[r] / c, upper[r] / c
+            if c < 0:
+                lo_r, hi_r = hi_r, lo_r
+            ulo[j], uhi[j] = ca.fmax(ulo[j], lo_r), ca.fmin(uhi[j], hi_r)
+    return ca.vertcat(*ulo), ca.vertcat(*uhi), ca.vertcat(*empty)
 
 
 def margin_function(index: SafetyIndex, eta: float, where: Sequence[ca.SX] = ()) -> ca.Function:
     """(x, o) -> [phi, margin, gap, where...]; gap > 0 means U(x) is empty."""
     sys, obs = index.system, index.obstacle
-    ulo, uhi = _box_control_set(index)
+    ulo, uhi, empty = _box_control_set(index)
     lg = index.lg.T
     best = sum(ca.fmin(lg[i] * ulo[i], lg[i] * uhi[i]) for i in range(sys.n_u))
     margin = index.lf + eta * index.phi + best
-    gap = ca.mmax(ulo - uhi)
+    gap = ca.mmax(ca.vertcat(ulo - uhi, empty))
     outs = [index.phi, margin, gap, *[ca.SX(w) for w in where]]
     return ca.Function("certify_margin", [sys.state, obs.state], [ca.vertcat(*outs)])
 

@@ -95,7 +95,7 @@ class IntervalFunction:
                 raise NotImplementedError(
                     f"interval arithmetic does not support CasADi operation {name} yet; "
                     "rewrite the index with + - * / sq sqrt sin cos exp log fabs fmin fmax "
-                    "sign or constant powers."
+                    "sign, comparisons (< <=), if_else or constant powers."
                 )
             const = fn.instruction_constant(k) if op == ca.OP_CONST else None
             self._program.append((name, fn.instruction_input(k), fn.instruction_output(k), const))
@@ -171,10 +171,24 @@ def _apply(
         return np.minimum(a, c), np.minimum(b, d)
     if name == "OP_FMAX":
         return np.maximum(a, c), np.maximum(b, d)
+    if name in ("OP_LT", "OP_LE"):  # indicator: 1 surely true, 0 surely false, else [0, 1]
+        strict = name == "OP_LT"
+        sure = (b < c) if strict else (b <= c)
+        never = (a >= d) if strict else (a > d)
+        return np.where(sure, 1.0, 0.0), np.where(never, 0.0, 1.0)
+    if name == "OP_IF_ELSE_ZERO":  # c != 0 ? y : 0, with x the condition
+        cond_sure = (a > 0) | (b < 0)
+        cond_never = (a == 0) & (b == 0)
+        lo = np.where(cond_never, 0.0, np.where(cond_sure, c, np.minimum(c, 0.0)))
+        hi = np.where(cond_never, 0.0, np.where(cond_sure, d, np.maximum(d, 0.0)))
+        return lo, hi
     if name == "OP_CONSTPOW":
         n = float(c[0])  # the exponent is a constant: c == d
-        if n <= 0:
-            raise NotImplementedError(f"interval power with exponent {n} <= 0")
+        if n == 0:
+            return np.ones_like(a), np.ones_like(a)
+        if n < 0:  # x^n = 1 / x^|n|, sound through the division (unbounded across 0)
+            p_lo, p_hi = _apply(name, x, (np.full_like(c, -n), np.full_like(d, -n)), const)
+            return _div(np.ones_like(a), np.ones_like(a), p_lo, p_hi)
         with np.errstate(invalid="ignore"):
             if n == round(n) and int(n) % 2 == 0:  # even: a function of |x|
                 m_lo = np.where((a <= 0) & (b >= 0), 0.0, np.minimum(np.abs(a), np.abs(b)))
@@ -209,4 +223,7 @@ _SUPPORTED = {
     "OP_FMIN",
     "OP_FMAX",
     "OP_CONSTPOW",
+    "OP_LT",
+    "OP_LE",
+    "OP_IF_ELSE_ZERO",
 }
