@@ -206,3 +206,14 @@ def test_vector_env_messages_and_seeds():
         env.step(u)
     with pytest.raises(ValueError, match=r"shape \(3, 2\); got shape \(2, 2\)"):
         env.step(np.zeros((2, 2)))
+
+
+@needs_cc
+def test_batch_solves_far_u_ref_exactly(paper_index, tmp_path):
+    fast = SSA(paper_index).compile(8, cache_dir=tmp_path)
+    x = np.tile(X, (3, 1))
+    o, mask = np.zeros((3, 8, 4)), np.zeros((3, 8))
+    u_ref = np.array([[1e300, -1e300], [0.0, 0.005], [1e9, 3e-3]])
+    res = fast.batch(x, o, mask, u_ref)
+    np.testing.assert_allclose(res.u, [[0.02, -0.03], [0.0, 0.005], [0.02, 0.003]], atol=1e-16)
+    assert res.status.tolist() == ["projected", "passthrough", "projected"]
