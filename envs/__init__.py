@@ -6,8 +6,16 @@ Importing this package registers ``"ClusteredDynamic-v0"`` (1000-step time limit
 from gymnasium.envs.registration import register, registry
 
 from .clustered import ClusteredDynamicEnv
+from .compare import (
+    FilterStats,
+    compare_filters,
+    first_divergence,
+    goal_seeking_policy,
+    plot_control_space,
+    stats_table,
+)
 from .config import ClusteredConfig
-from .render import Episode, plot_trajectory, record_episode
+from .render import Episode, plot_closed_loop, plot_trajectory, record_episode
 from .vector import ClusteredDynamicVectorEnv
 from .wrappers import SafetyFilterVectorWrapper, SafetyFilterWrapper
 
@@ -23,8 +31,15 @@ __all__ = [
     "ClusteredDynamicEnv",
     "ClusteredDynamicVectorEnv",
     "Episode",
+    "FilterStats",
     "SafetyFilterVectorWrapper",
     "SafetyFilterWrapper",
+    "compare_filters",
+    "first_divergence",
+    "goal_seeking_policy",
+    "plot_closed_loop",
+    "plot_control_space",
+    "stats_table",
     "plot_trajectory",
     "record_episode",
 ]

@@ -84,7 +84,8 @@ class Episode:
 
     Attributes:
         robot: (T, 2) robot positions; obstacles: (T, n, 2) all obstacle positions;
-        acted: (T,) True where a safety filter changed the action;
+        acted: (T,) True where a safety filter changed the action for safety
+            (``info["safety_intervened"]``);
         outcome: "success", "collision" or "time limit"; reward: the return.
     """
 
@@ -115,7 +116,7 @@ def record_episode(
         total += reward
         robot.append(base.world.robot[0, :2].copy())
         obstacles.append(base.world.obstacle_pos[0].copy())
-        acted.append(info.get("filter_status", "passthrough") != "passthrough")
+        acted.append(bool(info.get("safety_intervened", False)))
         if terminated or truncated:
             outcome = (
                 "collision" if info["collision"] else "success" if info["success"] else "time limit"
@@ -171,3 +172,34 @@ def plot_trajectory(
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     return path
+
+
+def plot_closed_loop(
+    robot: NDArray[np.float64],
+    obstacles: NDArray[np.float64],
+    d_min: float,
+    title: str = "",
+    ax: Any = None,
+) -> Figure:
+    """A closed loop in the plane: the robot's path, each obstacle's path with its
+    ``d_min`` disc at the end, start and end marked. robot (T, 2), obstacles (T, K, 2)."""
+    from matplotlib.patches import Circle
+
+    if ax is None:
+        fig = Figure(figsize=(5.5, 5.5), dpi=100)
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot(1, 1, 1)
+    else:
+        fig = ax.figure
+    ax.plot(robot[:, 0], robot[:, 1], c="#1d3557", lw=1.5, label="robot")
+    ax.scatter(*robot[0], c="#1d3557", marker="o", s=30)
+    ax.scatter(*robot[-1], c="#1d3557", marker="*", s=90)
+    for j in range(obstacles.shape[1]):
+        ax.plot(obstacles[:, j, 0], obstacles[:, j, 1], c="#d62828", lw=0.8, alpha=0.7,
+                label="obstacles" if j == 0 else None)  # fmt: skip
+        ax.add_patch(Circle(tuple(obstacles[-1, j]), d_min, color="#d62828", alpha=0.15))
+    ax.set_aspect("equal")
+    ax.legend(fontsize=8, loc="best")
+    if title:
+        ax.set_title(title)
+    return fig

@@ -9,5 +9,14 @@
 
 from .certify import Certificate, UnsupportedControlSet, certify
 from .falsify import Falsification, falsify
+from .laws import Simulation, simulate
 
-__all__ = ["Certificate", "Falsification", "UnsupportedControlSet", "certify", "falsify"]
+__all__ = [
+    "Certificate",
+    "Falsification",
+    "Simulation",
+    "UnsupportedControlSet",
+    "certify",
+    "falsify",
+    "simulate",
+]

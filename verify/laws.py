@@ -174,3 +174,64 @@ def rollout(
         x[2:] += r.u * dt
         obs[:, :2] += obs[:, 2:] * dt
     return Rollout(np.array(phis), np.array(dists), statuses, np.array(robot))
+
+
+@dataclass(frozen=True)
+class Simulation:
+    """A closed loop of any control-affine system among constant-velocity obstacles.
+
+    Attributes: ``t`` (T,), ``x`` (T, n) states, ``obstacles`` (T, K, n_o), ``u`` (T-1, m)
+    applied controls, ``status`` (T-1,) the filter's statuses, ``phi`` (T, K).
+    """
+
+    t: NDArray[np.float64]
+    x: NDArray[np.float64]
+    obstacles: NDArray[np.float64]
+    u: NDArray[np.float64]
+    status: list[str]
+    phi: NDArray[np.float64]
+
+
+def simulate(
+    filt: Any,
+    x0: NDArray[np.float64],
+    obstacles0: NDArray[np.float64],
+    policy: Any,
+    duration: float,
+    dt: float,
+    substeps: int = 10,
+) -> Simulation:
+    """Integrate ``x_dot = f(x) + g(x) u`` (RK4, ``substeps`` per control period ``dt``)
+    with ``u = filt(x, obstacles, policy(x, t))`` held for ``dt``; the obstacles move
+    as their model says (constant velocity: position += velocity * dt)."""
+    system = filt.system if hasattr(filt, "system") else filt.filter.system
+    index = filt.index if hasattr(filt, "index") else filt.filter.index
+    dyn = system.dynamics_fn
+    obs_dot = ca.Function("o_dot", [index.obstacle.state], [index.obstacle.state_dot])
+    phi_fn = ca.Function("phi", [system.state, index.obstacle.state], [index.phi])
+
+    def rate(x: NDArray[np.float64], u: NDArray[np.float64]) -> NDArray[np.float64]:
+        f, g = dyn(x)
+        return (np.asarray(f).ravel() + np.asarray(g) @ u).astype(float)
+
+    x, obs = np.asarray(x0, float).copy(), np.asarray(obstacles0, float).copy()
+    n = int(round(duration / dt))
+    xs, os_, us, st, ph = [x.copy()], [obs.copy()], [], [], []
+    ph.append([float(phi_fn(x, o)) for o in obs])
+    h = dt / substeps
+    for k in range(n):
+        r = filt(x, obs, policy(x, k * dt))
+        us.append(r.u.copy())
+        st.append(r.status)
+        for _ in range(substeps):
+            k1 = rate(x, r.u)
+            k2 = rate(x + 0.5 * h * k1, r.u)
+            k3 = rate(x + 0.5 * h * k2, r.u)
+            k4 = rate(x + h * k3, r.u)
+            x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        obs = obs + dt * np.array([np.asarray(obs_dot(o)).ravel() for o in obs])
+        xs.append(x.copy())
+        os_.append(obs.copy())
+        ph.append([float(phi_fn(x, o)) for o in obs])
+    t = np.arange(n + 1, dtype=np.float64) * dt
+    return Simulation(t, np.array(xs), np.array(os_), np.array(us), st, np.array(ph))
