@@ -48,6 +48,9 @@ log = logging.getLogger("safefilter.codegen")
 
 STATUSES: tuple[Status, ...] = ("passthrough", "projected", "infeasible")
 CASADI_VERSION = ca.CasadiMeta.version()
+MAX_SLOTS = 1024
+"""The most obstacle slots a compiled filter may have (its per-call scratch is on the stack:
+about 0.2 MB at 1024 slots and 6 controls)."""
 SF_FAR = -5
 """The C code's request to solve a u_ref far outside the box with the exact method."""
 __all__ = ["CFLAGS", "build_library", "default_cache_dir", "find_compiler"]
@@ -370,6 +373,12 @@ def compile_filter(
             f"{max_obstacles!r}."
         )
     max_obstacles = int(max_obstacles)
+    if max_obstacles > MAX_SLOTS:
+        raise CodegenError(
+            f"max_obstacles={max_obstacles} exceeds {MAX_SLOTS}: the generated code grows "
+            "with the slots and each call keeps its rows on the caller's stack. Pass the "
+            f"{MAX_SLOTS} nearest obstacles, or use the uncompiled filter."
+        )
     _check_compilable(filt)
     source, fp = generate(filt, max_obstacles)
     cache = None if cache_dir is None else Path(cache_dir)

@@ -163,9 +163,10 @@ def test_complex_and_non_numeric_inputs_are_refused(paper_index, tmp_path, compi
 
 
 @needs_cc
-@pytest.mark.parametrize("bad", [True, False, 0, -3, 2.0, "8", np.bool_(True)])
+@pytest.mark.parametrize("bad", [True, False, 0, -3, 2.0, "8", np.bool_(True), 10**6])
 def test_max_obstacles_must_be_a_positive_integer(paper_index, bad):
-    with pytest.raises(CodegenError, match="max_obstacles must be a positive integer"):
+    message = "exceeds 1024" if bad == 10**6 else "max_obstacles must be a positive integer"
+    with pytest.raises(CodegenError, match=message):
         SSA(paper_index).compile(bad)
 
 

@@ -125,3 +125,21 @@ def test_one_env_used_from_two_threads_at_once_raises():
         t.join()
     assert seen and "two threads" in seen[0]
     env.step(np.zeros((2, 2)))  # free again afterwards
+
+
+def test_one_uncompiled_filter_shared_by_threads(paper_index):
+    filt = AdaptedSSA(paper_index)
+    rng = np.random.default_rng(4)
+    scenes = [random_scene(rng, int(rng.integers(0, 5)), 0.1) for _ in range(400)]
+    refs = [rng.uniform(-0.04, 0.04, 2) for _ in scenes]
+    serial = [filt(x, o, u).u for (x, o), u in zip(scenes, refs, strict=True)]
+    out = {}
+
+    def work(tid, order):
+        out[tid] = {i: filt(*scenes[i], refs[i]).u for i in order}
+
+    orders = [range(len(scenes)), range(len(scenes) - 1, -1, -1)]
+    run_threads([lambda t=t, o=o: work(t, o) for t, o in enumerate(orders)])
+    for res in out.values():
+        for i, u in res.items():
+            np.testing.assert_array_equal(u, serial[i])
