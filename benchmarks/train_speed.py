@@ -116,7 +116,14 @@ def sb3(steps: int, seed: int = 0) -> dict[str, float]:
 
 def main(steps: int = 3000, repeats: int = 2) -> list[tuple[str, float, float]]:
     torch.set_num_threads(1)
-    torch.set_flush_denormal(True)
+    torch.set_flush_denormal(True)  # as the sweep workers run; undone below
+    try:
+        return _measure(steps, repeats)
+    finally:
+        torch.set_flush_denormal(False)
+
+
+def _measure(steps: int, repeats: int) -> list[tuple[str, float, float]]:
     runs: dict[str, list[dict[str, float]]] = {"ours": [], "sb3": []}
     for r in range(repeats):  # interleaved, so drift of the machine hits both
         runs["ours"].append(ours(steps, seed=r))

@@ -58,7 +58,8 @@ def _variants(names: list[str] | None) -> list[str]:
 def _one(cfg: RunConfig, stop: StopRule, paths: RunPaths, checkpoint_seconds: float) -> int:
     """A worker's job: one run to completion; returns its episode count."""
     logging.basicConfig(level=logging.WARNING)
-    return len(run(cfg, stop, paths, checkpoint_seconds=checkpoint_seconds))
+    records = run(cfg, stop, paths, checkpoint_seconds=checkpoint_seconds, flush_denormal=True)
+    return len(records)
 
 
 def sweep(

@@ -234,15 +234,23 @@ def run(
     checkpoint_seconds: float = 60.0,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
     threads: int | None = 1,
+    flush_denormal: bool = False,
 ) -> list[dict[str, Any]]:
     """Train (or resume) the run until ``stop`` holds; returns its episode records.
+
+    ``threads`` sets torch's thread count (one per run; resume is bit-exact for a fixed
+    count). ``flush_denormal`` flushes subnormal floats to zero, which speeds the CPU
+    update by 5-10% but sets the process's floating-point mode for everything in it: the
+    sweep workers (processes of their own) use it, an in-process call does not by default.
+    A run must be resumed with the setting it started with.
 
     Raises:
         ValueError: the records file belongs to a run with another configuration.
     """
     if threads is not None:
         torch.set_num_threads(threads)  # one core per run; also keeps resume bit-exact
-    torch.set_flush_denormal(True)  # denormal floats slow CPU matmuls; flushed to zero
+    if flush_denormal:
+        torch.set_flush_denormal(True)
     header, records = read_records(paths.records)
     want = cfg.config_hash()
     if header is not None and header.get("config_hash") != want:

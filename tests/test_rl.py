@@ -165,3 +165,9 @@ def test_threshold_episode_is_the_first_full_window():
     assert threshold_episode([2000, 2000, 1000, 2000, 2000, 2000], rule) == 6
     assert threshold_episode([2000, 2000], rule) is None
     assert not rule.done([2000.0] * 5) and rule.done([2000.0] * 50)
+
+
+def test_an_in_process_run_leaves_the_floating_point_mode_alone(tmp_path):
+    cfg = tiny("SSA+RL", steps=20)
+    run(cfg, StopRule(min_episodes=1), RunPaths.of(cfg, tmp_path, tmp_path / "ck"))
+    assert np.float64(5e-324) * np.float64(1.0) != 0.0  # subnormals still exist
