@@ -285,9 +285,10 @@ def write_tables(out: Path, cap: int = 1000, safety_episodes: int = 50) -> str:
     )
 
 
-def plot_curves(out: Path, smooth: int = 10) -> list[Path]:
+def plot_curves(out: Path, smooth: int = 10, min_episodes: int = 50) -> list[Path]:
     """Fig. 4: episode reward (moving mean over ``smooth`` episodes) per variant, mean over
-    seeds with a 95% bootstrap band, against training episodes."""
+    seeds with a 95% bootstrap band, against training episodes; runs with fewer than
+    ``min_episodes`` episodes are left out, the others cut to the shortest."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -297,7 +298,8 @@ def plot_curves(out: Path, smooth: int = 10) -> list[Path]:
     runs = load_runs(out)
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for name in _order(list(runs)):
-        curves = [np.array([r["reward"] for r in recs]) for _, recs in runs[name] if recs]
+        curves = [np.array([r["reward"] for r in recs]) for _, recs in runs[name]]
+        curves = [c for c in curves if len(c) >= min_episodes]  # runs still short: left out
         if not curves:
             continue
         n = min(len(c) for c in curves)

@@ -15,13 +15,14 @@ from safefilter import (
     SSA,
     AdaptedSSA,
     ControlAffineSystem,
+    FilterResult,
     LinearCBF,
     ObstacleModel,
     ProbabilisticShield,
     SafetyIndex,
 )
 from verify.certify import certify
-from verify.laws import check_laws, rollout
+from verify.laws import check_laws, rollout, silent_collisions
 
 HAS_CC = shutil.which("cc") is not None
 FILTERS = ["ssa", "adapted", "cbf", "linear_cbf"]
@@ -142,17 +143,70 @@ def test_law_5_forward_invariance(certified, start):
 
 
 # -- 6. no silent collision -----------------------------------------------------------
-@given(start=st.data())
-def test_law_6_no_silent_collision(paper_index, start):
-    phi = ca.Function(
-        "phi", [paper_index.system.state, paper_index.obstacle.state], [paper_index.phi]
-    )
-    x0, obs0 = start.draw(vs.safe_starts(phi, d_min=0.12, n_obstacles=3, obstacle_speed=0.02))
-    filt = SSA(paper_index, eta=0.5)
-    fast = filt.compile(max_obstacles=3) if HAS_CC else filt
-    run = rollout(fast, phi, x0, obs0, np.zeros(2), duration=40.0, dt=0.05)
-    below = np.flatnonzero(run.distance.min(axis=1) < 0.12 - 1e-4)
-    if below.size:
-        assert "infeasible" in run.status[: below[0]], (
-            f"d fell below d_min at step {below[0]} with no infeasible report before"
-        )
+LAW6_DT, LAW6_WINDOW = 0.25, 60
+"""Law 6's clock: a filter call every 0.25 time units; a report of "infeasible" with the
+obstacle concerned excuses distances below d_min for the next 60 calls (15 time units,
+time to leave the obstacle's d_min disc at the speeds below; the longest gap seen for the
+real filter is 45 calls)."""
+
+
+def converging_scenes(n, seed=0):
+    """Four obstacles converging on the robot from 0.2-0.4 away at 0.01-0.03 per time unit,
+    faster than the robot may move (0.02): collisions happen without a filter."""
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        ang, dist = rng.uniform(0, 2 * np.pi, 4), rng.uniform(0.2, 0.4, 4)
+        speed, head = rng.uniform(0.01, 0.03, 4), ang + np.pi + rng.uniform(-0.3, 0.3, 4)
+        obs = np.c_[
+            dist * np.cos(ang), dist * np.sin(ang), speed * np.cos(head), speed * np.sin(head)
+        ]
+        yield np.array([0.0, 0.0, *rng.uniform(-0.01, 0.01, 2)]), obs
+
+
+def law_6(filt, index, n=30):
+    phi = ca.Function("phi", [index.system.state, index.obstacle.state], [index.phi])
+    checks = violations = 0
+    for x0, obs0 in converging_scenes(n):
+        run = rollout(filt, phi, x0, obs0, np.zeros(2), duration=40.0, dt=LAW6_DT)
+        c, v = silent_collisions(run, 0.12, LAW6_WINDOW)
+        checks, violations = checks + c, violations + v
+    return checks, violations
+
+
+def _ssa(paper_system, obstacle, eta=0.5, robot_only=False):
+    index = SafetyIndex.distance(paper_system, obstacle, 0.12, 1.0, robot_only=robot_only)
+    filt = SSA(index, eta=eta)
+    return (filt.compile(max_obstacles=4) if HAS_CC else filt), index
+
+
+class NoFilter:
+    """A mutant: passes u_ref through and never reports anything."""
+
+    def __init__(self, filt):
+        self.filt = filt
+
+    def __call__(self, x, obs, u_ref):
+        r = self.filt(x, obs, u_ref)
+        return FilterResult(np.asarray(u_ref, float), "passthrough", 0.0, r.phi.copy(),
+                            np.zeros(len(obs), bool), 0.0)  # fmt: skip
+
+
+def test_law_6_no_silent_collision(paper_system, obstacle):
+    filt, index = _ssa(paper_system, obstacle)
+    checks, violations = law_6(filt, index)
+    assert checks >= 500, f"the law was checked only {checks} times: the scenes are too easy"
+    assert violations == 0, f"{violations} of {checks} steps inside d_min were not excused"
+
+
+@pytest.mark.parametrize("mutant", ["no filter", "robot-only index", "eta 0.01"])
+def test_mutants_fail_law_6(paper_system, obstacle, mutant):
+    """The law has teeth: each broken filter lets the robot inside d_min unannounced."""
+    if mutant == "no filter":
+        filt, index = _ssa(paper_system, obstacle)
+        filt = NoFilter(filt)
+    elif mutant == "robot-only index":
+        filt, index = _ssa(paper_system, obstacle, robot_only=True)
+    else:
+        filt, index = _ssa(paper_system, obstacle, eta=0.01)
+    checks, violations = law_6(filt, index)
+    assert violations > 0, f"{mutant}: law 6 held ({checks} checks); it cannot tell this mutant"

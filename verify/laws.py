@@ -143,6 +143,8 @@ class Rollout:
     distance: NDArray[np.float64]
     status: list[str]
     robot: NDArray[np.float64]
+    active: NDArray[np.bool_] | None = None
+    """(T, K): which obstacles the filter constrained at each step."""
 
 
 def rollout(
@@ -162,7 +164,7 @@ def rollout(
     """
     x, obs = x0.astype(float).copy(), obstacles0.astype(float).copy()
     n = int(round(duration / dt))
-    phis, dists, statuses, robot = [], [], [], []
+    phis, dists, statuses, robot, active = [], [], [], [], []
     for _ in range(n):
         phis.append([float(phi_fn(x, o)) for o in obs])
         dists.append(np.linalg.norm(obs[:, :2] - x[:2], axis=1))
@@ -170,10 +172,13 @@ def rollout(
         u_ref = policy(x) if callable(policy) else policy
         r = filt(x, obs, u_ref)
         statuses.append(r.status)
+        active.append(np.asarray(r.active, dtype=bool))
         x[:2] += x[2:] * dt + 0.5 * r.u * dt * dt
         x[2:] += r.u * dt
         obs[:, :2] += obs[:, 2:] * dt
-    return Rollout(np.array(phis), np.array(dists), statuses, np.array(robot))
+    return Rollout(
+        np.array(phis), np.array(dists), statuses, np.array(robot), np.array(active, dtype=bool)
+    )
 
 
 @dataclass(frozen=True)
@@ -235,3 +240,25 @@ def simulate(
         ph.append([float(phi_fn(x, o)) for o in obs])
     t = np.arange(n + 1, dtype=np.float64) * dt
     return Simulation(t, np.array(xs), np.array(os_), np.array(us), st, np.array(ph))
+
+
+def silent_collisions(
+    run: Rollout, d_min: float, window: int, tol: float = 1e-4
+) -> tuple[int, int]:
+    """Law 6 on one rollout: ``(checks, violations)``.
+
+    Every (step t, obstacle j) with the distance below ``d_min - tol`` is a check; it is
+    excused only when the filter reported "infeasible" with obstacle j constrained at
+    some step in ``[t - window, t]``. Any other such step is a violation: the filter let
+    the robot inside d_min of j without saying it had no safe control.
+    """
+    if run.active is None:
+        raise ValueError("the rollout has no active flags; make it with verify.laws.rollout.")
+    infeasible = np.array([s == "infeasible" for s in run.status])
+    checks = violations = 0
+    for t, j in zip(*np.nonzero(run.distance < d_min - tol), strict=True):
+        checks += 1
+        lo = max(0, t - window)
+        if not np.any(infeasible[lo : t + 1] & run.active[lo : t + 1, j]):
+            violations += 1
+    return checks, violations
