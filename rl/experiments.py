@@ -28,7 +28,7 @@ from pathlib import Path
 
 from .config import RunConfig, StopRule
 from .runner import RunPaths, read_records, run
-from .variants import VARIANTS, variant
+from .variants import BASELINES, VARIANTS, variant
 
 QUICK_VARIANTS = ("RL", "SSA+RL", "LfD+SSA+RL")
 
@@ -263,6 +263,13 @@ def main(argv: list[str] | None = None) -> None:
         help="Table II: train until the last-20 mean reward reaches 1900, at most --cap",
     )
     p_eff.add_argument("--cap", type=int, default=1000, help="episode cap (default: 1000)")
+    p_cmp = sub.add_parser(
+        "compare",
+        parents=[common, runs],
+        help="Table III: the filter baselines (shield, linear CBF, CBF with phi) next to "
+        "SSA+RL, 50 episodes each (CPO is not implemented yet)",
+    )
+    p_cmp.add_argument("--episodes", type=int, default=50, help="episodes per run (default: 50)")
     p_eff.add_argument("--threshold", type=float, default=1900.0, help="(default: 1900)")
     p_table = sub.add_parser("table", parents=[common], help="Tables I and II from the records")
     p_table.add_argument(
@@ -274,13 +281,15 @@ def main(argv: list[str] | None = None) -> None:
     sub.add_parser("plot", parents=[common], help="training curves like the paper's Fig. 4")
     args = parser.parse_args(argv)
 
-    if args.command in ("safety", "efficiency"):
+    if args.command == "compare" and not args.variants:
+        args.variants = [*BASELINES, "SSA+RL"]
+    if args.command in ("safety", "efficiency", "compare"):
         if args.quick:
             args.variants = args.variants or list(QUICK_VARIANTS)
             args.seeds = [0, 1]
             args.out = args.out / "quick"
             args.checkpoints = args.checkpoints / "quick"
-        if args.command == "safety":
+        if args.command in ("safety", "compare"):
             stop = StopRule(min_episodes=3 if args.quick else args.episodes)
         else:
             stop = StopRule(

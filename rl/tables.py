@@ -28,7 +28,7 @@ import numpy as np
 
 from .config import StopRule, threshold_episode
 from .runner import read_records
-from .variants import VARIANTS
+from .variants import BASELINES, VARIANTS
 
 PAPER_TABLE1 = {  # success %, failure %, collision %, reward
     "RL": (2.0, 66.3, 31.7, -118.6),
@@ -40,6 +40,13 @@ PAPER_TABLE1 = {  # success %, failure %, collision %, reward
     "RND+SSA+RL": (71.4, 27.2, 1.4, 1421.0),
     "LfD+SSA+RL": (89.8, 9.4, 0.8, 1792.0),
     "Penalty+SSA+RL": (43.8, 55.2, 1.0, 871.0),
+}
+PAPER_TABLE3 = {  # success %, failure %, collision %, reward
+    "CPO": (7.4, 6.8, 85.8, -281.0),
+    "Probabilistic Shields+RL": (13.8, 80.4, 5.8, 287.0),
+    "CBF+RL": (74.6, 21.8, 3.6, 1474.0),
+    "CBF+Safety Index phi+RL": (52.8, 45.4, 1.8, 1047.0),
+    "SSA+RL": (50.2, 49.0, 0.8, 1000.0),
 }
 PAPER_TABLE2 = {  # episodes, interactions
     "RL": (1000, 1e6),
@@ -111,12 +118,17 @@ def load_runs(out: Path) -> dict[str, list[tuple[int, list[dict[str, Any]]]]]:
 
 
 def _order(names: list[str]) -> list[str]:
-    known = [n for n in VARIANTS if n in names]
-    extra = sorted(n for n in names if n not in VARIANTS)
+    known = [n for n in (*VARIANTS, *BASELINES) if n in names]
+    extra = sorted(n for n in names if n not in VARIANTS and n not in BASELINES)
     return known + extra
 
 
-def safety_rows(runs: dict, episodes: int = 50) -> list[dict[str, Any]]:
+def _only(runs: dict, names: Any) -> dict:
+    return {k: v for k, v in runs.items() if k.split(" (")[0] in names}
+
+
+def safety_rows(runs: dict, episodes: int = 50, paper: dict | None = None) -> list[dict[str, Any]]:
+    paper = PAPER_TABLE1 if paper is None else paper
     rows = []
     for name in _order(list(runs)):
         usable = [recs[:episodes] for _, recs in runs[name] if len(recs) >= episodes]
@@ -132,7 +144,7 @@ def safety_rows(runs: dict, episodes: int = 50) -> list[dict[str, Any]]:
                 "runs": f"{len(usable)}/{len(runs[name])}",
                 **{k: estimate(v) for k, v in rates.items()},
                 "reward": estimate(rewards),
-                "paper": PAPER_TABLE1.get(name.split(" (")[0]),
+                "paper": paper.get(name.split(" (")[0]),
             }
         )
     return rows
@@ -185,9 +197,10 @@ def _csv(header: list[str], rows: list[list[Any]]) -> str:
     return buf.getvalue()
 
 
-def table1(runs: dict, episodes: int = 50) -> tuple[str, str]:
-    """(Markdown, CSV) of Table I, ours next to the paper's."""
-    rows = safety_rows(runs, episodes)
+def table1(runs: dict, episodes: int = 50, paper: dict | None = None) -> tuple[str, str]:
+    """(Markdown, CSV) of Table I (or, with ``paper=PAPER_TABLE3``, Table III), ours next
+    to the paper's."""
+    rows = safety_rows(runs, episodes, paper)
     header = [
         "Model",
         "runs",
@@ -272,8 +285,15 @@ def write_tables(out: Path, cap: int = 1000, safety_episodes: int = 50) -> str:
     runs = load_runs(out)
     if not runs:
         return f"no records under {out / 'records'}; run `python -m rl.experiments safety` first."
-    md1, csv1 = table1(runs, safety_episodes)
-    md2, csv2 = table2(runs, cap)
+    md1, csv1 = table1(_only(runs, VARIANTS), safety_episodes)
+    md2, csv2 = table2(_only(runs, VARIANTS), cap)
+    text = ""
+    table3_names = {*BASELINES, "SSA+RL"}
+    if any(name.split(" (")[0] in BASELINES for name in runs):
+        md3, csv3 = table1(_only(runs, table3_names), safety_episodes, PAPER_TABLE3)
+        (out / "table3.md").write_text(md3 + "\n")
+        (out / "table3.csv").write_text(csv3)
+        text = f"\nTable III (the same protocol as Table I; CPO is not implemented yet)\n\n{md3}\n"
     (out / "table1.md").write_text(md1 + "\n")
     (out / "table1.csv").write_text(csv1)
     (out / "table2.md").write_text(md2 + "\n")
@@ -281,7 +301,7 @@ def write_tables(out: Path, cap: int = 1000, safety_episodes: int = 50) -> str:
     return (
         f"Table I (first {safety_episodes} training episodes per run; mean over seeds "
         f"[95% bootstrap CI])\n\n{md1}\n\nTable II (episodes and environment steps until "
-        f"the last-20 mean reward reaches 1900; cap {cap})\n\n{md2}\n"
+        f"the last-20 mean reward reaches 1900; cap {cap})\n\n{md2}\n{text}"
     )
 
 

@@ -14,6 +14,10 @@ Every variant is one configuration of the same training loop (:mod:`rl.runner`):
 | LfD+SSA+RL | SSA | Gaussian | filter's actions in a demonstration buffer |
 | Penalty+SSA+RL | SSA | Gaussian | reward minus ``||a_ssa - a||^2`` |
 
+Table III's filter baselines (:data:`BASELINES`) are the same loop behind another filter:
+Probabilistic Shields+RL (the sampling shield), CBF+RL (the linear barrier) and CBF+Safety
+Index phi+RL (SSA's phi, every sensed obstacle constrained).
+
 The filter is part of the environment (``envs.SafetyFilterWrapper``), compiled to C when a
 compiler is there; the learner acts in the policy's range (+-0.005), the filter may use
 the environment's (+-0.04).
@@ -74,15 +78,27 @@ VARIANTS: dict[str, Variant] = {
 }
 """Table I's nine variants, in the paper's order."""
 
+BASELINES: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant("Probabilistic Shields+RL", "shield"),
+        Variant("CBF+RL", "linear_cbf"),
+        Variant("CBF+Safety Index phi+RL", "cbf"),
+    )
+}
+"""Table III's filter baselines (CPO, the fourth, is not a filter and not here yet)."""
+
+ALL_VARIANTS: dict[str, Variant] = {**VARIANTS, **BASELINES}
+
 FILTERS = ("ssa", "adapted_ssa", "cbf", "linear_cbf", "shield")
 
 
 def variant(name: str) -> Variant:
     """The variant called ``name`` (the paper's spelling; case and spaces are ignored)."""
-    key = {_slug(k): k for k in VARIANTS}.get(_slug(name))
+    key = {_slug(k): k for k in ALL_VARIANTS}.get(_slug(name))
     if key is None:
-        raise ValueError(f"unknown variant {name!r}; choose one of {list(VARIANTS)}.")
-    return VARIANTS[key]
+        raise ValueError(f"unknown variant {name!r}; choose one of {list(ALL_VARIANTS)}.")
+    return ALL_VARIANTS[key]
 
 
 def _slug(name: str) -> str:

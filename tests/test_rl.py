@@ -11,7 +11,7 @@ from rl.config import StopRule, TD3Config, threshold_episode
 from rl.exploration import RND, perturbed_copy
 from rl.runner import RunPaths, Trainer, learner_reward, run
 from rl.td3 import TD3, Batch
-from rl.variants import VARIANTS, slug, variant
+from rl.variants import ALL_VARIANTS, slug, variant
 
 
 def test_td3_learns_a_one_dimensional_reach():
@@ -136,7 +136,7 @@ def test_rnd_intrinsic_reward_falls_on_revisited_states():
     assert rnd.intrinsic(visited).shape == (256, 1)
 
 
-@pytest.mark.parametrize("name", list(VARIANTS))
+@pytest.mark.parametrize("name", list(ALL_VARIANTS))
 def test_every_variant_trains_a_few_hundred_steps(tmp_path, name):
     cfg = tiny(name, steps=70)
     records = run(cfg, StopRule(min_episodes=3), RunPaths.of(cfg, tmp_path, tmp_path / "ck"))
