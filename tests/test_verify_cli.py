@@ -1,8 +1,10 @@
 """``python -m verify``: exit codes scripts can trust, bad values refused clearly."""
 
+import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 import verify
@@ -36,13 +38,46 @@ def test_bad_values_are_usage_errors(args, message, capsys):
     assert message in capsys.readouterr().err
 
 
-def test_relative_coordinates_are_said_so():
-    proc = subprocess.run(
-        [sys.executable, "-m", "verify", "certify", "--v-max", "0", "--k", "0.05"],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-    assert proc.returncode == REFUTED
-    assert "relative coordinates" in proc.stdout
+def test_relative_coordinates_are_said_so_and_split_into_user_bounds(capsys):
+    assert main(["certify", "--v-max", "0", "--k", "0.05", "--json"]) == REFUTED
+    out = json.loads(capsys.readouterr().out)
+    assert out["verdict"] == "refuted" and out["exit_code"] == REFUTED
+    ex = out["counterexample"]
+    robot, obstacle = np.array(ex["robot"]), np.array(ex["obstacle"])
+    assert np.all(np.abs(robot[2:]) <= 0.02) and np.all(np.abs(obstacle[2:]) <= 0.02)
+    np.testing.assert_allclose(robot[2:] - obstacle[2:], ex["relative_velocity"])
+    assert ex["margin"] > 0
+    assert main(["certify", "--v-max", "0", "--k", "0.05"]) == REFUTED
+    assert "relative coordinates" in capsys.readouterr().out
+
+
+def test_json_and_resume_continue_an_unknown(tmp_path, capsys):
+    assert main(["certify", "--v-max", "0", "--max-boxes", "5000", "--json"]) == UNKNOWN
+    first = json.loads(capsys.readouterr().out)
+    saved = tmp_path / "open.json"
+    saved.write_text(json.dumps(first))
+    assert first["undecided"] and 0 < first["decided_fraction"] < 1
+    code = main(
+        ["certify", "--v-max", "0", "--max-boxes", "5000", "--resume", str(saved), "--json"]
+    )
+    second = json.loads(capsys.readouterr().out)
+    assert code == UNKNOWN and second["decided_fraction"] > first["decided_fraction"]
+    with pytest.raises(SystemExit) as info:
+        main(["certify", "--resume", str(tmp_path / "missing.json")])
+    assert info.value.code == USAGE
+
+
+def test_each_subcommand_shows_its_own_options():
+    def helptext(command):
+        return subprocess.run(
+            [sys.executable, "-m", "verify", command, "--help"], capture_output=True, text=True
+        ).stdout
+
+    certify_help, falsify_help = helptext("certify"), helptext("falsify")
+    assert "--json" in certify_help and "--resume" in certify_help and "--seed" not in certify_help
+    assert "--seed" in falsify_help and "--max-boxes" not in falsify_help
+    top = subprocess.run([sys.executable, "-m", "verify", "--help"], capture_output=True, text=True)
+    assert "``" not in top.stdout + certify_help + falsify_help  # no RST markup
 
 
 def test_public_functions():

@@ -1,11 +1,12 @@
-"""``python -m verify certify ...``: prove or refute that the paper's index admits a safe control.
+"""python -m verify certify|falsify: prove or refute that the paper's index admits a safe control.
 
 The claim: for every robot state and every obstacle within the sensing range (and beyond
 the collision distance) with phi >= 0, some control in U(x) gives phi_dot <= -eta phi.
 The robot sits at the origin (phi depends on the relative position only). Without a
 velocity bound the control set is the same everywhere, phi depends on the relative
 velocity only, and the claim is checked over relative velocities (robot box minus
-obstacle box) with the obstacle at rest: the same set of states, two fewer dimensions.
+obstacle box) with the obstacle at rest: the same set of states, two fewer dimensions;
+a counterexample is reported back in robot and obstacle velocities.
 
 Exit codes: 0 proved (falsify: no counterexample found), 1 refuted (a counterexample),
 2 unknown (the budget ran out), 64 a usage error (a bad option value).
@@ -14,16 +15,21 @@ Examples:
   python -m verify certify                      # the paper's parameters and bounds
   python -m verify certify --v-max 0            # no velocity bound
   python -m verify certify --k 0.05 --v-max 0   # an invalid choice of k
+  python -m verify certify --v-max 0 --max-boxes 100000 --json > open.json   # unknown
+  python -m verify certify --v-max 0 --resume open.json                       # go on
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
+from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
 from safefilter import SSA, ControlAffineSystem, ObstacleModel, SafetyIndex
 
@@ -39,24 +45,28 @@ def _parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = p.add_subparsers(dest="command", required=True)
-    for name in ("certify", "falsify"):
-        c = sub.add_parser(name, help=f"{name} the paper's index")
-        c.add_argument("--d-min", type=float, default=0.12, help="index d_min (0.12)")
-        c.add_argument("--k", type=float, default=1.0, help="index k (1.0)")
-        c.add_argument("--eta", type=float, default=0.5, help="decay rate eta (0.5)")
-        c.add_argument("--u-max", type=float, default=0.04, help="control bound (0.04)")
-        c.add_argument(
-            "--v-max",
-            type=float,
-            default=0.02,
-            help="velocity bound |v + u| <= v_max, 0 for none (0.02)",
-        )
-        c.add_argument("--robot-speed", type=float, default=0.02, help="|v_robot| per axis")
-        c.add_argument("--obstacle-speed", type=float, default=0.02, help="|v_obst| per axis")
-        c.add_argument("--d-low", type=float, default=0.03, help="closest distance (0.03)")
-        c.add_argument("--d-high", type=float, default=0.18, help="sensing range (0.18)")
-        c.add_argument("--max-boxes", type=int, default=20_000_000, help="certify budget")
-        c.add_argument("--seed", type=int, default=0, help="falsify seed")
+    shared = _Parser(add_help=False)
+    shared.add_argument("--d-min", type=float, default=0.12, help="index d_min (0.12)")
+    shared.add_argument("--k", type=float, default=1.0, help="index k (1.0)")
+    shared.add_argument("--eta", type=float, default=0.5, help="decay rate eta (0.5)")
+    shared.add_argument("--u-max", type=float, default=0.04, help="control bound (0.04)")
+    shared.add_argument(
+        "--v-max", type=float, default=0.02,
+        help="velocity bound |v + u| <= v_max, 0 for none (0.02)",
+    )  # fmt: skip
+    shared.add_argument("--robot-speed", type=float, default=0.02, help="|v_robot| per axis")
+    shared.add_argument("--obstacle-speed", type=float, default=0.02, help="|v_obst| per axis")
+    shared.add_argument("--d-low", type=float, default=0.03, help="closest distance (0.03)")
+    shared.add_argument("--d-high", type=float, default=0.18, help="sensing range (0.18)")
+    c = sub.add_parser("certify", parents=[shared], help="prove or refute the claim")
+    c.add_argument("--max-boxes", type=int, default=20_000_000, help="box budget (20,000,000)")
+    c.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    c.add_argument(
+        "--resume", type=Path, metavar="FILE",
+        help="continue from the undecided boxes of a previous --json result",
+    )  # fmt: skip
+    f = sub.add_parser("falsify", parents=[shared], help="search for a counterexample")
+    f.add_argument("--seed", type=int, default=0, help="random seed (0)")
     return p
 
 
@@ -83,13 +93,16 @@ def _check(args: argparse.Namespace) -> str | None:
     for name in nonneg:
         if values[name] < 0:
             return f"--{name.replace('_', '-')} must be >= 0; got {values[name]}."
+    if getattr(args, "max_boxes", 1) < 1:
+        return f"--max-boxes must be positive; got {args.max_boxes}."
     if args.d_low >= args.d_high:
         return (
             f"the distance range is empty: --d-low {args.d_low} must be below --d-high "
             f"{args.d_high}."
         )
-    if args.max_boxes < 1:
-        return f"--max-boxes must be positive; got {args.max_boxes}."
+    resume = getattr(args, "resume", None)
+    if resume is not None and not resume.is_file():
+        return f"--resume {resume}: no such file (write one with --json)."
     return None
 
 
@@ -116,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"claim: d_min={args.d_min}, k={args.k}, eta={args.eta}, |u| <= {args.u_max}, "
         f"velocity bound {v_max}, |v_robot| <= {vr}, |v_obstacle| <= {vo}, "
-        f"{args.d_low} <= d <= {args.d_high}"
+        f"{args.d_low} <= d <= {args.d_high}",
+        file=sys.stderr if getattr(args, "json", False) else sys.stdout,
     )
     if args.command == "falsify":
         res = falsify(SSA(index, args.eta), x_box, o_box, where=where, seed=args.seed)
@@ -138,29 +152,70 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
 
+    start_boxes = None
+    if args.resume is not None:
+        try:
+            saved = json.loads(args.resume.read_text())
+            start_boxes = [(np.array(lo), np.array(hi)) for lo, hi in saved["undecided"]]
+        except (ValueError, KeyError, TypeError) as exc:
+            parser.error(f"--resume {args.resume}: not a --json result of certify ({exc}).")
     start = time.perf_counter()
     cert = certify(
-        index, x_box, o_box, args.eta, where=where, max_boxes=args.max_boxes, progress=progress
-    )
-    print(f"{cert.status} after {cert.boxes:,} boxes in {time.perf_counter() - start:.1f} s")
+        index, x_box, o_box, args.eta, where=where, max_boxes=args.max_boxes,
+        progress=None if args.json else progress, resume_from=start_boxes,
+    )  # fmt: skip
+    code = {"proved": PROVED, "refuted": REFUTED}.get(cert.status, UNKNOWN)
+    example = None
     if cert.counterexample is not None:
-        cx, co = cert.counterexample
-        frame = (
-            " (relative coordinates: the robot's velocity is robot minus obstacle, the "
-            "obstacle at rest)"
-            if v_max is None
-            else ""
-        )
+        example = _user_coordinates(*cert.counterexample, relative=v_max is None, vr=vr, vo=vo)
+        example["margin"] = float(cert.violation)
+    if args.json:
+        claim = {k: v for k, v in vars(args).items() if k not in ("command", "json", "resume")}
+        print(json.dumps({
+            "verdict": cert.status,
+            "exit_code": code,
+            "claim": claim,
+            "boxes": cert.boxes,
+            "seconds": cert.seconds,
+            "decided_fraction": cert.proved_fraction,
+            "counterexample": example,
+            "undecided": [[lo.tolist(), hi.tolist()] for lo, hi in cert.undecided],
+        }, default=str))  # fmt: skip
+        return code
+    print(f"{cert.status} after {cert.boxes:,} boxes in {time.perf_counter() - start:.1f} s")
+    if example is not None:
         print(
-            f"counterexample: robot {cx.tolist()}, obstacle {co.tolist()}{frame}; with the "
-            f"best control phi_dot + eta phi = {cert.violation:.4g} > 0"
+            f"counterexample: robot {example['robot']}, obstacle {example['obstacle']}; with "
+            f"the best control phi_dot + eta phi = {example['margin']:.4g} > 0"
         )
+        if v_max is None:
+            print(
+                f"  (searched in relative coordinates: robot velocity minus obstacle velocity "
+                f"{example['relative_velocity']}, shown above split into speeds within the bounds)"
+            )
     if cert.status == "unknown":
         print(
             f"{len(cert.undecided)} boxes undecided ({100 * cert.proved_fraction:.2f}% of "
-            "the volume decided); raise --max-boxes"
+            "the volume decided); raise --max-boxes, or save them with --json and --resume"
         )
-    return {"proved": PROVED, "refuted": REFUTED}.get(cert.status, UNKNOWN)
+    return code
+
+
+def _user_coordinates(x, o, relative: bool, vr: float, vo: float):  # type: ignore[no-untyped-def]
+    """The counterexample as robot and obstacle states the user's bounds allow."""
+    margin: dict[str, float | None] = {"margin": None}
+    if not relative:
+        return {"robot": x.tolist(), "obstacle": o.tolist(), "relative_velocity": None, **margin}
+    v_rel = x[2:] - o[2:]
+    v_robot = np.clip(v_rel, -vr, vr)  # then v_obstacle = v_robot - v_rel is within +-vo
+    robot = np.r_[x[:2], v_robot]
+    obstacle = np.r_[o[:2], v_robot - v_rel]
+    return {
+        "robot": robot.tolist(),
+        "obstacle": obstacle.tolist(),
+        "relative_velocity": v_rel.tolist(),
+        **margin,
+    }
 
 
 if __name__ == "__main__":

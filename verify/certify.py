@@ -131,6 +131,7 @@ def certify(
     max_boxes: int = 2_000_000,
     batch: int = 8192,
     progress: Callable[[dict[str, float]], None] | None = None,
+    resume_from: Sequence[tuple[ArrayLike, ArrayLike]] | None = None,
 ) -> Certificate:
     """Decide the claim in the module docstring over ``x_box`` x ``o_box``.
 
@@ -143,6 +144,8 @@ def certify(
         max_boxes: budget of evaluated boxes; then the result is ``"unknown"``.
         batch: boxes evaluated per vectorised step.
         progress: called after every step with counts (boxes, frontier, decided share).
+        resume_from: boxes to search instead of the whole region (a previous run's
+            ``undecided``, to resume it); each must lie inside the region.
     """
     start = time.perf_counter()
     fn = margin_function(index, eta, where)
@@ -162,6 +165,14 @@ def certify(
     stack = [(lo[None, :], hi[None, :])]  # chunks of boxes; the newest is split first
     pending = 1
     decided = 0.0
+    if resume_from is not None:
+        slo = np.array([np.asarray(b[0], float) for b in resume_from]).reshape(-1, len(lo))
+        shi = np.array([np.asarray(b[1], float) for b in resume_from]).reshape(-1, len(lo))
+        if np.any(slo < lo) or np.any(shi > hi) or np.any(slo > shi):
+            raise ValueError("start boxes must lie inside the region, with lo <= hi.")
+        stack, pending = ([(slo, shi)] if len(slo) else []), len(slo)
+        volume = np.prod(np.where(free, shi - slo, 1.0), axis=1).sum() if len(slo) else 0.0
+        decided = 1.0 - float(volume) / total
     boxes = 0
     while stack and boxes < max_boxes:
         clo, chi = stack.pop()
