@@ -82,3 +82,16 @@ def test_each_subcommand_shows_its_own_options():
 
 def test_public_functions():
     assert callable(verify.certify) and callable(verify.falsify)
+
+
+def test_boundary_claims_on_the_paper_index(capsys):
+    """On the band 0 <= phi <= 1e-3: the strict claim (eta 0.5) is refuted with the paper's
+    velocity bound; phi_dot <= 0 is proved without it."""
+    assert main(["certify", "--boundary", "1e-3"]) == REFUTED
+    assert main(["certify", "--boundary", "1e-3", "--eta", "0", "--v-max", "0"]) == PROVED
+    with pytest.raises(SystemExit) as info:
+        main(["certify", "--boundary", "-1"])
+    assert info.value.code == USAGE
+    with pytest.raises(SystemExit):
+        main(["certify", "--eta", "0"])  # eta 0 only for the boundary claim
+    assert "--eta must be positive" in capsys.readouterr().err

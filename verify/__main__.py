@@ -62,6 +62,11 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--max-boxes", type=int, default=20_000_000, help="box budget (20,000,000)")
     c.add_argument("--json", action="store_true", help="print the result as one JSON object")
     c.add_argument(
+        "--boundary", type=float, metavar="EPS", default=None,
+        help="check only the boundary band 0 <= phi <= EPS (what forward invariance needs; "
+        "with --eta 0: some control gives phi_dot <= 0 there)",
+    )  # fmt: skip
+    c.add_argument(
         "--resume", type=Path, metavar="FILE",
         help="continue from the undecided boxes of a previous --json result",
     )  # fmt: skip
@@ -85,8 +90,11 @@ def _check(args: argparse.Namespace) -> str | None:
     for name, value in values.items():
         if not math.isfinite(value):
             return f"--{name.replace('_', '-')} must be a finite number; got {value}."
-    positive = ("d_min", "eta", "u_max", "d_high")
-    nonneg = ("k", "v_max", "robot_speed", "obstacle_speed", "d_low")
+    boundary = getattr(args, "boundary", None)
+    positive = ("d_min", "u_max", "d_high") + (() if boundary is not None else ("eta",))
+    nonneg = ("k", "v_max", "robot_speed", "obstacle_speed", "d_low", "eta")
+    if boundary is not None and not (math.isfinite(boundary) and boundary > 0):
+        return f"--boundary must be a positive number; got {boundary}."
     for name in positive:
         if values[name] <= 0:
             return f"--{name.replace('_', '-')} must be positive; got {values[name]}."
@@ -119,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     x, o = system.state, obstacle.state
     d = ca.norm_2(x[:2] - o[:2])
     where = [d - args.d_low, args.d_high - d]
+    if getattr(args, "boundary", None) is not None:
+        where.append(args.boundary - index.phi)  # the band 0 <= phi <= EPS
     r, vr, vo = args.d_high, args.robot_speed, args.obstacle_speed
     if v_max is None:  # relative velocity, obstacle at rest
         x_box = ([0, 0, -vr - vo, -vr - vo], [0, 0, vr + vo, vr + vo])

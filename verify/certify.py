@@ -161,7 +161,11 @@ def certify(
     scale = np.where(hi > lo, hi - lo, 1.0)
     free = hi > lo
     total = float(np.prod(scale[free])) if free.any() else 1.0
-    filt = SSA(index, eta)
+    if not eta >= 0:
+        raise ValueError(f"eta must be >= 0; got {eta}.")
+    # the confirming LP is the filter's own; SSA needs eta > 0, and 1e-12 phi is far below
+    # the LP's 1e-12 decision threshold for the bounded phi of a region
+    filt = SSA(index, max(eta, 1e-12))
     stack = [(lo[None, :], hi[None, :])]  # chunks of boxes; the newest is split first
     pending = 1
     decided = 0.0
