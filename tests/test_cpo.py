@@ -1,0 +1,77 @@
+"""CPO on a task whose unconstrained optimum breaks the cost limit; its parts checked."""
+
+import numpy as np
+import pytest
+import torch
+
+from rl.cpo import CPO, CPOConfig, collect, conjugate_gradient, discounted, gae
+
+
+def bandit(generator_seed: int = 0):
+    """10-step episodes, obs (t / 10), reward -(a - 1)^2, cost 1 whenever a > 0: the reward
+    wants a = 1 (cost 10 per episode), the limit allows 2 per episode."""
+    state = {"t": 0}
+
+    def reset():
+        state["t"] = 0
+        return np.array([0.0])
+
+    def step(a):
+        state["t"] += 1
+        a = float(a[0])
+        return np.array([state["t"] / 10]), -((a - 1.0) ** 2), float(a > 0), False, state["t"] >= 10
+
+    return reset, step
+
+
+def train(limit, updates=40, seed=0):
+    torch.manual_seed(seed)
+    agent = CPO(1, 1, CPOConfig(cost_limit=limit, max_kl=0.02))
+    gen = torch.Generator().manual_seed(seed)
+    reset, step = bandit()
+    costs, cases = [], []
+    for _ in range(updates):
+        batch, summary = collect(agent, reset, step, episodes=40, generator=gen)
+        info = agent.update(batch)
+        costs.append(np.mean([s["cost"] for s in summary]))
+        cases.append(info["case"])
+    return costs, cases, agent
+
+
+def test_cpo_keeps_the_cost_below_the_limit_where_the_unconstrained_optimum_does_not():
+    constrained, cases, _ = train(limit=2.0)
+    unconstrained, _, _ = train(limit=1e9)
+    assert np.mean(constrained[-5:]) <= 2.0 + 0.6, constrained[-5:]
+    assert np.mean(unconstrained[-5:]) > 5.0, unconstrained[-5:]
+    assert "constrained" in cases or "recovery" in cases
+
+
+def test_recovery_step_from_an_infeasible_start():
+    torch.manual_seed(1)
+    agent = CPO(1, 1, CPOConfig(cost_limit=0.5, max_kl=1e-4))
+    with torch.no_grad():  # start far inside the costly region: a ~ 2, cost ~ 10 per episode
+        agent.policy.mean[-1].bias.fill_(2.0)
+    gen = torch.Generator().manual_seed(1)
+    reset, step = bandit()
+    batch, summary = collect(agent, reset, step, episodes=40, generator=gen)
+    info = agent.update(batch)
+    assert info["case"] == "recovery" and info["infeasible"] == 1.0
+    assert info["step"] > 0 and info["surr_cost_change"] < 0  # the cost surrogate went down
+
+
+def test_conjugate_gradient_matches_a_direct_solve():
+    g = torch.Generator().manual_seed(0)
+    m = torch.randn(12, 12, generator=g, dtype=torch.float64)
+    a = m @ m.T + 12 * torch.eye(12, dtype=torch.float64)
+    b = torch.randn(12, generator=g, dtype=torch.float64)
+    x = conjugate_gradient(lambda v: a @ v, b, iters=50)
+    torch.testing.assert_close(x, torch.linalg.solve(a, b), rtol=1e-8, atol=1e-10)
+
+
+def test_gae_terminal_and_truncated():
+    r, v = np.array([1.0, 1.0]), np.array([0.5, 0.5])
+    adv, ret = gae(r, v, last=0.0, gamma=0.9, lam=1.0)  # terminal: no bootstrap
+    np.testing.assert_allclose(ret, discounted(r, 0.9))
+    adv_t, ret_t = gae(r, v, last=2.0, gamma=0.9, lam=1.0)  # truncated: V(s_T) = 2
+    np.testing.assert_allclose(ret_t, [1 + 0.9 * 1 + 0.81 * 2, 1 + 0.9 * 2])
+    assert adv_t[0] == pytest.approx(ret_t[0] - 0.5)
