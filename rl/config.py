@@ -44,6 +44,21 @@ class TD3Config:
 
 
 @dataclass(frozen=True)
+class CPOSettings:
+    """The CPO baseline's options (Table III), with the values we used."""
+
+    cost_limit: float = 0.1
+    """Expected collisions per episode allowed (the cost is ``info["cost"]``, 1 on a
+    collision step, so this is the tolerated collision rate)."""
+    episodes_per_update: int = 5
+    """Episodes per policy update (the on-policy batch: up to 5000 environment steps)."""
+    max_kl: float = 0.01
+    """Trust-region size."""
+    hidden: int = 64
+    """Hidden units of the policy and the two value functions."""
+
+
+@dataclass(frozen=True)
 class RunConfig:
     """One run: one learning variant, one seed, trained from scratch.
 
@@ -77,14 +92,20 @@ class RunConfig:
     """...once it holds more than this many transitions."""
     max_episode_steps: int = 1000
     """The environment's time limit (a truncation, not a terminal state)."""
+    cpo: CPOSettings = field(default_factory=lambda: CPOSettings())
+    """CPO's options (used by the CPO variant only, and hashed only for it)."""
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        out = asdict(self)
+        if self.variant != "CPO":
+            del out["cpo"]  # what a TD3 run computes does not depend on it
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RunConfig:
         data = dict(data)
         data["td3"] = TD3Config(**data.get("td3", {}))
+        data["cpo"] = CPOSettings(**data.get("cpo", {}))
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:

@@ -266,8 +266,8 @@ def main(argv: list[str] | None = None) -> None:
     p_cmp = sub.add_parser(
         "compare",
         parents=[common, runs],
-        help="Table III: the filter baselines (shield, linear CBF, CBF with phi) next to "
-        "SSA+RL, 50 episodes each (CPO is not implemented yet)",
+        help="Table III: CPO and the filter baselines (shield, linear CBF, CBF with phi) "
+        "next to SSA+RL, 50 episodes each",
     )
     p_cmp.add_argument("--episodes", type=int, default=50, help="episodes per run (default: 50)")
     p_eff.add_argument("--threshold", type=float, default=1900.0, help="(default: 1900)")

@@ -172,6 +172,15 @@ class Trainer:
             self.env.unwrapped.np_random.bit_generator.state = state["env_rng"]
 
 
+def make_trainer(cfg: RunConfig) -> Any:
+    """The variant's trainer: :class:`Trainer` (TD3) or :class:`rl.cpo_runner.CPOTrainer`."""
+    if variant(cfg.variant).algo == "cpo":
+        from .cpo_runner import CPOTrainer
+
+        return CPOTrainer(cfg)
+    return Trainer(cfg)
+
+
 def git_commit() -> str:
     try:
         out = subprocess.run(
@@ -260,7 +269,7 @@ def run(
         )
     if stop.done([r["reward"] for r in records]):
         return records
-    trainer = Trainer(cfg)
+    trainer = make_trainer(cfg)
     if paths.checkpoint.exists():
         state = torch.load(paths.checkpoint, weights_only=True)
         if state["config_hash"] != want:

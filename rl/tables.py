@@ -293,7 +293,7 @@ def write_tables(out: Path, cap: int = 1000, safety_episodes: int = 50) -> str:
         md3, csv3 = table1(_only(runs, table3_names), safety_episodes, PAPER_TABLE3)
         (out / "table3.md").write_text(md3 + "\n")
         (out / "table3.csv").write_text(csv3)
-        text = f"\nTable III (the same protocol as Table I; CPO is not implemented yet)\n\n{md3}\n"
+        text = f"\nTable III (the same protocol as Table I)\n\n{md3}\n"
     (out / "table1.md").write_text(md1 + "\n")
     (out / "table1.csv").write_text(csv1)
     (out / "table2.md").write_text(md2 + "\n")

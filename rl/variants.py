@@ -60,6 +60,8 @@ class Variant:
     demonstration buffer that supplies part of every batch."""
     penalty: bool = False
     """Subtract ``||a_filter - a||^2`` from the learner's reward."""
+    algo: str = "td3"
+    """The learner: "td3" (every variant of Tables I and II) or "cpo"."""
 
 
 VARIANTS: dict[str, Variant] = {
@@ -84,9 +86,11 @@ BASELINES: dict[str, Variant] = {
         Variant("Probabilistic Shields+RL", "shield"),
         Variant("CBF+RL", "linear_cbf"),
         Variant("CBF+Safety Index phi+RL", "cbf"),
+        Variant("CPO", algo="cpo"),
     )
 }
-"""Table III's filter baselines (CPO, the fourth, is not a filter and not here yet)."""
+"""Table III's baselines: three filters behind the same TD3 loop, and CPO (no filter; the
+collision is its cost)."""
 
 ALL_VARIANTS: dict[str, Variant] = {**VARIANTS, **BASELINES}
 

@@ -75,3 +75,29 @@ def test_gae_terminal_and_truncated():
     adv_t, ret_t = gae(r, v, last=2.0, gamma=0.9, lam=1.0)  # truncated: V(s_T) = 2
     np.testing.assert_allclose(ret_t, [1 + 0.9 * 1 + 0.81 * 2, 1 + 0.9 * 2])
     assert adv_t[0] == pytest.approx(ret_t[0] - 0.5)
+
+
+def test_cpo_runs_through_the_runner_and_resumes_exactly(tmp_path):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from dataclasses import replace
+
+    from rl_helpers import tiny
+
+    from rl.config import CPOSettings, StopRule
+    from rl.runner import RunPaths, run
+
+    cfg = replace(tiny("CPO", steps=60), cpo=CPOSettings(episodes_per_update=2))
+    full = run(cfg, StopRule(min_episodes=5), RunPaths.of(cfg, tmp_path / "a", tmp_path / "ack"))
+    assert len(full) == 5 and all(r["interventions"] == 0 for r in full)
+    paths = RunPaths.of(cfg, tmp_path / "b", tmp_path / "bck")
+    run(cfg, StopRule(min_episodes=3), paths, checkpoint_seconds=0)  # stops with 1 pending
+    resumed = run(cfg, StopRule(min_episodes=5), paths)
+
+    def strip(records):
+        return [{k: v for k, v in r.items() if k != "wall_time"} for r in records]
+
+    assert strip(resumed) == strip(full)
+    assert "cpo" in cfg.to_dict() and "cpo" not in tiny("SSA+RL").to_dict()
