@@ -95,3 +95,11 @@ def test_boundary_claims_on_the_paper_index(capsys):
     with pytest.raises(SystemExit):
         main(["certify", "--eta", "0"])  # eta 0 only for the boundary claim
     assert "--eta must be positive" in capsys.readouterr().err
+
+
+def test_synthesize_command(capsys):
+    args = ["synthesize", "--v-max", "0", "--robot-speed", "0.005", "--obstacle-speed", "0.005"]
+    assert main([*args, "--k-values", "0.02", "0.1", "1", "--margins", "0"]) == PROVED
+    out = capsys.readouterr().out
+    assert "k=0.02, margin=0: falsified" in out and "proved: k=1" in out
+    assert main([*args, "--k-values", "0.02", "--margins", "0", "--rounds", "0"]) == REFUTED

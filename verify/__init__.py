@@ -3,6 +3,7 @@
 - :func:`certify` proves or refutes, by sound interval branch and bound, that every state
   in a box with phi >= 0 admits a control with phi_dot <= -eta phi (:class:`Certificate`).
 - :func:`falsify` searches for a counterexample by sampling (:class:`Falsification`).
+- :func:`synthesize` searches an index family's parameters for one ``certify`` proves.
 - :mod:`verify.laws` and :mod:`verify.strategies`: the filters' laws and hypothesis
   strategies; ``python -m verify`` is the command line.
 """
@@ -10,13 +11,17 @@
 from .certify import Certificate, UnsupportedControlSet, certify
 from .falsify import Falsification, falsify
 from .laws import Simulation, simulate
+from .synthesize import Synthesis, distance_family, synthesize
 
 __all__ = [
     "Certificate",
     "Falsification",
     "Simulation",
+    "Synthesis",
     "UnsupportedControlSet",
     "certify",
+    "distance_family",
     "falsify",
     "simulate",
+    "synthesize",
 ]

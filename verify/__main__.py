@@ -8,8 +8,9 @@ velocity only, and the claim is checked over relative velocities (robot box minu
 obstacle box) with the obstacle at rest: the same set of states, two fewer dimensions;
 a counterexample is reported back in robot and obstacle velocities.
 
-Exit codes: 0 proved (falsify: no counterexample found), 1 refuted (a counterexample),
-2 unknown (the budget ran out), 64 a usage error (a bad option value).
+Exit codes: 0 proved (falsify: no counterexample found; synthesize: an index proved),
+1 refuted (a counterexample; synthesize: every candidate refuted), 2 unknown (the budget
+ran out), 64 a usage error (a bad option value).
 
 Examples:
   python -m verify certify                      # the paper's parameters and bounds
@@ -70,6 +71,16 @@ def _parser() -> argparse.ArgumentParser:
         "--resume", type=Path, metavar="FILE",
         help="continue from the undecided boxes of a previous --json result",
     )  # fmt: skip
+    y = sub.add_parser(
+        "synthesize", parents=[shared],
+        help="search the distance index's k and d_min margin for one certify proves",
+    )  # fmt: skip
+    y.add_argument("--k-values", type=float, nargs="+", default=[0.5, 1.0, 2.0, 4.0],
+                   help="first grid of k (0.5 1 2 4)")  # fmt: skip
+    y.add_argument("--margins", type=float, nargs="+", default=[0.0, 0.02, 0.05],
+                   help="first grid of the d_min margin (0 0.02 0.05)")  # fmt: skip
+    y.add_argument("--rounds", type=int, default=1, help="grid refinements (1)")
+    y.add_argument("--max-boxes", type=int, default=2_000_000, help="budget per candidate")
     f = sub.add_parser("falsify", parents=[shared], help="search for a counterexample")
     f.add_argument("--seed", type=int, default=0, help="random seed (0)")
     return p
@@ -142,6 +153,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.d_low} <= d <= {args.d_high}",
         file=sys.stderr if getattr(args, "json", False) else sys.stdout,
     )
+    if args.command == "synthesize":
+        return _synthesize(args, system, obstacle, x_box, o_box)
     if args.command == "falsify":
         res = falsify(SSA(index, args.eta), x_box, o_box, where=where, seed=args.seed)
         verdict = "counterexample" if res.found else "no counterexample found"
@@ -209,6 +222,37 @@ def main(argv: list[str] | None = None) -> int:
             "the volume decided); raise --max-boxes, or save them with --json and --resume"
         )
     return code
+
+
+def _synthesize(args, system, obstacle, x_box, o_box) -> int:  # type: ignore[no-untyped-def]
+    from .synthesize import distance_family, synthesize
+
+    def where(index):  # type: ignore[no-untyped-def]
+        x, o = index.system.state, index.obstacle.state
+        d = ca.norm_2(x[:2] - o[:2])
+        return [d - args.d_low, args.d_high - d]
+
+    def show(c):  # type: ignore[no-untyped-def]
+        print(f"  k={c.params['k']:g}, margin={c.params['margin']:g}: {c.verdict} "
+              f"(worst sampled violation {c.worst:.3g}, {c.seconds:.1f} s)", flush=True)  # fmt: skip
+
+    result = synthesize(
+        distance_family(system, obstacle, args.d_min),
+        {"k": args.k_values, "margin": args.margins}, x_box, o_box, args.eta,
+        where=where, rounds=args.rounds, max_boxes=args.max_boxes, progress=show,
+    )  # fmt: skip
+    if result.status == "proved":
+        assert result.params is not None
+        print(f"proved: k={result.params['k']:g}, d_min={args.d_min + result.params['margin']:g} "
+              f"after {len(result.candidates)} candidates in {result.seconds:.1f} s")  # fmt: skip
+        return PROVED
+    print(f"no index of the family proved after {len(result.candidates)} candidates in "
+          f"{result.seconds:.1f} s")  # fmt: skip
+    return (
+        REFUTED
+        if all(c.verdict in ("falsified", "refuted") for c in result.candidates)
+        else UNKNOWN
+    )
 
 
 def _user_coordinates(x, o, relative: bool, vr: float, vo: float):  # type: ignore[no-untyped-def]

@@ -1,0 +1,50 @@
+"""Index synthesis: falsifier-guided search, the certificate as the judge."""
+
+import casadi as ca
+import numpy as np
+
+from safefilter import SSA, ControlAffineSystem, ObstacleModel
+from verify import distance_family, synthesize
+from verify.falsify import violation
+
+SYSTEM = ControlAffineSystem.double_integrator(2, u_max=0.04, v_max=None)
+OBSTACLE = ObstacleModel.constant_velocity(2)
+REL = 0.01  # relative speed per axis (robot and obstacle up to 0.005 each)
+X_BOX = ([0, 0, -REL, -REL], [0, 0, REL, REL])
+O_BOX = ([-0.18, -0.18, 0, 0], [0.18, 0.18, 0, 0])
+
+
+def where(index):
+    x, o = index.system.state, index.obstacle.state
+    d = ca.norm_2(x[:2] - o[:2])
+    return [d - 0.03, 0.18 - d]
+
+
+def test_synthesis_finds_a_gain_the_certificate_proves():
+    """k = 0.02 and 0.1 are invalid here (refuted by sampling or the certificate); the
+    search must come back with a proved k, never with an invalid one."""
+    result = synthesize(
+        distance_family(SYSTEM, OBSTACLE), {"k": [0.02, 0.1, 1.0]}, X_BOX, O_BOX, 0.5,
+        where=where, max_boxes=1_000_000,
+    )  # fmt: skip
+    assert result.status == "proved" and result.certificate.status == "proved"
+    assert result.params["k"] == 1.0
+    verdicts = {c.params["k"]: c.verdict for c in result.candidates}
+    assert verdicts[0.02] in ("falsified", "refuted") and verdicts[0.1] in ("falsified", "refuted")
+    rng = np.random.default_rng(0)  # the proved index: no sampled state lacks a safe control
+    filt = SSA(result.index, 0.5)
+    for _ in range(300):
+        x = rng.uniform(X_BOX[0], X_BOX[1])
+        o = rng.uniform(O_BOX[0], O_BOX[1])
+        d = np.linalg.norm(x[:2] - o[:2])
+        if 0.03 <= d <= 0.18:
+            assert violation(filt, x, o) <= 1e-9
+
+
+def test_no_valid_member_is_reported_not_found():
+    result = synthesize(
+        distance_family(SYSTEM, OBSTACLE), {"k": [0.01, 0.02]}, X_BOX, O_BOX, 0.5,
+        where=where, rounds=1, max_boxes=200_000,
+    )  # fmt: skip
+    assert result.status == "not found" and result.index is None
+    assert all(c.verdict != "proved" for c in result.candidates) and len(result.candidates) >= 2
