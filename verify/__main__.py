@@ -233,8 +233,8 @@ def _synthesize(args, system, obstacle, x_box, o_box) -> int:  # type: ignore[no
         return [d - args.d_low, args.d_high - d]
 
     def show(c):  # type: ignore[no-untyped-def]
-        print(f"  k={c.params['k']:g}, margin={c.params['margin']:g}: {c.verdict} "
-              f"(worst sampled violation {c.worst:.3g}, {c.seconds:.1f} s)", flush=True)  # fmt: skip
+        what = f"k={c.params['k']:g}, margin={c.params['margin']:g}"
+        print(f"  {what}: {c.verdict} (worst sampled violation {c.worst:.3g}, {c.seconds:.1f} s)")
 
     result = synthesize(
         distance_family(system, obstacle, args.d_min),
