@@ -8,11 +8,10 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
-from .render import Episode
+from .render import Episode, figure_axes
 from .wrappers import SafetyFilterWrapper
 
 Policy = Callable[[NDArray[np.float64]], NDArray[np.float64]]
@@ -73,12 +72,7 @@ def plot_control_space(
     first = next(iter(filters.values()))
     x, obstacles, u_ref = (np.asarray(v, dtype=float) for v in (x, obstacles, u_ref))
     control, safe, c = safe_polygon(first, x, obstacles)
-    if ax is None:
-        fig = Figure(figsize=(5.2, 5.2), dpi=100)
-        FigureCanvasAgg(fig)
-        ax = fig.add_subplot(1, 1, 1)
-    else:
-        fig = ax.figure
+    fig, ax = figure_axes(ax, size=5.2)
     ax.fill(*control.T, color="0.92", ec="0.4", lw=1, label="control set U(x)")
     span = np.linspace(c.u_min[0] * 1.5, c.u_max[0] * 1.5, 2)
     for i, (a, b) in enumerate(zip(c.safety_A, c.safety_b, strict=True)):

@@ -15,6 +15,15 @@ from numpy.typing import NDArray
 from .config import ClusteredConfig
 
 
+def figure_axes(ax: Any = None, size: float = 5.5) -> tuple[Figure, Any]:
+    """``(figure, axes)``: the given axes and their figure, or a new off-screen square one."""
+    if ax is not None:
+        return ax.figure, ax
+    fig = Figure(figsize=(size, size), dpi=100)
+    FigureCanvasAgg(fig)
+    return fig, fig.add_subplot(1, 1, 1)
+
+
 def _arena(ax: Any, cfg: ClusteredConfig) -> None:
     x0, x1 = cfg.arena_x
     ax.axhspan(cfg.goal_y[0], cfg.goal_y[1], color="#b7e4c7", zorder=0, label="goal")
@@ -185,12 +194,7 @@ def plot_closed_loop(
     ``d_min`` disc at the end, start and end marked. robot (T, 2), obstacles (T, K, 2)."""
     from matplotlib.patches import Circle
 
-    if ax is None:
-        fig = Figure(figsize=(5.5, 5.5), dpi=100)
-        FigureCanvasAgg(fig)
-        ax = fig.add_subplot(1, 1, 1)
-    else:
-        fig = ax.figure
+    fig, ax = figure_axes(ax)
     ax.plot(robot[:, 0], robot[:, 1], c="#1d3557", lw=1.5, label="robot")
     ax.scatter(*robot[0], c="#1d3557", marker="o", s=30)
     ax.scatter(*robot[-1], c="#1d3557", marker="*", s=90)

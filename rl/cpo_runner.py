@@ -16,7 +16,7 @@ import torch
 
 from .config import RunConfig
 from .cpo import CPO, Batch, CPOConfig, collect
-from .variants import make_env, variant
+from .variants import variant
 
 OBS_DIM, ACT_DIM = 6, 2
 
@@ -38,11 +38,11 @@ class CPOTrainer:
     """The runner's trainer interface (``run_episode``, ``state``, ``load``) for CPO."""
 
     def __init__(self, cfg: RunConfig) -> None:
+        from .runner import environment
+
         self.cfg, self.variant = cfg, variant(cfg.variant)
         torch.manual_seed(cfg.seed)
-        self.env = make_env(self.variant, cfg.robot_model, cfg.filter_slots, cfg.max_episode_steps)
-        space = getattr(self.env.unwrapped, "policy_action_space", self.env.action_space)
-        self.max_action = np.asarray(space.high, dtype=np.float64)  # type: ignore[union-attr]
+        self.env, self.max_action = environment(cfg)
         s = cfg.cpo
         self.agent = CPO(
             OBS_DIM, ACT_DIM, CPOConfig(hidden=s.hidden, max_kl=s.max_kl, cost_limit=s.cost_limit)

@@ -46,15 +46,20 @@ def learner_reward(
     return float(reward)
 
 
+def environment(cfg: RunConfig) -> tuple[Any, np.ndarray]:
+    """The run's environment (behind its variant's filter) and the policy's action bound."""
+    env = make_env(variant(cfg.variant), cfg.robot_model, cfg.filter_slots, cfg.max_episode_steps)
+    space = getattr(env.unwrapped, "policy_action_space", env.action_space)
+    return env, np.asarray(space.high, dtype=np.float64)  # type: ignore[union-attr]
+
+
 class Trainer:
     """The training loop every variant shares; the variant switches parts on as data."""
 
     def __init__(self, cfg: RunConfig) -> None:
         self.cfg, self.variant = cfg, variant(cfg.variant)
         torch.manual_seed(cfg.seed)
-        self.env = make_env(self.variant, cfg.robot_model, cfg.filter_slots, cfg.max_episode_steps)
-        space = getattr(self.env.unwrapped, "policy_action_space", self.env.action_space)
-        self.max_action = np.asarray(space.high, dtype=np.float64)  # type: ignore[union-attr]
+        self.env, self.max_action = environment(cfg)
         td3 = cfg.td3
         self.agent = TD3(OBS_DIM, ACT_DIM, td3)
         self.buffer = ReplayBuffer(OBS_DIM, ACT_DIM, td3.buffer_size)
