@@ -99,6 +99,7 @@ def plot_control_space(
     ax.legend(fontsize=7, loc="upper right", framealpha=0.9)
     if title:
         ax.set_title(title)
+    fig.tight_layout()
     return fig
 
 
