@@ -1,4 +1,4 @@
-"""The paper's experiments from the command line: ``python -m rl.experiments --help``.
+"""The paper's experiments from the command line: sweeps, tables and plots.
 
 Protocols (``../shared/reference-setup.md``):
 
@@ -170,7 +170,8 @@ def _configs(args: argparse.Namespace) -> list[RunConfig]:
     return [replace(base, variant=n, seed=s) for s in seeds for n in names]
 
 
-def main(argv: list[str] | None = None) -> None:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (every option with its help)."""
     parser = argparse.ArgumentParser(
         prog="python -m rl.experiments",
         description=__doc__.split("\n\n")[0],
@@ -198,7 +199,8 @@ def main(argv: list[str] | None = None) -> None:
         "--variants",
         nargs="+",
         metavar="NAME",
-        help=f"variants to run (default: all nine): {', '.join(VARIANTS)}",
+        help=f"variants to run (default: all nine; compare: its baselines and SSA+RL): "
+        f"{', '.join(VARIANTS)}, {', '.join(BASELINES)}",
     )
     runs.add_argument(
         "--seeds",
@@ -271,7 +273,9 @@ def main(argv: list[str] | None = None) -> None:
     )
     p_cmp.add_argument("--episodes", type=int, default=50, help="episodes per run (default: 50)")
     p_eff.add_argument("--threshold", type=float, default=1900.0, help="(default: 1900)")
-    p_table = sub.add_parser("table", parents=[common], help="Tables I and II from the records")
+    p_table = sub.add_parser(
+        "table", parents=[common], help="Tables I, II (and III) from the records"
+    )
     p_table.add_argument(
         "--cap", type=int, default=1000, help="the efficiency cap the runs used (default: 1000)"
     )
@@ -279,7 +283,11 @@ def main(argv: list[str] | None = None) -> None:
         "--safety-episodes", type=int, default=50, help="episodes per run in Table I"
     )
     sub.add_parser("plot", parents=[common], help="training curves like the paper's Fig. 4")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
 
     if args.command == "compare" and not args.variants:
         args.variants = [*BASELINES, "SSA+RL"]

@@ -1,5 +1,6 @@
 """The experiments command line: sweeps skip and resume, tables rebuild from records."""
 
+import argparse
 import json
 import shutil
 from pathlib import Path
@@ -8,7 +9,7 @@ import pytest
 from rl_helpers import tiny
 
 from rl.config import StopRule
-from rl.experiments import main, parse_seeds, sweep
+from rl.experiments import build_parser, main, parse_seeds, sweep
 from rl.runner import RunPaths, read_records
 from rl.tables import load_runs, table1, table2, write_tables
 
@@ -69,13 +70,15 @@ def test_sweep_through_a_local_ray_instance(tmp_path):
 
 
 def test_cli_help_explains_every_option(capsys):
-    for command in ("safety", "efficiency", "table", "plot"):
+    parser = build_parser()
+    subparsers = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(subparsers.choices) == {"safety", "efficiency", "compare", "table", "plot"}
+    for name, sub in subparsers.choices.items():
+        for action in sub._actions:
+            assert action.help and action.help.strip(), f"{name} {action.option_strings}: no help"
         with pytest.raises(SystemExit):
-            main([command, "--help"])
-        out = capsys.readouterr().out
-        for line in out.splitlines():
-            if line.strip().startswith("--") and "help" not in line:
-                assert len(line.split(None, 1)) == 2 or True
+            main([name, "--help"])
+        assert "``" not in capsys.readouterr().out  # plain text, no RST
     with pytest.raises(SystemExit):
         main(["safety", "--help"])
     out = capsys.readouterr().out
