@@ -24,11 +24,14 @@ state, makes U(x) a general polytope, which ``certify`` refuses
 Boxes are evaluated with sound interval arithmetic (:mod:`verify.interval`): a box whose
 margin is provably <= 0 (or that provably holds no state with phi >= 0, or lies outside
 ``where``) is done; otherwise its centre is tested in floating point, a violation there
-is a counterexample, and else the box is split in two along its widest side.
+is a counterexample, and else the box is split in two along its widest side. Open boxes
+are split best first (:mod:`verify.frontier`): the box with the loosest bound first.
+Boxes are evaluated in C when a compiler is there (:mod:`verify.interval_c`).
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -38,9 +41,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from safefilter import SSA, SafetyIndex
+from safefilter.errors import CodegenError, CompilerNotFoundError
 from safefilter.qp import min_violation
 
-from .interval import IntervalFunction
+from .bounds import NumpyStep, gradient_function
+from .frontier import Frontier
+from .interval_c import CompiledIntervalFunction
+
+log = logging.getLogger("verify.certify")
 
 
 @dataclass(frozen=True)
@@ -132,6 +140,10 @@ def certify(
     batch: int = 8192,
     progress: Callable[[dict[str, float]], None] | None = None,
     resume_from: Sequence[tuple[ArrayLike, ArrayLike]] | None = None,
+    compiled: bool | None = None,
+    search: str = "best",
+    tighten: bool = True,
+    max_open: int = 2_000_000,
 ) -> Certificate:
     """Decide the claim in the module docstring over ``x_box`` x ``o_box``.
 
@@ -146,10 +158,23 @@ def certify(
         progress: called after every step with counts (boxes, frontier, decided share).
         resume_from: boxes to search instead of the whole region (a previous run's
             ``undecided``, to resume it); each must lie inside the region.
+        compiled: evaluate boxes in C (True), in NumPy (False), or in C when a compiler
+            is there (None, the default); the verdicts are the same, C is faster.
+        search: ``"best"`` (half of each batch best-first by the margin bound, half a
+            depth-first dive; see :mod:`verify.frontier`) or ``"depth"`` (depth-first
+            only, likeliest violation first: the least memory, and an ``unknown`` leaves
+            shallow boxes).
+        tighten: bound phi and the margin also with the centred (mean-value) form and
+            split where phi changes most, where they are built of continuous operations
+            (:mod:`verify.bounds`): far fewer boxes; False for the natural form and the
+            widest-side split only.
+        max_open: open boxes above which the search turns from best-first to
+            closest-to-decided-first, bounding memory (:class:`~verify.frontier.Frontier`).
     """
     start = time.perf_counter()
     fn = margin_function(index, eta, where)
-    ifn = IntervalFunction(fn)
+    grad_fn = gradient_function(index, fn) if tighten else None
+    ifn = interval_evaluator(fn, compiled, grad_fn)
     n_x = index.system.n_x
     lo = np.concatenate([np.asarray(x_box[0], float), np.asarray(o_box[0], float)])
     hi = np.concatenate([np.asarray(x_box[1], float), np.asarray(o_box[1], float)])
@@ -166,34 +191,31 @@ def certify(
     # the confirming LP is the filter's own; SSA needs eta > 0, and 1e-12 phi is far below
     # the LP's 1e-12 decision threshold for the bounded phi of a region
     filt = SSA(index, max(eta, 1e-12))
-    stack = [(lo[None, :], hi[None, :])]  # chunks of boxes; the newest is split first
-    pending = 1
+    if search not in ("best", "depth"):
+        raise ValueError(f"search must be 'best' or 'depth'; got {search!r}.")
+    frontier = Frontier(len(lo), max_open)
     decided = 0.0
-    if resume_from is not None:
+    if resume_from is None:
+        frontier.push_dive(lo[None, :], hi[None, :])
+    else:
         slo = np.array([np.asarray(b[0], float) for b in resume_from]).reshape(-1, len(lo))
         shi = np.array([np.asarray(b[1], float) for b in resume_from]).reshape(-1, len(lo))
         if np.any(slo < lo) or np.any(shi > hi) or np.any(slo > shi):
             raise ValueError("start boxes must lie inside the region, with lo <= hi.")
-        stack, pending = ([(slo, shi)] if len(slo) else []), len(slo)
+        if search == "depth":
+            frontier.push_dive(slo, shi)
+        else:
+            frontier.push(slo, shi, np.full(len(slo), np.inf))
         volume = np.prod(np.where(free, shi - slo, 1.0), axis=1).sum() if len(slo) else 0.0
         decided = 1.0 - float(volume) / total
     boxes = 0
-    while stack and boxes < max_boxes:
-        clo, chi = stack.pop()
-        take = min(batch, len(clo), max_boxes - boxes)
-        blo, bhi = clo[:take], chi[:take]
-        if take < len(clo):
-            stack.append((clo[take:], chi[take:]))
-        pending -= take
-        boxes += take
-        olo, ohi = ifn(blo, bhi)
-        outside = np.any(ohi[:, 3:] < 0, axis=1) if ohi.shape[1] > 3 else np.zeros(take, bool)
-        done = outside | (ohi[:, 0] < 0) | ((ohi[:, 1] <= 0) & (ohi[:, 2] <= 0))
-        decided += float(np.sum(np.prod(np.where(free, bhi - blo, 1.0), axis=1)[done])) / total
-        rest_lo, rest_hi = blo[~done], bhi[~done]
-        if len(rest_lo):
-            centre = 0.5 * (rest_lo + rest_hi)
-            vals = np.asarray(fn.map(len(centre))(centre[:, :n_x].T, centre[:, n_x:].T)).T
+    while len(frontier) and boxes < max_boxes:
+        blo, bhi, dived = frontier.pop(min(batch, max_boxes - boxes))
+        boxes += len(blo)
+        volume, rest = ifn.step(blo, bhi, scale, free)
+        decided += volume / total
+        if len(rest["index"]):
+            centre, vals = rest["centre"], rest["values"]
             counts = np.all(vals[:, 3:] >= 0, axis=1) & (vals[:, 0] >= 0)
             bad = counts & ((vals[:, 1] > 1e-12) | (vals[:, 2] > 0))
             for i in np.flatnonzero(bad):
@@ -203,35 +225,55 @@ def certify(
                     return Certificate(
                         "refuted", (x, o), v, [], boxes, decided, time.perf_counter() - start
                     )
-            widths = (rest_hi - rest_lo) / scale
-            dim = np.argmax(widths, axis=1)
-            rows = np.arange(len(dim))
-            mid = 0.5 * (rest_lo[rows, dim] + rest_hi[rows, dim])
-            left_hi, right_lo = rest_hi.copy(), rest_lo.copy()
-            left_hi[rows, dim], right_lo[rows, dim] = mid, mid
-            # likely violations first: boxes with the largest margin lower bound
-            order = np.argsort(-olo[~done][:, 1], kind="stable")
-            stack.append(
-                (
-                    np.concatenate([rest_lo[order], right_lo[order]]),
-                    np.concatenate([left_hi[order], rest_hi[order]]),
-                )
+            # best first: children wait with their parent's bound on the margin (or on the
+            # emptiness gap), the loosest first; the dive's children go back on its stack,
+            # likeliest violation (largest lower bound on the margin) on top
+            rest_lo, rest_hi, left_hi, right_lo = (
+                rest[k] for k in ("lo", "hi", "left_hi", "right_lo")
             )
-            pending += 2 * len(order)
+            priority = rest["priority"]
+            dive = dived[rest["index"]] | (search == "depth")
+            order = np.flatnonzero(dive)[np.argsort(-rest["margin_lo"][dive], kind="stable")]
+            frontier.push_dive(
+                np.concatenate([rest_lo[order], right_lo[order]]),
+                np.concatenate([left_hi[order], rest_hi[order]]),
+            )
+            best = ~dive
+            frontier.push(
+                np.concatenate([rest_lo[best], right_lo[best]]),
+                np.concatenate([left_hi[best], rest_hi[best]]),
+                np.concatenate([priority[best], priority[best]]),
+            )
         if progress is not None:
             progress(
                 {
                     "boxes": boxes,
-                    "frontier": pending,
+                    "frontier": len(frontier),
                     "decided": decided,
                     "seconds": time.perf_counter() - start,
                 }
             )
     seconds = time.perf_counter() - start
-    if not stack:
+    if not len(frontier):
         return Certificate("proved", None, -np.inf, [], boxes, 1.0, seconds)
-    undecided = [box for clo, chi in stack for box in zip(clo, chi, strict=True)]
-    return Certificate("unknown", None, np.nan, undecided, boxes, decided, seconds)
+    return Certificate("unknown", None, np.nan, frontier.boxes(), boxes, decided, seconds)
+
+
+def interval_evaluator(
+    fn: ca.Function, compiled: bool | None = None, grad_fn: ca.Function | None = None
+) -> NumpyStep | CompiledIntervalFunction:
+    """The branch-and-bound step over ``fn`` (and the centred form with ``grad_fn``): in C
+    when ``compiled`` is True, in NumPy when False; None compiles when a C compiler is
+    there and falls back to NumPy (logged) when not. Both give the same boxes."""
+    if compiled is False:
+        return NumpyStep(fn, grad_fn)
+    try:
+        return CompiledIntervalFunction(fn, grad_fn)
+    except (CodegenError, CompilerNotFoundError) as exc:
+        if compiled:
+            raise
+        log.info("certify evaluates boxes in NumPy (%s)", exc)
+        return NumpyStep(fn, grad_fn)
 
 
 def _confirm(filt: SSA, x: NDArray[np.float64], o: NDArray[np.float64]) -> bool:

@@ -125,6 +125,14 @@ class IntervalFunction:
             w_lo[outs[0]], w_hi[outs[0]] = _apply(name, x, y, const)
         return out_lo, out_hi
 
+    def point(self, x: Array) -> Array:
+        """The function at each row of ``x`` (B, n_in), through CasADi, as (B, n_out)."""
+        offsets = self._in_offsets
+        cols = [x[:, a:b].T for a, b in zip(offsets[:-1], offsets[1:], strict=True)]
+        res = self.fn.map(len(x))(*cols)
+        outs = res if isinstance(res, (list, tuple)) else [res]
+        return np.asarray(ca.vertcat(*outs)).T.reshape(len(x), -1)
+
 
 def _apply(
     name: str, x: tuple[Array, Array], y: tuple[Array, Array] | None, const: float | None

@@ -1,0 +1,127 @@
+"""What ``certify`` evaluates on a box, and one step of its branch and bound in NumPy.
+
+The margin function (:func:`verify.certify.margin_function`) gives, per state, phi, the
+margin, the emptiness gap of U(x) and the side conditions. Over a box, its natural
+interval enclosure decides most boxes; the rest are tightened with the centred
+(mean-value) form, which needs the gradients of phi and of the margin
+(:func:`gradient_function`)::
+
+    f(z) in f(c) + sum_i grad_i f(box) (z_i - c_i)        for z in the box, c its centre
+
+The natural form's overestimate shrinks linearly with the box, the centred form's
+quadratically, so near where the claim is tight (the margin close to zero) the centred
+form decides boxes several levels earlier. An undecided box is split where phi changes
+most across it (the largest ``|d phi / d z_i| * width_i``, the "smear" rule): the box
+is usually undecided because it straddles phi = 0, and this split separates the two
+sides fastest. Without gradients the widest side (relative to the region) is split.
+
+:class:`NumpyStep` is the reference; ``csrc/interval_driver.c`` does the same operation
+for operation, and the tests check that both give the same boxes.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from safefilter import SafetyIndex
+
+from .interval import IntervalFunction, _down, _mul, _up
+
+Array = NDArray[np.float64]
+
+_JUMPS = {
+    "OP_LT", "OP_LE", "OP_EQ", "OP_NE", "OP_NOT", "OP_AND", "OP_OR", "OP_SIGN",
+    "OP_IF_ELSE_ZERO", "OP_FLOOR", "OP_CEIL", "OP_FMOD", "OP_CONSTPOW", "OP_POW",
+}  # fmt: skip
+"""Operations with a jump (comparisons, sign, if_else, rounding) or, for powers, a domain
+edge with a finite derivative (x^1.5 at 0), where the mean-value theorem does not hold.
+sq covers x^2; fabs, fmin and fmax are continuous and kept."""
+
+
+def centred_form_applies(fn: ca.Function) -> bool:
+    """Whether ``fn`` is built only of operations the centred form is sound for: no
+    jumps and no fractional-power domain edges (see ``_JUMPS``). A pole or a domain edge
+    of sqrt, log or a division makes the gradient's enclosure unbounded, and an unbounded
+    centred form is ignored, so those are safe."""
+    names = {getattr(ca, n): n for n in dir(ca) if n.startswith("OP_")}
+    return not any(names.get(fn.instruction_id(k)) in _JUMPS for k in range(fn.n_instructions()))
+
+
+def gradient_function(index: SafetyIndex, margin_fn: ca.Function) -> ca.Function | None:
+    """(x, o) -> [d phi / d(x, o), d margin / d(x, o)], or None where the centred form
+    does not apply to phi and the margin (the first two outputs of ``margin_fn``)."""
+    x, o = index.system.state, index.obstacle.state
+    phi_margin = ca.SX(margin_fn(x, o))[:2]
+    if not centred_form_applies(ca.Function("phi_margin", [x, o], [phi_margin])):
+        return None
+    grads = ca.jacobian(phi_margin, ca.vertcat(x, o))  # rows: d phi, d margin
+    return ca.Function("certify_gradients", [x, o], [ca.densify(ca.vec(grads.T))])
+
+
+def _decided(ohi: Array, n_side: int) -> NDArray[np.bool_]:
+    outside = np.any(ohi[:, 3:n_side] < 0, axis=1)
+    return outside | (ohi[:, 0] < 0) | ((ohi[:, 1] <= 0) & (ohi[:, 2] <= 0))
+
+
+class NumpyStep:
+    """One step of the branch and bound over a batch of boxes, in NumPy: see
+    :meth:`verify.interval_c.CompiledIntervalFunction.step` for what it returns."""
+
+    def __init__(self, fn: ca.Function, grad_fn: ca.Function | None = None) -> None:
+        self.ifn = IntervalFunction(fn)
+        self.gfn = IntervalFunction(grad_fn) if grad_fn is not None else None
+        self.n_in, self.n_out = self.ifn.n_in, self.ifn.n_out
+        if self.gfn is not None and (self.gfn.n_in, self.gfn.n_out) != (self.n_in, 2 * self.n_in):
+            raise ValueError("the gradient function must give 2 n_in outputs of the same inputs")
+
+    def step(
+        self, lo: Array, hi: Array, scale: Array, free: NDArray[np.bool_]
+    ) -> tuple[float, dict[str, NDArray]]:
+        n = lo.shape[1]
+        olo, ohi = self.ifn(lo, hi)
+        done = _decided(ohi, self.n_out)
+        smear = None
+        if self.gfn is not None and not done.all():
+            u = np.flatnonzero(~done)
+            glo, ghi = self.gfn(lo[u], hi[u])
+            c = 0.5 * (lo[u] + hi[u])
+            clo, chi = self.ifn(c, c)
+            d_lo, d_hi = _down(lo[u] - c), _up(hi[u] - c)
+            for k in (0, 1):
+                s_lo, s_hi = clo[:, k], chi[:, k]
+                for i in range(n):
+                    p_lo, p_hi = _mul(glo[:, k * n + i], ghi[:, k * n + i], d_lo[:, i], d_hi[:, i])
+                    s_lo, s_hi = _down(s_lo + p_lo), _up(s_hi + p_hi)
+                with np.errstate(invalid="ignore"):  # a NaN bound keeps the natural one
+                    ohi[u, k] = np.where(s_hi < ohi[u, k], s_hi, ohi[u, k])
+                    olo[u, k] = np.where(s_lo > olo[u, k], s_lo, olo[u, k])
+            done[u] = _decided(ohi[u], self.n_out)
+            with np.errstate(invalid="ignore", over="ignore"):
+                smear = np.full((len(lo), n), np.nan)
+                smear[u] = np.maximum(np.abs(glo[:, :n]), np.abs(ghi[:, :n])) * (hi[u] - lo[u])
+        volume = float(np.sum(np.prod(np.where(free, hi - lo, 1.0), axis=1)[done]))
+        index = np.flatnonzero(~done)
+        r_lo, r_hi = lo[index], hi[index]
+        dim = np.argmax((r_hi - r_lo) / scale, axis=1)
+        if smear is not None:
+            sm = smear[index]
+            ok = np.all(np.isfinite(sm), axis=1) & (sm.max(axis=1, initial=0.0) > 0)
+            dim = np.where(ok, np.argmax(np.where(ok[:, None], sm, 0.0), axis=1), dim)
+        rows = np.arange(len(index))
+        mid = 0.5 * (r_lo[rows, dim] + r_hi[rows, dim])
+        left_hi, right_lo = r_hi.copy(), r_lo.copy()
+        left_hi[rows, dim], right_lo[rows, dim] = mid, mid
+        centre = 0.5 * (r_lo + r_hi)
+        return volume, {
+            "index": index,
+            "lo": r_lo,
+            "hi": r_hi,
+            "centre": centre,
+            "values": self.ifn.point(centre) if len(index) else np.empty((0, self.n_out)),
+            "margin_lo": olo[index, 1],
+            "priority": np.maximum(ohi[index, 1], ohi[index, 2]),
+            "left_hi": left_hi,
+            "right_lo": right_lo,
+        }

@@ -1,0 +1,105 @@
+/* Sound interval operations, the C twin of verify/interval.py.
+ *
+ * Each operation computes its result in round-to-nearest and then moves every bound
+ * outward by whole ulps (dn/up are nextafter towards -inf/+inf), exactly as the NumPy
+ * version does, so the two enclose the same sets. The generated program (verify/
+ * interval_c.py) appends one function that runs an SX function's instruction list on
+ * each box. Built with -ffp-contract=off: no operation is fused with another, so each
+ * rounded result is the one the widening accounts for.
+ */
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#define IV_PI 3.14159265358979323846
+
+static inline double dn(double x) {
+    /* nextafter(x, -inf), exactly: inf -> DBL_MAX, nan and -inf stay. The sign step is
+     * arithmetic, not a branch: a data-dependent branch here costs more than the rest. */
+    if (x != x || x == -INFINITY) return x;
+    if (x == 0.0) x = -0.0; /* one below either zero is the negative subnormal */
+    int64_t i;
+    memcpy(&i, &x, sizeof i);
+    i += -1 - 2 * (i >> 63); /* the bits' magnitude: -1 for x > 0, +1 for x < 0 */
+    memcpy(&x, &i, sizeof i);
+    return x;
+}
+
+static inline double up(double x) { return -dn(-x); }
+
+static inline double dnk(double x, int k) { while (k-- > 0) x = dn(x); return x; }
+static inline double upk(double x, int k) { while (k-- > 0) x = up(x); return x; }
+
+static inline double nz(double x) { return x != x ? 0.0 : x; } /* 0 * inf: the 0 is exact */
+static inline double mn(double a, double b) { return a < b ? a : b; }
+static inline double mx(double a, double b) { return a > b ? a : b; }
+
+static inline void iv_mul(double a, double b, double c, double d, double *lo, double *hi) {
+    double p0 = nz(a * c), p1 = nz(a * d), p2 = nz(b * c), p3 = nz(b * d);
+    *lo = dn(mn(mn(p0, p1), mn(p2, p3)));
+    *hi = up(mx(mx(p0, p1), mx(p2, p3)));
+}
+
+static inline void iv_div(double a, double b, double c, double d, double *lo, double *hi) {
+    if (c <= 0.0 && d >= 0.0) { *lo = -INFINITY; *hi = INFINITY; return; }
+    double q0 = nz(a / c), q1 = nz(a / d), q2 = nz(b / c), q3 = nz(b / d);
+    *lo = dn(mn(mn(q0, q1), mn(q2, q3)));
+    *hi = up(mx(mx(q0, q1), mx(q2, q3)));
+}
+
+static inline void iv_sq(double a, double b, double *lo, double *hi) {
+    double aa = a * a, bb = b * b;
+    *lo = dn(a >= 0 ? aa : (b <= 0 ? bb : 0.0));
+    *hi = up(a >= 0 ? bb : (b <= 0 ? aa : mx(aa, bb)));
+}
+
+#define IV_TULPS 4 /* sin, cos, exp, log, pow: accurate to a few ulps, not correctly rounded */
+
+static inline void iv_trig(double a, double b, int is_sin, double *lo, double *hi) {
+    double fa = is_sin ? sin(a) : cos(a), fb = is_sin ? sin(b) : cos(b);
+    double phase = is_sin ? IV_PI / 2 : 0.0;
+    double l = dnk(mn(fa, fb), IV_TULPS), h = upk(mx(fa, fb), IV_TULPS);
+    double k_lo = ceil((a - phase) / IV_PI - 1e-9), k_hi = floor((b - phase) / IV_PI + 1e-9);
+    int has = k_hi >= k_lo;
+    int even = fmod(k_lo, 2.0) == 0.0, odd = fabs(fmod(k_lo, 2.0)) == 1.0;
+    int maxima = has && (even || k_hi > k_lo), minima = has && (odd || k_hi > k_lo);
+    int wide = (b - a) >= 2 * IV_PI;
+    *hi = (maxima || wide) ? 1.0 : mn(h, 1.0);
+    *lo = (minima || wide) ? -1.0 : mx(l, -1.0);
+}
+
+static inline void iv_pow(double a, double b, double n, double *lo, double *hi) {
+    if (n == 0) { *lo = 1.0; *hi = 1.0; return; }
+    if (n < 0) {
+        double pl, ph;
+        iv_pow(a, b, -n, &pl, &ph);
+        iv_div(1.0, 1.0, pl, ph, lo, hi);
+        return;
+    }
+    if (n == round(n) && fmod(n, 2.0) == 0.0) { /* even: a function of |x| */
+        double m_lo = (a <= 0 && b >= 0) ? 0.0 : mn(fabs(a), fabs(b));
+        double m_hi = mx(fabs(a), fabs(b));
+        *lo = dnk(pow(m_lo, n), IV_TULPS);
+        *hi = upk(pow(m_hi, n), IV_TULPS);
+        return;
+    }
+    if (n == round(n)) { *lo = dnk(pow(a, n), IV_TULPS); *hi = upk(pow(b, n), IV_TULPS); return; }
+    *lo = dnk(pow(mx(a, 0.0), n), IV_TULPS); /* defined for x >= 0 */
+    *hi = upk(pow(b, n), IV_TULPS);
+}
+
+static inline void iv_cmp(double a, double b, double c, double d, int strict, double *lo,
+                          double *hi) {
+    int sure = strict ? (b < c) : (b <= c), never = strict ? (a >= d) : (a > d);
+    *lo = sure ? 1.0 : 0.0;
+    *hi = never ? 0.0 : 1.0;
+}
+
+static inline void iv_if_else_zero(double a, double b, double c, double d, double *lo,
+                                   double *hi) {
+    int sure = (a > 0) || (b < 0), never = (a == 0) && (b == 0);
+    *lo = never ? 0.0 : (sure ? c : mn(c, 0.0));
+    *hi = never ? 0.0 : (sure ? d : mx(d, 0.0));
+}
+
+static inline double sgn(double x) { return x > 0 ? 1.0 : (x < 0 ? -1.0 : x); }

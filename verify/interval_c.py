@@ -1,0 +1,239 @@
+"""The interval evaluation of :mod:`verify.interval`, compiled to C.
+
+The same instruction list, the same operations (``csrc/interval.c`` mirrors ``_apply``
+line by line) and the same outward widening by whole ulps, so the compiled function
+encloses what the NumPy one encloses; it runs the whole program per box in registers
+instead of one NumPy pass per instruction, about ten times faster. It also evaluates the
+function at points (the centres ``certify`` tests for counterexamples), without going
+through CasADi's virtual machine. Libraries are built and cached by
+:mod:`safefilter.cache` (same checks: private directory, checksums, a build fingerprint).
+"""
+
+from __future__ import annotations
+
+import ctypes
+from importlib import resources
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from safefilter.cache import build_library, fingerprint, open_library
+
+from .interval import IntervalFunction
+
+Array = NDArray[np.float64]
+CFLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math", "-shared", "-fPIC", "-std=c99")
+"""No fused multiply-add: every rounded result must be the one the widening accounts for."""
+
+_P = ctypes.POINTER(ctypes.c_double)
+
+
+def _interval_line(name: str, ins: list[int], o: int) -> str:
+    """C for one instruction on the bound registers ``wl``/``wh`` (output computed into
+    temporaries first: CasADi reuses registers, an output may be an input)."""
+    a = f"wl[{ins[0]}], wh[{ins[0]}]" if ins and ins[0] >= 0 else ""
+    y = f"wl[{ins[1]}], wh[{ins[1]}]" if len(ins) > 1 and ins[1] >= 0 else ""
+    if len(ins) > 1 and ins[1] >= 0:
+        c, d = f"wl[{ins[1]}]", f"wh[{ins[1]}]"
+    l0, h0 = (f"wl[{ins[0]}]", f"wh[{ins[0]}]") if ins and ins[0] >= 0 else ("", "")
+    body = {
+        "OP_ASSIGN": f"l = {l0}; h = {h0};",
+        "OP_NEG": f"l = -{h0}; h = -{l0};",
+        "OP_TWICE": f"l = 2 * {l0}; h = 2 * {h0};",
+        "OP_SQ": f"iv_sq({a}, &l, &h);",
+        "OP_SQRT": f"l = dnk(sqrt(mx({l0}, 0.0)), 2); h = upk(sqrt(mx({h0}, 0.0)), 2);",
+        "OP_FABS": f"l = {l0} >= 0 ? {l0} : ({h0} <= 0 ? -{h0} : 0.0); "
+        f"h = mx(fabs({l0}), fabs({h0}));",
+        "OP_SIGN": f"l = sgn({l0}); h = sgn({h0});",
+        "OP_EXP": f"l = dnk(exp({l0}), IV_TULPS); h = upk(exp({h0}), IV_TULPS);",
+        "OP_LOG": f"l = dnk(log(mx({l0}, 0.0)), IV_TULPS); h = upk(log({h0}), IV_TULPS);",
+        "OP_SIN": f"iv_trig({a}, 1, &l, &h);",
+        "OP_COS": f"iv_trig({a}, 0, &l, &h);",
+        "OP_INV": f"iv_div(1.0, 1.0, {a}, &l, &h);",
+    }
+    if y:
+        body |= {
+            "OP_ADD": f"l = dn({l0} + {c}); h = up({h0} + {d});",
+            "OP_SUB": f"l = dn({l0} - {d}); h = up({h0} - {c});",
+            "OP_MUL": f"iv_mul({a}, {y}, &l, &h);",
+            "OP_DIV": f"iv_div({a}, {y}, &l, &h);",
+            "OP_FMIN": f"l = mn({l0}, {c}); h = mn({h0}, {d});",
+            "OP_FMAX": f"l = mx({l0}, {c}); h = mx({h0}, {d});",
+            "OP_LT": f"iv_cmp({a}, {y}, 1, &l, &h);",
+            "OP_LE": f"iv_cmp({a}, {y}, 0, &l, &h);",
+            "OP_IF_ELSE_ZERO": f"iv_if_else_zero({a}, {y}, &l, &h);",
+            "OP_CONSTPOW": f"iv_pow({a}, {c}, &l, &h);",  # the exponent is a constant
+        }
+    return f"{{ double l, h; {body[name]} wl[{o}] = l; wh[{o}] = h; }}"
+
+
+def _point_line(name: str, ins: list[int], o: int) -> str:
+    """C for one instruction at a point (CasADi's own semantics)."""
+    a = f"w[{ins[0]}]" if ins and ins[0] >= 0 else ""
+    b = f"w[{ins[1]}]" if len(ins) > 1 and ins[1] >= 0 else ""
+    expr = {
+        "OP_ASSIGN": a,
+        "OP_NEG": f"-{a}",
+        "OP_TWICE": f"2 * {a}",
+        "OP_SQ": f"{a} * {a}",
+        "OP_SQRT": f"sqrt({a})",
+        "OP_FABS": f"fabs({a})",
+        "OP_SIGN": f"sgn({a})",
+        "OP_EXP": f"exp({a})",
+        "OP_LOG": f"log({a})",
+        "OP_SIN": f"sin({a})",
+        "OP_COS": f"cos({a})",
+        "OP_INV": f"1.0 / {a}",
+        "OP_ADD": f"{a} + {b}",
+        "OP_SUB": f"{a} - {b}",
+        "OP_MUL": f"{a} * {b}",
+        "OP_DIV": f"{a} / {b}",
+        "OP_FMIN": f"fmin({a}, {b})",
+        "OP_FMAX": f"fmax({a}, {b})",
+        "OP_LT": f"({a} < {b}) ? 1.0 : 0.0",
+        "OP_LE": f"({a} <= {b}) ? 1.0 : 0.0",
+        "OP_IF_ELSE_ZERO": f"({a} != 0) ? {b} : 0.0",
+        "OP_CONSTPOW": f"pow({a}, {b})",
+    }[name]
+    return f"{{ double t = {expr}; w[{o}] = t; }}"
+
+
+def _lines(ifn: IntervalFunction) -> tuple[list[str], list[str]]:
+    """The C statements of the bounds program and of the point program."""
+    bounds, points = [], []
+    for name, ins, outs, const in ifn._program:
+        if name == "OP_INPUT":
+            col = int(ifn._in_offsets[ins[0]] + ins[1])
+            bounds.append(f"wl[{outs[0]}] = lo[{col}]; wh[{outs[0]}] = hi[{col}];")
+            points.append(f"w[{outs[0]}] = x[{col}];")
+        elif name == "OP_OUTPUT":
+            col = int(ifn._out_offsets[outs[0]] + outs[1])
+            bounds.append(f"olo[{col}] = wl[{ins[0]}]; ohi[{col}] = wh[{ins[0]}];")
+            points.append(f"out[{col}] = w[{ins[0]}];")
+        elif name == "OP_CONST":
+            assert const is not None
+            bounds.append(f"wl[{outs[0]}] = wh[{outs[0]}] = {float(const)!r};")
+            points.append(f"w[{outs[0]}] = {float(const)!r};")
+        else:
+            bounds.append(_interval_line(name, list(ins), outs[0]))
+            points.append(_point_line(name, list(ins), outs[0]))
+    return bounds, points
+
+
+def _source(ifn: IntervalFunction, gfn: IntervalFunction | None) -> tuple[str, str]:
+    size = max(1, int(ifn.fn.sz_w()))
+    bounds, points = _lines(ifn)
+    grad = ""
+    if gfn is not None:
+        if gfn.n_in != ifn.n_in or gfn.n_out != 2 * ifn.n_in:
+            raise ValueError("the gradient function must give 2 n_in outputs of the same inputs")
+        g_bounds = "\n".join("    " + line for line in _lines(gfn)[0])
+        grad = f"""
+static inline void iv_grad(const double *lo, const double *hi, double *olo, double *ohi) {{
+    double wl[{max(1, int(gfn.fn.sz_w()))}], wh[{max(1, int(gfn.fn.sz_w()))}];
+{g_bounds}
+}}
+"""
+    csrc = resources.files("verify").joinpath("csrc")
+    bounds_body = "\n".join("    " + line for line in bounds)
+    points_body = "\n".join("    " + line for line in points)
+    body = f"""{csrc.joinpath("interval.c").read_text()}
+#define IV_NIN {ifn.n_in}
+#define IV_NOUT {ifn.n_out}
+#define IV_MVT {int(gfn is not None)}
+
+static inline void iv_box(const double *lo, const double *hi, double *olo, double *ohi) {{
+    double wl[{size}], wh[{size}];
+{bounds_body}
+}}
+
+static inline void iv_pt(const double *x, double *out) {{
+    double w[{size}];
+{points_body}
+}}
+{grad}
+{csrc.joinpath("interval_driver.c").read_text()}"""
+    n_in, n_out = ifn.n_in, ifn.n_out
+    fp = fingerprint(
+        "verify-interval/1", {"n_in": n_in, "n_out": n_out, "centred": int(gfn is not None)}, body
+    )
+    return f'{body}\nconst char *iv_fingerprint(void) {{ return "{fp}"; }}\n', fp
+
+
+class CompiledIntervalFunction:
+    """:class:`~verify.interval.IntervalFunction` in C: ``(lo, hi) -> (lo, hi)`` over
+    (B, n_in) boxes, and :meth:`point` for (B, n_in) points.
+
+    Raises :class:`~safefilter.errors.CompilerNotFoundError` without a C compiler and
+    :class:`~safefilter.errors.CodegenError` if the cache or the build fails. With
+    ``grad_fn`` (the gradients of outputs 0 and 1, :func:`verify.bounds.gradient_function`)
+    :meth:`step` tightens those two with the centred form and splits by phi's smear.
+    """
+
+    def __init__(self, fn: ca.Function, grad_fn: ca.Function | None = None) -> None:
+        self.ifn = IntervalFunction(fn)
+        self.gfn = IntervalFunction(grad_fn) if grad_fn is not None else None
+        self.n_in, self.n_out = self.ifn.n_in, self.ifn.n_out
+        source, fp = _source(self.ifn, self.gfn)
+        path, _ = build_library(source, flags=CFLAGS)
+        self._lib = open_library(path, "iv_fingerprint", fp)
+        for name, n_args in (("iv_eval", 4), ("iv_point", 2)):
+            f = getattr(self._lib, name)
+            f.restype, f.argtypes = None, [ctypes.c_int64] + [_P] * n_args
+        _I = ctypes.POINTER(ctypes.c_int64)
+        self._lib.iv_step.restype = ctypes.c_int64
+        self._lib.iv_step.argtypes = [ctypes.c_int64, *[_P] * 5, _I, *[_P] * 8]
+
+    def __call__(self, lo: Array, hi: Array) -> tuple[Array, Array]:
+        lo = np.ascontiguousarray(lo, dtype=np.float64)
+        hi = np.ascontiguousarray(hi, dtype=np.float64)
+        if lo.ndim != 2 or lo.shape[1] != self.n_in or hi.shape != lo.shape:
+            raise ValueError(
+                f"lo and hi must have shape (B, {self.n_in}); got {lo.shape}, {hi.shape}"
+            )
+        olo, ohi = np.empty((len(lo), self.n_out)), np.empty((len(lo), self.n_out))
+        self._lib.iv_eval(len(lo), _ptr(lo), _ptr(hi), _ptr(olo), _ptr(ohi))
+        return olo, ohi
+
+    def point(self, x: Array) -> Array:
+        """The function at each row of ``x`` (B, n_in), in double precision."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.n_in:
+            raise ValueError(f"x must have shape (B, {self.n_in}); got {x.shape}")
+        out = np.empty((len(x), self.n_out))
+        self._lib.iv_point(len(x), _ptr(x), _ptr(out))
+        return out
+
+    def step(
+        self, lo: Array, hi: Array, scale: Array, free: NDArray[np.bool_]
+    ) -> tuple[float, dict[str, NDArray]]:
+        """One step of ``certify``'s branch and bound over (B, n_in) boxes, in C: the
+        volume of the boxes it decides, and for the undecided ones (rows, in order) their
+        ``index``, ``lo``/``hi``, ``centre`` and the ``values`` there, ``margin_lo``,
+        ``priority`` and the halves' ``left_hi``/``right_lo``. The outputs must be
+        certify's (phi, margin, gap, side conditions...)."""
+        lo = np.ascontiguousarray(lo, dtype=np.float64)
+        hi = np.ascontiguousarray(hi, dtype=np.float64)
+        nb, n = lo.shape
+        out = {
+            "index": np.empty(nb, np.int64),
+            **{k: np.empty((nb, n)) for k in ("lo", "hi", "centre", "left_hi", "right_lo")},
+            "values": np.empty((nb, self.n_out)),
+            "margin_lo": np.empty(nb),
+            "priority": np.empty(nb),
+        }
+        volume = np.zeros(1)
+        sc = np.ascontiguousarray(scale, dtype=np.float64)
+        fr = np.ascontiguousarray(free, dtype=np.float64)
+        m = self._lib.iv_step(
+            nb, _ptr(lo), _ptr(hi), _ptr(sc), _ptr(fr), _ptr(volume),
+            out["index"].ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
+            *[_ptr(out[k]) for k in ("lo", "hi", "centre", "values", "margin_lo",
+                                     "priority", "left_hi", "right_lo")],
+        )  # fmt: skip
+        return float(volume[0]), {k: v[:m] for k, v in out.items()}
+
+
+def _ptr(a: NDArray) -> ctypes._Pointer:  # type: ignore[type-arg]
+    return a.ctypes.data_as(_P)
