@@ -36,3 +36,15 @@ def test_train_speed_runs(capsys):
     assert rows[0][1] > 0
     out = capsys.readouterr().out
     assert "| safefilter rl (SSA+RL) |" in out and "Share of our step" in out
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+def test_certify_speed_runs(capsys):
+    import certify_speed
+
+    rows = certify_speed.main(quick=True)
+    assert len(rows) == 4
+    # every way proves the claim; C evaluates the same boxes; the centred form needs fewer
+    assert {r[2] for r in rows} == {"proved"}
+    assert rows[0][3] == rows[1][3] > rows[2][3] == rows[3][3]
+    assert "| + best first |" in capsys.readouterr().out

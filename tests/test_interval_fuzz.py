@@ -7,9 +7,12 @@ builds them, are taken as folded). Every defined exact value must lie in the com
 Boxes include ones through zero and magnitudes from 1e-6 to 1e15.
 """
 
+import shutil
+
 import casadi as ca
 import mpmath
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -133,3 +136,20 @@ def test_random_trees_are_enclosed(tree, box):
         if not mpmath.isfinite(v) or isinstance(v, mpmath.mpc):
             continue
         assert mpmath.mpf(low) <= v <= mpmath.mpf(high), (tree, p.tolist(), low, high, v)
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tree=trees(3), box=boxes)
+def test_compiled_intervals_equal_numpy_intervals(tree, box):
+    """The C evaluator runs the same operations with the same widening: the same bits."""
+    from verify.interval_c import CompiledIntervalFunction
+
+    lo = np.array([[c * m - 0.5 * w * m for c, w, m in box]])
+    hi = np.array([[c * m + 0.5 * w * m for c, w, m in box]])
+    fn = ca.Function("f", [X], [build(tree)])
+    with np.errstate(all="ignore"):
+        want = IntervalFunction(fn)(lo, hi)
+    got = CompiledIntervalFunction(fn)(lo, hi)
+    assert np.array_equal(want[0], got[0], equal_nan=True), (tree, want, got)
+    assert np.array_equal(want[1], got[1], equal_nan=True), (tree, want, got)

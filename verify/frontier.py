@@ -1,20 +1,21 @@
 """The open boxes of a branch and bound, best first.
 
-Boxes wait in buckets by the binary exponent of a priority (for ``certify``: how far
-above zero the box's bound on the margin lies), and the bucket with the largest priority
-is split first. A wide box has a loose bound, so wide boxes go first and a search that
-runs out of budget leaves mostly small boxes near where the claim is tight, not shallow
-ones it never looked at (as depth-first search does). Bucketing keeps a push and a pop
-O(1) per chunk of boxes instead of a heap operation per box.
+Boxes wait in buckets by the binary exponent of a priority (for ``certify``: the box's
+share of the region's volume), and the bucket with the largest priority is split first,
+so a search that runs out of budget leaves only small boxes near where the claim is
+tight, not shallow ones it never looked at (as depth-first search does). Bucketing keeps
+a push and a pop O(1) per chunk of boxes instead of a heap operation per box.
 
 Best-first search alone is slow to refute a claim that fails only on a thin set (the
 boundary band of an index): it refines everywhere at once. So half of every batch comes
-from a depth-first dive instead (a stack whose children go back on top, likeliest
-violation first), which reaches a violation as fast as plain depth-first search would.
+from a dive instead: a beam of the boxes likeliest to hold a violation, whose best
+children stay in it (the caller decides which), so it descends as fast as depth-first
+search toward a violation.
 
 Best-first search keeps more boxes open than depth-first. Above ``max_open`` boxes in
-the buckets, whole batches come from the dive (whose children stay in it), so the
-buckets stop growing and the dive holds at most about two batches per level of depth.
+the buckets the frontier is :attr:`~Frontier.crowded`: whole batches come from the dive
+and the caller keeps every child of the dive in it (depth-first), so the buckets stop
+growing and the dive holds at most about two batches per level of depth.
 """
 
 from __future__ import annotations
@@ -59,6 +60,11 @@ class Frontier:
         for s, e in zip(starts, ends, strict=True):
             self._chunks.setdefault(int(keys[s]), []).append((lo[s:e], hi[s:e]))
         self.size += len(lo)
+
+    @property
+    def crowded(self) -> bool:
+        """More than ``max_open`` boxes wait in the buckets."""
+        return self.size - self.diving > self.max_open
 
     def push_dive(self, lo: Array, hi: Array) -> None:
         """Put boxes on top of the dive stack; the first row is popped first."""

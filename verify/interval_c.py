@@ -211,8 +211,9 @@ class CompiledIntervalFunction:
         """One step of ``certify``'s branch and bound over (B, n_in) boxes, in C: the
         volume of the boxes it decides, and for the undecided ones (rows, in order) their
         ``index``, ``lo``/``hi``, ``centre`` and the ``values`` there, ``margin_lo``,
-        ``priority`` and the halves' ``left_hi``/``right_lo``. The outputs must be
-        certify's (phi, margin, gap, side conditions...)."""
+        ``margin_hi`` (the upper bound of the margin or of the emptiness gap) and the
+        halves' ``left_hi``/``right_lo``. The outputs must be certify's (phi, margin, gap,
+        side conditions...)."""
         lo = np.ascontiguousarray(lo, dtype=np.float64)
         hi = np.ascontiguousarray(hi, dtype=np.float64)
         nb, n = lo.shape
@@ -221,7 +222,7 @@ class CompiledIntervalFunction:
             **{k: np.empty((nb, n)) for k in ("lo", "hi", "centre", "left_hi", "right_lo")},
             "values": np.empty((nb, self.n_out)),
             "margin_lo": np.empty(nb),
-            "priority": np.empty(nb),
+            "margin_hi": np.empty(nb),
         }
         volume = np.zeros(1)
         sc = np.ascontiguousarray(scale, dtype=np.float64)
@@ -230,7 +231,7 @@ class CompiledIntervalFunction:
             nb, _ptr(lo), _ptr(hi), _ptr(sc), _ptr(fr), _ptr(volume),
             out["index"].ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
             *[_ptr(out[k]) for k in ("lo", "hi", "centre", "values", "margin_lo",
-                                     "priority", "left_hi", "right_lo")],
+                                     "margin_hi", "left_hi", "right_lo")],
         )  # fmt: skip
         return float(volume[0]), {k: v[:m] for k, v in out.items()}
 
