@@ -82,13 +82,6 @@ def sweep(
 
     todo = [(c, p) for c, p in jobs if not stop.done(episodes(p))]
     target = stop.max_episodes if stop.until_threshold else stop.min_episodes
-    bar = tqdm(
-        total=len(jobs) * target,
-        desc=f"{len(jobs) - len(todo)}/{len(jobs)} runs done",
-        unit="ep",
-        disable=not progress,
-        dynamic_ncols=True,
-    )
 
     def count() -> int:
         total = 0
@@ -97,7 +90,17 @@ def sweep(
             total += target if stop.done(eps) else min(len(eps), target)
         return total
 
-    bar.update(count())
+    # episodes recorded before this start are the bar's initial value, not progress: the
+    # rate and the ETA count this start's episodes only (averaged over the whole start)
+    bar = tqdm(
+        total=len(jobs) * target,
+        initial=count(),
+        desc=f"{len(jobs) - len(todo)}/{len(jobs)} runs done",
+        unit="ep",
+        disable=not progress,
+        dynamic_ncols=True,
+        smoothing=0,
+    )
     if not todo:
         bar.close()
         return

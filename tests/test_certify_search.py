@@ -131,9 +131,7 @@ def test_a_jumping_index_is_certified_with_the_natural_form_only():
 def test_unknown_best_first_leaves_deeper_boxes_than_depth_first():
     index, where, (bx, bo) = relative()
     best = certify(index, bx, bo, 0.5, where=where, max_boxes=30_000, batch=512)
-    depth = certify(
-        index, bx, bo, 0.5, where=where, max_boxes=30_000, batch=512, search="depth"
-    )
+    depth = certify(index, bx, bo, 0.5, where=where, max_boxes=30_000, batch=512, search="depth")
     assert best.status == depth.status == "unknown"
 
     def largest(cert):  # the largest undecided box's share of the region

@@ -169,8 +169,9 @@ def certify(
             split where phi changes most, where they are built of continuous operations
             (:mod:`verify.bounds`): far fewer boxes; False for the natural form and the
             widest-side split only.
-        max_open: open boxes above which the search turns from best-first to
-            closest-to-decided-first, bounding memory (:class:`~verify.frontier.Frontier`).
+        max_open: open boxes above which the search turns depth-first until fewer are
+            open (:class:`~verify.frontier.Frontier`); memory is about 8 bytes x the
+            number of dimensions x ``max_boxes`` at worst.
     """
     start = time.perf_counter()
     fn = margin_function(index, eta, where)
@@ -232,13 +233,14 @@ def certify(
             # 2^-10). The dive is a beam: the children of its
             # batch // 4 likeliest violations (largest lower bound on the margin) stay in
             # it, the rest join the buckets. Depth-first search (or a crowded frontier)
-            # keeps every child of the dive in it, likeliest on top.
+            # puts every child in the dive, likeliest on top.
             rest_lo, rest_hi, left_hi, right_lo = (
                 rest[k] for k in ("lo", "hi", "left_hi", "right_lo")
             )
-            dive = np.flatnonzero(dived[rest["index"]] | (search == "depth"))
+            deep = search == "depth" or frontier.crowded
+            dive = np.flatnonzero(dived[rest["index"]] | deep)
             dive = dive[np.argsort(-rest["margin_lo"][dive], kind="stable")]
-            if search != "depth" and not frontier.crowded:
+            if not deep:
                 dive = dive[: max(1, batch // 4)]
             frontier.push_dive(
                 np.concatenate([rest_lo[dive], right_lo[dive]]),

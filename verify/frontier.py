@@ -14,8 +14,10 @@ search toward a violation.
 
 Best-first search keeps more boxes open than depth-first. Above ``max_open`` boxes in
 the buckets the frontier is :attr:`~Frontier.crowded`: whole batches come from the dive
-and the caller keeps every child of the dive in it (depth-first), so the buckets stop
-growing and the dive holds at most about two batches per level of depth.
+and the caller puts every child in it (depth-first), so the buckets stop growing and the
+search closes the subtrees it can before widening again. As in any branch and bound, the
+open boxes are at most about half of those evaluated (when almost none can be decided):
+``max_boxes`` bounds memory at about ``8 n_dims max_boxes`` bytes.
 """
 
 from __future__ import annotations
