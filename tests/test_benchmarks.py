@@ -48,3 +48,14 @@ def test_certify_speed_runs(capsys):
     assert {r[2] for r in rows} == {"proved"}
     assert rows[0][3] == rows[1][3] > rows[2][3] == rows[3][3]
     assert "| + best first |" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+def test_filter_scaling_runs(capsys):
+    import filter_scaling
+
+    rows = filter_scaling.main(n=30, limit=60.0, quick=True)
+    assert [(r["controls"], r["K"]) for r in rows] == [(2, 4), (2, 8), (3, 4), (3, 8)]
+    assert all(r["finished"] and r["done"] == 30 and r["median"] > 0 for r in rows)
+    assert all(r["highs"] > 0 for r in rows)
+    assert "| controls | K | scenes |" in capsys.readouterr().out
