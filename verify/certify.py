@@ -162,9 +162,9 @@ def certify(
         compiled: evaluate boxes in C (True), in NumPy (False), or in C when a compiler
             is there (None, the default); the verdicts are the same, C is faster.
         search: ``"best"`` (half of each batch the largest open boxes, half a beam that
-            dives toward likely violations; see :mod:`verify.frontier`) or ``"depth"`` (depth-first
-            only, likeliest violation first: the least memory, and an ``unknown`` leaves
-            shallow boxes).
+            dives toward likely violations; see :mod:`verify.frontier`) or ``"depth"``
+            (depth-first only, likeliest violation first: the search as it was, whose
+            ``unknown`` leaves shallow boxes).
         tighten: bound phi and the margin also with the centred (mean-value) form and
             split where phi changes most, where they are built of continuous operations
             (:mod:`verify.bounds`): far fewer boxes; False for the natural form and the
@@ -227,13 +227,13 @@ def certify(
                     return Certificate(
                         "refuted", (x, o), v, [], boxes, decided, time.perf_counter() - start
                     )
-            # best first: the largest open box first (measured: at a budget of 30,000 boxes
+            # Best first: the largest open box first (measured: at a budget of 30,000 boxes
             # this decides 90% of the volume where depth-first decides 70% and ordering by
             # the margin bound 50%, and leaves no box larger than 2^-15 of the region, not
-            # 2^-10). The dive is a beam: the children of its
-            # batch // 4 likeliest violations (largest lower bound on the margin) stay in
-            # it, the rest join the buckets. Depth-first search (or a crowded frontier)
-            # puts every child in the dive, likeliest on top.
+            # 2^-10). The dive is a beam: the children of its batch // 4 likeliest
+            # violations (largest lower bound on the margin) stay in it, the rest join the
+            # buckets. Depth-first search (or a crowded frontier) puts every child in the
+            # dive, likeliest on top.
             rest_lo, rest_hi, left_hi, right_lo = (
                 rest[k] for k in ("lo", "hi", "left_hi", "right_lo")
             )
