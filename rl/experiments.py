@@ -183,8 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
             "examples:\n"
             "  python -m rl.experiments safety --quick          # a few minutes\n"
             "  python -m rl.experiments safety --seeds 0-9      # Table I's runs\n"
-            "  python -m rl.experiments efficiency --seeds 0-2 --cap 300\n"
-            "  python -m rl.experiments table                   # both tables from records\n"
+            "  python -m rl.experiments efficiency --seeds 0-2 --cap 100\n"
+            "  python -m rl.experiments table --cap 100 --efficiency-seeds 0-2\n"
             "  python -m rl.experiments plot"
         ),
     )
@@ -285,6 +285,13 @@ def build_parser() -> argparse.ArgumentParser:
     p_table.add_argument(
         "--safety-episodes", type=int, default=50, help="episodes per run in Table I"
     )
+    p_table.add_argument(
+        "--efficiency-seeds", type=parse_seeds, default=None, metavar="SEEDS",
+        help="the seeds that ran the efficiency protocol, e.g. 0-2: Table II counts only "
+        "these (default: every seed; a run neither capped nor at the threshold is left out "
+        "as unfinished, so give the seeds to keep the runs that have not reached it yet "
+        "from leaving only the fast ones in)",
+    )  # fmt: skip
     sub.add_parser("plot", parents=[common], help="training curves like the paper's Fig. 4")
     return parser
 
@@ -331,7 +338,14 @@ def main(argv: list[str] | None = None) -> None:
     elif args.command == "table":
         from .tables import write_tables
 
-        print(write_tables(args.out, cap=args.cap, safety_episodes=args.safety_episodes))
+        print(
+            write_tables(
+                args.out,
+                cap=args.cap,
+                safety_episodes=args.safety_episodes,
+                efficiency_seeds=args.efficiency_seeds,
+            )  # fmt: skip
+        )
     elif args.command == "plot":
         from .tables import plot_curves
 

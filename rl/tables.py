@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -150,14 +151,18 @@ def safety_rows(runs: dict, episodes: int = 50, paper: dict | None = None) -> li
     return rows
 
 
-def efficiency_rows(runs: dict, cap: int = 1000) -> list[dict[str, Any]]:
+def efficiency_rows(
+    runs: dict, cap: int = 1000, seeds: Collection[int] | None = None
+) -> list[dict[str, Any]]:
+    """Table II's rows, over the runs of ``seeds`` (default: all)."""
     rule = StopRule(until_threshold=True, max_episodes=cap)
     rows = []
     for name in _order(list(runs)):
         eps: list[float] = []
         steps: list[float] = []
         reached = usable = 0
-        for _, recs in runs[name]:
+        chosen = [(s, r) for s, r in runs[name] if seeds is None or s in seeds]
+        for _, recs in chosen:
             rewards = [r["reward"] for r in recs]
             n = threshold_episode(rewards, rule)
             if n is not None and n <= cap:
@@ -173,7 +178,7 @@ def efficiency_rows(runs: dict, cap: int = 1000) -> list[dict[str, Any]]:
         rows.append(
             {
                 "variant": name,
-                "runs": f"{usable}/{len(runs[name])}",
+                "runs": f"{usable}/{len(chosen)}",
                 "reached": f"{reached}/{usable}",
                 "episodes": estimate(eps),
                 "interactions": estimate(steps),
@@ -244,9 +249,9 @@ def table1(runs: dict, episodes: int = 50, paper: dict | None = None) -> tuple[s
     return _markdown(header, md), _csv(csv_header, csv_rows)
 
 
-def table2(runs: dict, cap: int = 1000) -> tuple[str, str]:
-    """(Markdown, CSV) of Table II, ours next to the paper's."""
-    rows = efficiency_rows(runs, cap)
+def table2(runs: dict, cap: int = 1000, seeds: Collection[int] | None = None) -> tuple[str, str]:
+    """(Markdown, CSV) of Table II, ours next to the paper's, over ``seeds``."""
+    rows = efficiency_rows(runs, cap, seeds)
     header = [
         "Model",
         "runs",
@@ -280,13 +285,19 @@ def table2(runs: dict, cap: int = 1000) -> tuple[str, str]:
     return _markdown(header, md), _csv(csv_header, csv_rows)
 
 
-def write_tables(out: Path, cap: int = 1000, safety_episodes: int = 50) -> str:
-    """Write table1/table2 as Markdown and CSV into ``out``; returns the Markdown."""
+def write_tables(
+    out: Path,
+    cap: int = 1000,
+    safety_episodes: int = 50,
+    efficiency_seeds: Collection[int] | None = None,
+) -> str:
+    """Write table1/table2 as Markdown and CSV into ``out``; returns the Markdown.
+    Table II counts only the runs of ``efficiency_seeds`` (default: all)."""
     runs = load_runs(out)
     if not runs:
         return f"no records under {out / 'records'}; run `python -m rl.experiments safety` first."
     md1, csv1 = table1(_only(runs, VARIANTS), safety_episodes)
-    md2, csv2 = table2(_only(runs, VARIANTS), cap)
+    md2, csv2 = table2(_only(runs, VARIANTS), cap, efficiency_seeds)
     text = ""
     table3_names = {*BASELINES, "SSA+RL"}
     if any(name.split(" (")[0] in BASELINES for name in runs):

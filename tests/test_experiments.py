@@ -33,6 +33,23 @@ def test_table_counts_by_hand():
     md2, _ = table2(runs, 60)
     ssa = next(line for line in md2.splitlines() if line.startswith("| SSA+RL |"))
     assert "| 3/3 | 2/3 |" in ssa  # seed 2 never reaches 1900 and ran to the cap
+    md2, _ = table2(runs, 60, seeds={0, 2})  # only the seeds that ran the protocol
+    ssa = next(line for line in md2.splitlines() if line.startswith("| SSA+RL |"))
+    assert "| 2/2 | 1/2 |" in ssa
+
+
+def test_table_two_leaves_out_unfinished_runs_only_among_the_given_seeds(tmp_path):
+    """A run shorter than the cap that has not reached the threshold is unfinished; with
+    --efficiency-seeds the runs of other seeds do not enter Table II at all."""
+    shutil.copytree(DATA, tmp_path / "results")
+    main(["table", "--out", str(tmp_path / "results"), "--cap", "60",
+          "--efficiency-seeds", "0-1"])  # fmt: skip
+    ssa = next(
+        line
+        for line in (tmp_path / "results" / "table2.md").read_text().splitlines()
+        if line.startswith("| SSA+RL |")
+    )
+    assert "| 2/2 | 2/2 |" in ssa
 
 
 def test_sweep_skips_finished_runs_and_resumes(tmp_path):
