@@ -15,8 +15,10 @@ method reports the rows inconsistent, the phase-one linear program::
 
     t* = minimize_{u, t} t   subject to  S u - t <= s,  H u <= h
 
-is solved exactly by enumerating its vertices, and the least-violating control is the
-point of ``{S u <= s + t*, H u <= h}`` closest to ``u_ref``. Safety rows are never
+is solved exactly, by enumerating its vertices where they are few and otherwise by the
+active-set method of :mod:`safefilter.lp` (polynomial, its optimality certificate
+checked), and the least-violating control is the point of ``{S u <= s + t*, H u <= h}``
+closest to ``u_ref``. Safety rows are never
 loosened without the result saying so.
 
 Every finite ``u_ref`` gets the exact projection: one further than :data:`FAR_FIELD`
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
@@ -247,15 +250,23 @@ def _vertex_subsets(n_rows: int, n_safety: int, size: int) -> NDArray[np.intp]:
     return np.array(subsets, dtype=np.intp).reshape(-1, size)
 
 
+ENUMERATE_LIMIT = 20_000
+"""Above this many candidate vertices the phase one is solved by the active-set LP
+(:mod:`safefilter.lp`) instead of by enumeration."""
+
+
 def min_violation(c: Constraints) -> tuple[float, NDArray[np.float64]]:
     """Solve the phase-one LP exactly: ``t* = min_{u in U} max_i (S_i u - s_i)``.
 
     Returns ``(t*, u*)`` for a vertex ``u*`` attaining it. The LP in (u, t) has its
-    optimum at a vertex where m + 1 rows are tight, at least one a safety row; every
-    such vertex is computed and the best feasible one kept.
+    optimum at a vertex where m + 1 rows are tight, at least one a safety row. With few
+    rows every such vertex is computed and the best feasible one kept; with more (over
+    :data:`ENUMERATE_LIMIT` candidates) the active-set method of :mod:`safefilter.lp`
+    walks to it and its optimality certificate is checked.
 
     Raises:
         EmptyControlSetError: the hard rows alone admit no control.
+        SolverError: the active-set method's certificate does not check.
     """
     m = c.hard_A.shape[1]
     k = c.safety_b.size
@@ -269,6 +280,8 @@ def min_violation(c: Constraints) -> tuple[float, NDArray[np.float64]]:
     norms = np.linalg.norm(rows, axis=1)
     keep = norms > 1e-300
     rows_n, rhs_n = rows / np.where(keep, norms, 1.0)[:, None], rhs / np.where(keep, norms, 1.0)
+    if k and math.comb(rhs.size, m + 1) > ENUMERATE_LIMIT:
+        return _min_violation_lp(c, rows_n, rhs_n)
     subsets = _vertex_subsets(rhs.size, k, m + 1)
     mats, vecs = rows_n[subsets], rhs_n[subsets]
     regular = np.abs(np.linalg.det(mats)) > 1e-12
@@ -279,6 +292,25 @@ def min_violation(c: Constraints) -> tuple[float, NDArray[np.float64]]:
     verts = verts[ok]
     best = int(np.argmin(verts[:, -1]))
     return float(verts[best, -1]), verts[best, :m]
+
+
+def _min_violation_lp(
+    c: Constraints, rows_n: NDArray[np.float64], rhs_n: NDArray[np.float64]
+) -> tuple[float, NDArray[np.float64]]:
+    """The phase one by the active-set LP, from the hard set's point nearest the box centre."""
+    from .lp import active_set_lp
+
+    m = c.hard_A.shape[1]
+    centre = 0.5 * (c.u_min + c.u_max)
+    u0 = solve_qp(np.eye(m), centre, c.hard_A, c.hard_b) if c.hard_b.size else centre
+    if u0 is None:
+        raise _empty(c)
+    u0 = _into_box(u0, c)
+    t0 = float(np.max(c.safety_A @ u0 - c.safety_b))
+    t0 += 1e-12 * (1.0 + abs(t0))  # strictly inside the safety rows' slack
+    objective = np.r_[np.zeros(m), 1.0]
+    res = active_set_lp(rows_n, rhs_n, objective, np.r_[u0, t0])
+    return float(res.z[-1]), res.z[:m]
 
 
 def is_far(
