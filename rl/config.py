@@ -92,6 +92,11 @@ class RunConfig:
     """...once it holds more than this many transitions."""
     max_episode_steps: int = 1000
     """The environment's time limit (a truncation, not a terminal state)."""
+    index_k: float = 1.0
+    """The gain k of the distance index phi = d_min^2 - d^2 - k d_dot behind SSA, adapted
+    SSA, the CBF with phi and the shield (1, the paper's; 4 is the strongest candidate
+    ``python -m verify synthesize`` left unrefuted on the paper's bounds). Hashed only
+    when not 1, so the paper's runs keep their hashes."""
     cpo: CPOSettings = field(default_factory=lambda: CPOSettings())
     """CPO's options (used by the CPO variant only, and hashed only for it)."""
 
@@ -99,6 +104,8 @@ class RunConfig:
         out = asdict(self)
         if self.variant != "CPO":
             del out["cpo"]  # what a TD3 run computes does not depend on it
+        if self.index_k == 1.0:
+            del out["index_k"]  # the paper's index: the hash it always had
         return out
 
     @classmethod

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import multiprocessing
 import os
 import sys
@@ -46,6 +47,16 @@ def parse_seeds(text: str) -> list[int]:
     if not seeds or min(seeds) < 0:
         raise argparse.ArgumentTypeError(f"seeds must be nonnegative integers; got {text!r}.")
     return seeds
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number; got {text!r}.")
+    return value
 
 
 def _variants(names: list[str] | None) -> list[str]:
@@ -166,7 +177,10 @@ def _raise_failures(futures, is_ray: bool) -> None:  # type: ignore[no-untyped-d
 def _configs(args: argparse.Namespace) -> list[RunConfig]:
     names = _variants(args.variants)
     seeds = args.seeds
-    base = RunConfig(robot_model=args.robot_model, max_episode_steps=args.max_episode_steps)
+    base = RunConfig(
+        robot_model=args.robot_model, max_episode_steps=args.max_episode_steps,
+        index_k=args.index_k,
+    )  # fmt: skip
     from dataclasses import replace
 
     # seed-major order: a partial sweep already holds every variant on its first seeds
@@ -242,6 +256,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="one_step",
         help="the filter's robot model: the authors' one-step model (default) or the "
         "continuous double integrator",
+    )
+    runs.add_argument(
+        "--index-k",
+        type=_positive_float,
+        default=1.0,
+        help="the distance index's gain k behind the phi-based filters (default: the "
+        "paper's 1); runs with another k get their own records folder and table row",
     )
     runs.add_argument(
         "--max-episode-steps",

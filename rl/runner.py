@@ -48,7 +48,10 @@ def learner_reward(
 
 def environment(cfg: RunConfig) -> tuple[Any, np.ndarray]:
     """The run's environment (behind its variant's filter) and the policy's action bound."""
-    env = make_env(variant(cfg.variant), cfg.robot_model, cfg.filter_slots, cfg.max_episode_steps)
+    env = make_env(
+        variant(cfg.variant), cfg.robot_model, cfg.filter_slots, cfg.max_episode_steps,
+        cfg.index_k,
+    )  # fmt: skip
     space = getattr(env.unwrapped, "policy_action_space", env.action_space)
     return env, np.asarray(space.high, dtype=np.float64)  # type: ignore[union-attr]
 
@@ -235,9 +238,12 @@ class RunPaths:
     def of(cls, cfg: RunConfig, results: Path, checkpoints: Path) -> RunPaths:
         from .variants import slug
 
-        name = f"{slug(cfg.variant)}/seed{cfg.seed}"
+        folder = slug(cfg.variant)
         if cfg.robot_model != "one_step":
-            name = f"{slug(cfg.variant)}-{cfg.robot_model}/seed{cfg.seed}"
+            folder += f"-{cfg.robot_model}"
+        if cfg.index_k != 1.0:
+            folder += f"-k{cfg.index_k:g}"
+        name = f"{folder}/seed{cfg.seed}"
         return cls(results / "records" / f"{name}.jsonl", checkpoints / f"{name}.pt")
 
 

@@ -112,6 +112,8 @@ def load_runs(out: Path) -> dict[str, list[tuple[int, list[dict[str, Any]]]]]:
             continue
         cfg = header["config"]
         name = cfg["variant"] + ("" if cfg["robot_model"] == "one_step" else " (continuous)")
+        if cfg.get("index_k", 1.0) != 1.0:
+            name += f" (k={cfg['index_k']:g})"
         runs.setdefault(name, []).append((int(cfg["seed"]), records))
     for name in runs:
         runs[name].sort(key=lambda t: t[0])

@@ -124,11 +124,12 @@ def robot_system(model: str) -> ControlAffineSystem:
     )
 
 
-def make_filter(kind: str, model: str = "one_step", slots: int = 8) -> Any:
-    """The paper's filter of ``kind`` (see :data:`FILTERS`), compiled where possible."""
+def make_filter(kind: str, model: str = "one_step", slots: int = 8, k: float = 1.0) -> Any:
+    """The paper's filter of ``kind`` (see :data:`FILTERS`), compiled where possible, on
+    the distance index with gain ``k`` (the linear barrier keeps the paper's k = 1)."""
     system = robot_system(model)
     obstacle = ObstacleModel.constant_velocity(2)
-    index = SafetyIndex.distance(system, obstacle, d_min=0.12, k=1.0)
+    index = SafetyIndex.distance(system, obstacle, d_min=0.12, k=k)
     builders = {
         "ssa": lambda: SSA(index, eta=0.5),
         "adapted_ssa": lambda: AdaptedSSA(index, eta=0.5, horizon=3),
@@ -147,9 +148,11 @@ def make_filter(kind: str, model: str = "one_step", slots: int = 8) -> Any:
         return filt
 
 
-def make_env(v: Variant, model: str = "one_step", slots: int = 8, max_steps: int = 1000) -> gym.Env:
+def make_env(
+    v: Variant, model: str = "one_step", slots: int = 8, max_steps: int = 1000, k: float = 1.0
+) -> gym.Env:
     """The clustered dynamic environment, behind the variant's filter if it has one."""
     env = gym.make("ClusteredDynamic-v0", max_episode_steps=max_steps)
     if v.filter is None:
         return env
-    return envs.SafetyFilterWrapper(env, make_filter(v.filter, model, slots))
+    return envs.SafetyFilterWrapper(env, make_filter(v.filter, model, slots, k))

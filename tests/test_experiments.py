@@ -175,3 +175,21 @@ def _write_fixture() -> None:  # pragma: no cover - how tests/data/results was m
                     }
                 )
             path.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+
+
+def test_index_gain_is_a_run_option_that_keeps_the_papers_hashes(tmp_path):
+    from rl.config import RunConfig
+    from rl.variants import make_filter
+
+    paper, strong = RunConfig(variant="SSA+RL"), RunConfig(variant="SSA+RL", index_k=4.0)
+    assert "index_k" not in paper.to_dict()  # the hash every committed record was made with
+    assert strong.to_dict()["index_k"] == 4.0 and strong.config_hash() != paper.config_hash()
+    assert RunPaths.of(strong, tmp_path, tmp_path).records.parent.name == "ssa-rl-k4"
+    x, obs = [0.0, 0.0, 0.01, 0.0], [[0.1, 0.0, 0.0, 0.0]]  # closing at 0.01: d_dot = -0.01
+    phi1 = make_filter("ssa", slots=2)(x, obs, [0.0, 0.0]).phi[0]
+    phi4 = make_filter("ssa", slots=2, k=4.0)(x, obs, [0.0, 0.0]).phi[0]
+    assert phi4 - phi1 == pytest.approx(-3.0 * -0.01)
+    args = build_parser().parse_args(["safety", "--index-k", "4", "--variants", "SSA+RL"])
+    assert args.index_k == 4.0
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["safety", "--index-k", "-1"])
