@@ -196,3 +196,27 @@ def test_search_option_is_checked():
     index, where, (bx, bo) = relative()
     with pytest.raises(ValueError, match="search must be"):
         certify(index, bx, bo, 0.5, where=where, search="breadth")
+
+
+@needs_cc
+def test_compiled_intervals_equal_numpy_on_infinite_and_nan_bounds():
+    """Every operation, on bounds drawn from -inf, -1, 0, 1, inf and NaN: the same bits
+    (NaN where NumPy gives NaN: an unknown bound must stay unknown, never become a number)."""
+    from verify.interval_c import CompiledIntervalFunction
+
+    x = ca.SX.sym("x", 2)
+    a, b = x[0], x[1]
+    outs = [-a, 2 * a, a**2, ca.sqrt(a), ca.fabs(a), ca.sign(a), ca.exp(a), ca.log(a),
+            ca.sin(a), ca.cos(a), 1 / a, a**3, a**1.5, a**-2, a + b, a - b, a * b, a / b,
+            ca.fmin(a, b), ca.fmax(a, b), a < b, a <= b, ca.if_else(a < 0.5, b, 0)]  # fmt: skip
+    fn = ca.Function("every_op", [x], [ca.vertcat(*outs)])
+    special = [-np.inf, -1.0, 0.0, 1.0, np.inf, np.nan]
+    pairs = [(lo, hi) for lo in special for hi in special]
+    lo = np.array([[p[0], q[0]] for p in pairs for q in pairs])
+    hi = np.array([[p[1], q[1]] for p in pairs for q in pairs])
+    with np.errstate(all="ignore"):
+        want = IntervalFunction(fn)(lo, hi)
+    got = CompiledIntervalFunction(fn)(lo, hi)
+    for w, g in zip(want, got, strict=True):
+        bad = ~((w == g) | (np.isnan(w) & np.isnan(g)))
+        assert not bad.any(), (np.argwhere(bad)[:5], lo[bad.any(axis=1)][:3])

@@ -31,8 +31,9 @@ static inline double dnk(double x, int k) { while (k-- > 0) x = dn(x); return x;
 static inline double upk(double x, int k) { while (k-- > 0) x = up(x); return x; }
 
 static inline double nz(double x) { return x != x ? 0.0 : x; } /* 0 * inf: the 0 is exact */
-static inline double mn(double a, double b) { return a < b ? a : b; }
-static inline double mx(double a, double b) { return a > b ? a : b; }
+/* NumPy's minimum and maximum: NaN in, NaN out (an unknown bound stays unknown) */
+static inline double mn(double a, double b) { return (a != a || b != b) ? a + b : (a < b ? a : b); }
+static inline double mx(double a, double b) { return (a != a || b != b) ? a + b : (a > b ? a : b); }
 
 static inline void iv_mul(double a, double b, double c, double d, double *lo, double *hi) {
     double p0 = nz(a * c), p1 = nz(a * d), p2 = nz(b * c), p3 = nz(b * d);
