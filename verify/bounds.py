@@ -121,7 +121,6 @@ class NumpyStep:
             "centre": centre,
             "values": self.ifn.point(centre) if len(index) else np.empty((0, self.n_out)),
             "margin_lo": olo[index, 1],
-            "margin_hi": np.maximum(ohi[index, 1], ohi[index, 2]),
             "left_hi": left_hi,
             "right_lo": right_lo,
         }

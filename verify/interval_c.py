@@ -183,7 +183,7 @@ class CompiledIntervalFunction:
             f.restype, f.argtypes = None, [ctypes.c_int64] + [_P] * n_args
         _I = ctypes.POINTER(ctypes.c_int64)
         self._lib.iv_step.restype = ctypes.c_int64
-        self._lib.iv_step.argtypes = [ctypes.c_int64, *[_P] * 5, _I, *[_P] * 8]
+        self._lib.iv_step.argtypes = [ctypes.c_int64, *[_P] * 5, _I, *[_P] * 7]
 
     def __call__(self, lo: Array, hi: Array) -> tuple[Array, Array]:
         lo = np.ascontiguousarray(lo, dtype=np.float64)
@@ -210,9 +210,8 @@ class CompiledIntervalFunction:
     ) -> tuple[float, dict[str, NDArray]]:
         """One step of ``certify``'s branch and bound over (B, n_in) boxes, in C: the
         volume of the boxes it decides, and for the undecided ones (rows, in order) their
-        ``index``, ``lo``/``hi``, ``centre`` and the ``values`` there, ``margin_lo``,
-        ``margin_hi`` (the upper bound of the margin or of the emptiness gap) and the
-        halves' ``left_hi``/``right_lo``. The outputs must be certify's (phi, margin, gap,
+        ``index``, ``lo``/``hi``, ``centre`` and the ``values`` there, ``margin_lo`` and
+        the halves' ``left_hi``/``right_lo``. The outputs must be certify's (phi, margin, gap,
         side conditions...)."""
         lo = np.ascontiguousarray(lo, dtype=np.float64)
         hi = np.ascontiguousarray(hi, dtype=np.float64)
@@ -222,7 +221,6 @@ class CompiledIntervalFunction:
             **{k: np.empty((nb, n)) for k in ("lo", "hi", "centre", "left_hi", "right_lo")},
             "values": np.empty((nb, self.n_out)),
             "margin_lo": np.empty(nb),
-            "margin_hi": np.empty(nb),
         }
         volume = np.zeros(1)
         sc = np.ascontiguousarray(scale, dtype=np.float64)
@@ -231,7 +229,7 @@ class CompiledIntervalFunction:
             nb, _ptr(lo), _ptr(hi), _ptr(sc), _ptr(fr), _ptr(volume),
             out["index"].ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
             *[_ptr(out[k]) for k in ("lo", "hi", "centre", "values", "margin_lo",
-                                     "margin_hi", "left_hi", "right_lo")],
+                                     "left_hi", "right_lo")],
         )  # fmt: skip
         return float(volume[0]), {k: v[:m] for k, v in out.items()}
 

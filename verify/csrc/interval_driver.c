@@ -46,14 +46,13 @@ static int iv_decided(const double *ohi) {
  * output 3.. surely < 0), surely has phi < 0, or surely has margin <= 0 and a nonempty
  * control set; the done boxes' volume (over the free dimensions) is added to *volume.
  * Each of the m undecided boxes j (returned) gets: its index, bounds, centre and the
- * values there, the lower bound of its margin, the upper bound of its margin or of the
- * emptiness gap, and the halves: left = [lo, left_hi], right = [right_lo, hi], split at
- * the middle of its widest side relative to scale (or, with IV_MVT, of the side where
- * phi changes most). */
+ * values there, the lower bound of its margin, and the halves: left = [lo, left_hi],
+ * right = [right_lo, hi], split at the middle of its widest side relative to scale (or,
+ * with IV_MVT, of the side where phi changes most). */
 int64_t iv_step(int64_t nb, const double *lo, const double *hi, const double *scale,
                 const double *free_dims, double *volume, int64_t *index, double *rest_lo,
                 double *rest_hi, double *centre, double *vals, double *margin_lo,
-                double *margin_hi, double *left_hi, double *right_lo) {
+                double *left_hi, double *right_lo) {
     int64_t m = 0;
     double olo[IV_NOUT], ohi[IV_NOUT];
     for (int64_t b = 0; b < nb; ++b) {
@@ -110,7 +109,6 @@ int64_t iv_step(int64_t nb, const double *lo, const double *hi, const double *sc
         iv_pt(c, vals + m * IV_NOUT);
         index[m] = b;
         margin_lo[m] = olo[1];
-        margin_hi[m] = ohi[1] > ohi[2] ? ohi[1] : ohi[2];
         ++m;
     }
     return m;
