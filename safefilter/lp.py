@@ -69,6 +69,7 @@ def active_set_lp(
         raise SolverError(f"active-set LP: the start point violates a row by {start_violation:.3g}")
     limit = max_steps if max_steps is not None else 20 * (n + d) + 50
     work: list[int] = []  # independent rows tight at z
+    room = b - a @ z  # kept up to date along the steps (the certificate recomputes it)
     for steps in range(1, limit + 1):
         if work:
             aw = a[work]
@@ -79,7 +80,7 @@ def active_set_lp(
         if null.shape[1]:  # move within the null space, downhill in c
             p = -null @ (null.T @ c)
             if np.linalg.norm(p) > STEP_TOL * (1.0 + np.linalg.norm(c)):
-                z, work = _ratio_step(a, b, z, p, work, scale)
+                z, work = _ratio_step(a, room, z, p, work)
                 continue
         # a vertex of the working set (or c in the span of its rows): read the multipliers
         aw = a[work]
@@ -91,14 +92,15 @@ def active_set_lp(
         rest = [w for i, w in enumerate(work) if i != drop]
         # the direction that keeps the other rows tight and leaves the dropped one
         sol, *_ = np.linalg.lstsq(aw, -np.eye(len(work))[drop], rcond=None)
-        z, work = _ratio_step(a, b, z, sol, rest, scale)
+        z, work = _ratio_step(a, room, z, sol, rest)
     raise SolverError(f"active-set LP: no optimum after {limit} steps ({n} rows, {d} unknowns)")
 
 
-def _ratio_step(a, b, z, p, work, scale):  # type: ignore[no-untyped-def]
-    """Step from z along p to the first row that blocks it; that row joins the work set."""
+def _ratio_step(a, room, z, p, work):  # type: ignore[no-untyped-def]
+    """Step from z along p to the first row that blocks it; that row joins the work set.
+    ``room`` (``b - a z``) is updated in place."""
     ap = a @ p
-    slack = b - a @ z
+    slack = room
     blocking = np.flatnonzero(ap > STEP_TOL * np.linalg.norm(p))
     blocking = blocking[~np.isin(blocking, work)]
     if blocking.size == 0:
@@ -108,6 +110,7 @@ def _ratio_step(a, b, z, p, work, scale):  # type: ignore[no-untyped-def]
     tie = blocking[ratios <= best + STEP_TOL * (1.0 + best)]
     enter = int(tie.min())  # Bland: the lowest row index among ties
     z = z + best * p
+    room -= best * ap
     return z, [*work, enter]
 
 

@@ -1,6 +1,8 @@
 """The phase-one LP by the active-set method: HiGHS's optimum, a bounded number of steps,
 and a certificate that refuses to report what it cannot check."""
 
+import itertools
+
 import numpy as np
 import pytest
 from scipy.optimize import linprog
@@ -42,16 +44,11 @@ def highs(c):
     return res.fun
 
 
-@pytest.fixture
-def lp_only(monkeypatch):
-    monkeypatch.setattr(qp, "ENUMERATE_LIMIT", 0)  # every phase one by the active-set LP
-
-
 KINDS = ["random", "duplicated", "parallel", "through a vertex", "t* = 0"]
 
 
 @pytest.mark.parametrize("m", [2, 3, 4, 6])
-def test_agrees_with_highs_on_random_and_degenerate_problems(lp_only, m):
+def test_agrees_with_highs_on_random_and_degenerate_problems(m):
     rng = np.random.default_rng(m)
     for trial in range(250):
         k = int(rng.choice([4, 8, 16, 32, 64]))
@@ -63,19 +60,31 @@ def test_agrees_with_highs_on_random_and_degenerate_problems(lp_only, m):
         assert np.all(c.hard_A @ u_star <= c.hard_b + 1e-12)
 
 
+def enumerated_min_violation(c):
+    """An independent reference: the best feasible vertex of the LP in (u, t), every
+    vertex tried (cheap for few rows)."""
+    m, k = c.hard_A.shape[1], c.safety_b.size
+    rows = np.vstack([np.hstack([c.safety_A, -np.ones((k, 1))]),
+                      np.hstack([c.hard_A, np.zeros((c.hard_b.size, 1))])])  # fmt: skip
+    rhs = np.r_[c.safety_b, c.hard_b]
+    best = np.inf
+    for subset in itertools.combinations(range(len(rhs)), m + 1):
+        mat = rows[list(subset)]
+        if subset[0] >= k or abs(np.linalg.det(mat)) <= 1e-12:
+            continue
+        z = np.linalg.solve(mat, rhs[list(subset)])
+        if np.all(rows @ z <= rhs + 1e-10):
+            best = min(best, z[-1])
+    return best
+
+
 def test_agrees_with_vertex_enumeration_where_that_is_cheap():
     rng = np.random.default_rng(7)
     for trial in range(300):
         m, k = int(rng.choice([2, 3])), int(rng.choice([4, 6]))
         c = problem(rng, m, k, KINDS[trial % len(KINDS)])
-        enumerated, _ = min_violation(c)
-        old = qp.ENUMERATE_LIMIT
-        qp.ENUMERATE_LIMIT = 0
-        try:
-            walked, _ = min_violation(c)
-        finally:
-            qp.ENUMERATE_LIMIT = old
-        assert walked == pytest.approx(enumerated, rel=1e-9, abs=1e-12)
+        walked, _ = min_violation(c)
+        assert walked == pytest.approx(enumerated_min_violation(c), rel=1e-9, abs=1e-12)
 
 
 def scaled_rows(c):
@@ -114,7 +123,7 @@ def test_an_unchecked_answer_is_never_reported():
         active_set_lp(rows[16:], rhs[16:], objective, z0)
 
 
-def test_the_uncompiled_filter_decides_four_controls_among_32_obstacles(lp_only):
+def test_the_uncompiled_filter_decides_four_controls_among_32_obstacles():
     """The case that took seconds by enumeration: the same verdict as HiGHS."""
     system = ControlAffineSystem.double_integrator(4, u_max=0.04, v_max=0.02)
     index = SafetyIndex.distance(system, ObstacleModel.constant_velocity(4), 0.12, 1.0)

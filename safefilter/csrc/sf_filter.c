@@ -27,7 +27,10 @@
 #define SF_FEAS_TOL 1e-12
 #define SF_INFEASIBLE_TOL 1e-12
 #define SF_RELAX_TOL 1e-12
-#define SF_KKT_TOL 1e-9
+#define SF_KKT_TOL 1e-9       /* = safefilter.gi.KKT_TOL */
+#define SF_DEPENDENT_TOL 1e-10 /* = safefilter.gi.DEPENDENT_TOL */
+#define SF_CERT_TOL 1e-9      /* = safefilter.lp.CERT_TOL */
+#define SF_STEP_TOL 1e-12     /* = safefilter.lp.STEP_TOL */
 #define SF_ROWS (SF_K + 2 * SF_M + 2 * SF_R)
 #define SF_L (SF_M + 1)
 
@@ -36,36 +39,6 @@ static const double sf_umax[SF_M] = SF_UMAX;
 
 /* What this library was built for; codegen.py refuses a library that reports otherwise. */
 const char* sf_fingerprint(void) { return SF_FINGERPRINT; }
-
-/* Solve a x = b (n x n, row-major, overwritten) by Gaussian elimination with partial
- * pivoting; returns |det a|, 0 when singular. */
-static double sf_gauss(int n, double* a, double* b) {
-  double det = 1.0;
-  for (int c = 0; c < n; ++c) {
-    int piv = c;
-    for (int r = c + 1; r < n; ++r)
-      if (fabs(a[r * n + c]) > fabs(a[piv * n + c])) piv = r;
-    if (a[piv * n + c] == 0.0) return 0.0;
-    if (piv != c) {
-      for (int j = 0; j < n; ++j) {
-        double t = a[c * n + j]; a[c * n + j] = a[piv * n + j]; a[piv * n + j] = t;
-      }
-      double t = b[c]; b[c] = b[piv]; b[piv] = t;
-    }
-    det *= fabs(a[c * n + c]);
-    for (int r = c + 1; r < n; ++r) {
-      double f = a[r * n + c] / a[c * n + c];
-      for (int j = c; j < n; ++j) a[r * n + j] -= f * a[c * n + j];
-      b[r] -= f * b[c];
-    }
-  }
-  for (int c = n - 1; c >= 0; --c) {
-    double s = b[c];
-    for (int j = c + 1; j < n; ++j) s -= a[c * n + j] * b[j];
-    b[c] = s / a[c * n + c];
-  }
-  return det;
-}
 
 static double sf_dot(int n, const double* a, const double* b) {
   double s = 0.0;
@@ -94,58 +67,104 @@ static int sf_normalize(int nrows, const double* a, const double* b, double n[][
   return 1;
 }
 
-/* Goldfarb-Idnani on normalised rows. Returns 1 with u, the active set and its
- * multipliers; 0 for a certificate of inconsistency; -1 when out of steps. */
-static int sf_gi(const double* qinv, const double* uref, int nk, double n[][SF_M],
-                 const double* rhs, double* u, int* act, double* lam, int* na_out) {
-  memcpy(u, uref, sizeof(double) * SF_M);
+/* Orthonormalise the vectors v[0..q-1] (d numbers each) by Gram-Schmidt, every
+ * projection done twice: the rows of q1 are orthonormal and v_j = sum_{i<=j} r[i][j] q1_i
+ * (r upper triangular). Vector j depends on vectors 0..j only, so after a change at
+ * position from, the rows before it are kept. */
+static void sf_qr(int from, int q, int d, const double* const* v, double q1[][SF_L],
+                  double r[][SF_L]) {
+  for (int j = from; j < q; ++j) { /* vectors before from are done (they depend on no later one) */
+    double x[SF_L];
+    memcpy(x, v[j], sizeof(double) * d);
+    for (int i = 0; i < j; ++i) r[i][j] = 0.0;
+    for (int pass = 0; pass < 2; ++pass)
+      for (int i = 0; i < j; ++i) {
+        double c = sf_dot(d, q1[i], x);
+        r[i][j] += c;
+        for (int l = 0; l < d; ++l) x[l] -= c * q1[i][l];
+      }
+    double nrm = sqrt(sf_dot(d, x, x));
+    r[j][j] = nrm;
+    for (int l = 0; l < d; ++l) q1[j][l] = nrm > 0.0 ? x[l] / nrm : 0.0;
+  }
+}
+
+/* x minus its components along the rows of q1, twice; coef gets q1 x. */
+static void sf_reject(int q, int d, double q1[][SF_L], double* x, double* coef) {
+  for (int i = 0; i < q; ++i) coef[i] = 0.0;
+  for (int pass = 0; pass < 2; ++pass)
+    for (int i = 0; i < q; ++i) {
+      double c = sf_dot(d, q1[i], x);
+      coef[i] += c;
+      for (int l = 0; l < d; ++l) x[l] -= c * q1[i][l];
+    }
+}
+
+/* Solve r y = b (r upper triangular, q x q) in place. */
+static void sf_backsub(int q, double r[][SF_L], double* b) {
+  for (int i = q - 1; i >= 0; --i) {
+    double s = b[i];
+    for (int j = i + 1; j < q; ++j) s -= r[i][j] * b[j];
+    b[i] = s / r[i][i];
+  }
+}
+
+/* Goldfarb-Idnani (safefilter/gi.py) on rows g_i w >= rhs_i, identity metric, from w.
+ * Returns 1 at the optimum (w, its active rows and multipliers); 0 when row *p is a
+ * nonnegative combination of the active rows (the Farkas vector is 1 on *p and -r on
+ * the active rows); -1 when out of steps. */
+static int sf_gi(int nk, double g[][SF_M], const double* rhs, double* w, int* act, double* lam,
+                 int* na_out, int* p_out, double* r_out, int* steps) {
   int na = 0;
-  int max_iter = 10 * (nk + SF_M) + 50;
-  for (int it = 0; it < max_iter; ++it) {
+  int limit = 10 * (nk + SF_M) + 50, taken = 0;
+  *na_out = 0;
+  unsigned char on[SF_ROWS];
+  double q1[SF_L][SF_L], rr[SF_L][SF_L];
+  int valid = 0; /* rows of q1 that are current for act[0..] */
+  memset(on, 0, (size_t)nk);
+  while (taken < limit) {
     int p = -1;
     double smin = INFINITY;
+    for (int j = 0; j < na; ++j) on[act[j]] = 1;
     for (int i = 0; i < nk; ++i) {
-      int is_act = 0;
-      for (int j = 0; j < na; ++j) is_act |= act[j] == i;
-      if (is_act) continue;
-      double s = sf_dot(SF_M, n[i], u) - rhs[i];
+      if (on[i]) continue;
+      double s = sf_dot(SF_M, g[i], w) - rhs[i];
       if (s < smin) { smin = s; p = i; }
     }
-    if (p < 0 || smin >= -SF_FEAS_TOL) { *na_out = na; return 1; }
+    for (int j = 0; j < na; ++j) on[act[j]] = 0;
+    if (p < 0 || smin >= -SF_FEAS_TOL) { *na_out = na; *steps += taken; return 1; }
     double lam_p = 0.0;
-    const double* np_ = n[p];
-    for (;;) {
-      double qn[SF_M], z[SF_M], r[SF_L];
-      sf_matvec(qinv, np_, qn);
+    const double* gp = g[p];
+    while (taken < limit) {
+      double z[SF_L], r[SF_L];
+      const double* cols[SF_L];
+      ++taken;
+      memcpy(z, gp, sizeof(double) * SF_M);
       if (na > 0) {
-        double mat[SF_L * SF_L], qna[SF_L][SF_M], v[SF_M];
-        for (int j = 0; j < na; ++j) sf_matvec(qinv, n[act[j]], qna[j]);
-        for (int j = 0; j < na; ++j) {
-          for (int l = 0; l < na; ++l) mat[j * na + l] = sf_dot(SF_M, n[act[j]], qna[l]);
-          r[j] = sf_dot(SF_M, n[act[j]], qn);
-        }
-        if (sf_gauss(na, mat, r) == 0.0) return -1;
-        for (int i = 0; i < SF_M; ++i) {
-          v[i] = np_[i];
-          for (int j = 0; j < na; ++j) v[i] -= n[act[j]][i] * r[j];
-        }
-        sf_matvec(qinv, v, z);
-      } else {
-        memcpy(z, qn, sizeof(double) * SF_M);
+        for (int j = 0; j < na; ++j) cols[j] = g[act[j]];
+        sf_qr(valid, na, SF_M, cols, q1, rr);
+        valid = na;
+        sf_reject(na, SF_M, q1, z, r);
+        sf_backsub(na, rr, r);
       }
       double t1 = INFINITY, rmax = 1.0;
       int drop = -1;
       for (int j = 0; j < na; ++j) rmax = fmax(rmax, fabs(r[j]));
       for (int j = 0; j < na; ++j)
         if (r[j] > 1e-12 * rmax && lam[j] / r[j] < t1) { t1 = lam[j] / r[j]; drop = j; }
-      double zn = sf_dot(SF_M, z, np_);
-      double t2 = INFINITY;
-      if (na < SF_L && zn > 1e-10 * sf_dot(SF_M, np_, qn))
-        t2 = -(sf_dot(SF_M, np_, u) - rhs[p]) / zn;
-      if (isinf(t1) && isinf(t2)) return 0;
+      double zz = sf_dot(SF_M, z, z), t2 = INFINITY;
+      if (na < SF_M && zz > SF_DEPENDENT_TOL * sf_dot(SF_M, gp, gp))
+        t2 = -(sf_dot(SF_M, gp, w) - rhs[p]) / zz;
+      if (isinf(t1) && isinf(t2)) {
+        *na_out = na;
+        *p_out = p;
+        for (int j = 0; j < na; ++j) r_out[j] = r[j];
+        *steps += taken;
+        return 0;
+      }
       double t = t1 < t2 ? t1 : t2;
       if (!isinf(t2))
-        for (int i = 0; i < SF_M; ++i) u[i] += t * z[i];
+        for (int i = 0; i < SF_M; ++i) w[i] += t * z[i];
       for (int j = 0; j < na; ++j) lam[j] -= t * r[j];
       lam_p += t;
       if (t2 <= t1) {
@@ -154,108 +173,213 @@ static int sf_gi(const double* qinv, const double* uref, int nk, double n[][SF_M
       }
       for (int j = drop; j < na - 1; ++j) { act[j] = act[j + 1]; lam[j] = lam[j + 1]; }
       --na;
+      if (valid > drop) valid = drop;
     }
   }
+  *steps += taken;
   return -1;
 }
 
-/* The active rows hold (sf_gi stops only once the others do), lam >= 0 and
- * Q (u - uref) = sum_j lam_j n_j, relative to |Q (u - uref)|. */
-static int sf_kkt(const double* q, const double* uref, double n[][SF_M], const double* rhs,
-                  const double* u, const int* act, const double* lam, int na) {
+/* The KKT certificate of safefilter/gi.py check_kkt: every row met, the active rows
+ * tight, lam >= 0 and Q (u - uref) = sum_j lam_j n_j, each to SF_KKT_TOL (relative). */
+static int sf_kkt(const double* q, const double* uref, int nk, double n[][SF_M],
+                  const double* rhs, const double* u, const int* act, const double* lam, int na) {
+  double size = 1.0;
+  for (int i = 0; i < SF_M; ++i) size = fmax(size, 1.0 + fabs(u[i]));
+  for (int i = 0; i < nk; ++i)
+    if (sf_dot(SF_M, n[i], u) - rhs[i] < -SF_KKT_TOL * size) return 0;
   for (int j = 0; j < na; ++j)
-    if (sf_dot(SF_M, n[act[j]], u) - rhs[act[j]] < -SF_KKT_TOL) return 0;
-  double d[SF_M], grad[SF_M], res2 = 0.0, g2 = 0.0;
+    if (fabs(sf_dot(SF_M, n[act[j]], u) - rhs[act[j]]) > SF_KKT_TOL * size) return 0;
+  double d[SF_M], grad[SF_M], res2 = 0.0, g2 = 0.0, lsum = 0.0;
   for (int i = 0; i < SF_M; ++i) d[i] = u[i] - uref[i];
   sf_matvec(q, d, grad);
+  for (int j = 0; j < na; ++j) lsum += fabs(lam[j]);
   for (int i = 0; i < SF_M; ++i) {
     double r = grad[i];
     for (int j = 0; j < na; ++j) r -= n[act[j]][i] * lam[j];
     res2 += r * r;
     g2 += grad[i] * grad[i];
   }
-  double scale = sqrt(g2);
+  double scale = sqrt(g2) + lsum;
   for (int j = 0; j < na; ++j)
     if (lam[j] < -SF_KKT_TOL * scale) return 0;
-  return sqrt(res2) <= SF_KKT_TOL * scale + 1e-18;
+  return sqrt(res2) <= SF_KKT_TOL * scale + 1e-300;
 }
 
-/* The exact fallback: the least-cost feasible minimiser over every active set of up to
- * SF_M rows, in the order of Python's itertools.combinations. 1 with u, 0 if none. */
-static int sf_enum(const double* q, const double* qinv, const double* uref, int nk,
-                   double n[][SF_M], const double* rhs, double* u) {
-  double best = INFINITY;
-  int found = 0;
-  for (int size = 0; size <= (nk < SF_M ? nk : SF_M); ++size) {
-    int c[SF_M];
-    for (int j = 0; j < size; ++j) c[j] = j;
-    for (;;) {
-      double cand[SF_M];
-      int ok = 1;
-      memcpy(cand, uref, sizeof(double) * SF_M);
-      if (size > 0) {
-        double mat[SF_M * SF_M], mu[SF_M], qn[SF_M][SF_M];
-        for (int j = 0; j < size; ++j) sf_matvec(qinv, n[c[j]], qn[j]);
-        for (int j = 0; j < size; ++j) {
-          for (int l = 0; l < size; ++l) mat[j * size + l] = sf_dot(SF_M, n[c[j]], qn[l]);
-          mu[j] = rhs[c[j]] - sf_dot(SF_M, n[c[j]], uref);
-        }
-        if (sf_gauss(size, mat, mu) <= 1e-12) ok = 0;
-        if (ok)
-          for (int i = 0; i < SF_M; ++i)
-            for (int j = 0; j < size; ++j) cand[i] += qn[j][i] * mu[j];
-      }
-      for (int i = 0; i < nk && ok; ++i) ok = sf_dot(SF_M, n[i], cand) - rhs[i] >= -1e-10;
-      if (ok) {
-        double d[SF_M], qd[SF_M];
-        for (int i = 0; i < SF_M; ++i) d[i] = cand[i] - uref[i];
-        sf_matvec(q, d, qd);
-        double cost = sf_dot(SF_M, d, qd);
-        if (cost < best) { best = cost; memcpy(u, cand, sizeof(double) * SF_M); found = 1; }
-      }
-      int j = size - 1; /* next combination */
-      while (j >= 0 && c[j] == nk - size + j) --j;
-      if (j < 0) break;
-      ++c[j];
-      for (int l = j + 1; l < size; ++l) c[l] = c[l - 1] + 1;
-    }
+/* The Farkas certificate of safefilter/gi.py check_farkas, y = 1 on row p and
+ * max(-r_j, 0) on the active rows; every feasible u lies in the control box. */
+static int sf_farkas(double n[][SF_M], const double* rhs, int p, const int* act,
+                     const double* r, int na) {
+  double w[SF_M], yb = rhs[p], size = 1.0 + fabs(rhs[p]), reach = 0.0;
+  memcpy(w, n[p], sizeof(double) * SF_M);
+  for (int j = 0; j < na; ++j) {
+    double y = fmax(-r[j], 0.0);
+    for (int i = 0; i < SF_M; ++i) w[i] += y * n[act[j]][i];
+    yb += y * rhs[act[j]];
+    size += y * (1.0 + fabs(rhs[act[j]]));
   }
-  return found;
+  for (int i = 0; i < SF_M; ++i) reach += fabs(w[i]) * fmax(fabs(sf_umin[i]), fabs(sf_umax[i]));
+  return yb - reach > SF_KKT_TOL * size;
 }
 
-/* minimize (u-uref)^T Q (u-uref) s.t. a u <= b: active set, checked, else enumerated.
- * Returns 1 with u; 0 when the active-set method certifies the rows inconsistent. */
-static int sf_qp(const double* q, const double* qinv, const double* uref, int nrows,
-                 const double* a, const double* b, double* u) {
+/* minimize (u-uref)^T Q (u-uref) s.t. a u <= b, Q = L L^T (chol: L, row-major lower).
+ * Returns 1 with u (KKT checked); 0 when the rows are inconsistent (*certified: the
+ * Farkas vector checked); -1 when the steps run out or the KKT check fails. */
+static int sf_qp(const double* q, const double* chol, const double* uref, int nrows,
+                 const double* a, const double* b, double* u, int* certified, int* steps) {
   double n[SF_ROWS][SF_M];
-  double rhs[SF_ROWS];
-  int nk, act[SF_L], na = 0;
-  double lam[SF_L];
+  double rhs[SF_ROWS], w[SF_M], lam[SF_L], r[SF_L];
+  int nk, act[SF_L], na = 0, p = -1;
+  *certified = 1;
   if (!sf_normalize(nrows, a, b, n, rhs, &nk)) return 0;
-  int rc = sf_gi(qinv, uref, nk, n, rhs, u, act, lam, &na);
-  if (rc == 0) return 0;
-  if (rc == 1 && sf_kkt(q, uref, n, rhs, u, act, lam, na)) return 1;
-  return sf_enum(q, qinv, uref, nk, n, rhs, u);
+#if SF_ADAPTED
+  double g[SF_ROWS][SF_M];
+  for (int i = 0; i < nk; ++i) /* g_i = L^{-1} n_i */
+    for (int l = 0; l < SF_M; ++l) {
+      double s = n[i][l];
+      for (int j = 0; j < l; ++j) s -= chol[l * SF_M + j] * g[i][j];
+      g[i][l] = s / chol[l * SF_M + l];
+    }
+  for (int l = 0; l < SF_M; ++l) { /* w = L^T uref */
+    w[l] = 0.0;
+    for (int j = l; j < SF_M; ++j) w[l] += chol[j * SF_M + l] * uref[j];
+  }
+#else
+  double (*g)[SF_M] = n;
+  (void)chol;
+  memcpy(w, uref, sizeof(double) * SF_M);
+#endif
+  int rc = sf_gi(nk, g, rhs, w, act, lam, &na, &p, r, steps);
+  if (rc < 0) return -1;
+  if (rc == 0) {
+    *certified = sf_farkas(n, rhs, p, act, r, na);
+    return 0;
+  }
+#if SF_ADAPTED
+  for (int l = SF_M - 1; l >= 0; --l) { /* u = L^{-T} w */
+    double s = w[l];
+    for (int j = l + 1; j < SF_M; ++j) s -= chol[j * SF_M + l] * u[j];
+    u[l] = s / chol[l * SF_M + l];
+  }
+#else
+  memcpy(u, w, sizeof(double) * SF_M);
+#endif
+  return sf_kkt(q, uref, nk, n, rhs, u, act, lam, na) ? 1 : -1;
 }
 
-/* sf_enum on raw rows (the fallback when the active-set method claims inconsistency of
- * rows that phase one found consistent). */
-static int sf_qp_enum(const double* q, const double* qinv, const double* uref, int nrows,
-                      const double* a, const double* b, double* u) {
-  double n[SF_ROWS][SF_M];
-  double rhs[SF_ROWS];
-  int nk;
-  if (!sf_normalize(nrows, a, b, n, rhs, &nk)) return 0;
-  return sf_enum(q, qinv, uref, nk, n, rhs, u);
+/* The primal active-set LP of safefilter/lp.py: minimize t (the last of SF_L unknowns)
+ * s.t. rows z <= rhs (unit norm) from the feasible z; Bland's rule. Returns 1 with z at
+ * the optimum once its certificate checks; -1 otherwise (infeasible start, unbounded,
+ * out of steps, certificate failed). */
+static int sf_lp(int nr, double rows[][SF_L], const double* rhs, double* z, int* steps) {
+  const int d = SF_L;
+  double c[SF_L] = {0.0};
+  c[d - 1] = 1.0;
+  double scale = 1.0, zmax = 0.0, viol = -INFINITY;
+  for (int i = 0; i < nr; ++i) scale = fmax(scale, 1.0 + fabs(rhs[i]));
+  for (int l = 0; l < d; ++l) zmax = fmax(zmax, fabs(z[l]));
+  scale += zmax;
+  for (int i = 0; i < nr; ++i) viol = fmax(viol, sf_dot(d, rows[i], z) - rhs[i]);
+  if (viol > SF_CERT_TOL * scale) return -1;
+  int work[SF_L], nw = 0, limit = 20 * (nr + d) + 50;
+  double room[SF_ROWS]; /* rhs - rows z, kept up to date along the steps */
+  for (int i = 0; i < nr; ++i) room[i] = rhs[i] - sf_dot(d, rows[i], z);
+  double q1[SF_L][SF_L], rr[SF_L][SF_L];
+  int valid = 0; /* rows of q1 current for work[0..] */
+  for (int step = 1; step <= limit; ++step) {
+    double p[SF_L], coef[SF_L];
+    const double* cols[SF_L];
+    for (int j = 0; j < nw; ++j) cols[j] = rows[work[j]];
+    sf_qr(valid, nw, d, cols, q1, rr);
+    valid = nw;
+    int moved = 0, enter = -1;
+    if (nw < d) { /* downhill in c within the working rows' null space */
+      for (int l = 0; l < d; ++l) p[l] = -c[l];
+      sf_reject(nw, d, q1, p, coef);
+      moved = sqrt(sf_dot(d, p, p)) > SF_STEP_TOL * 2.0; /* 1 + |c| */
+    }
+    if (!moved) { /* at a vertex of the working set: the multipliers A_W^T lam = -c */
+      double lam[SF_L], lmax = 0.0;
+      for (int j = 0; j < nw; ++j) lam[j] = -sf_dot(d, q1[j], c);
+      sf_backsub(nw, rr, lam);
+      for (int j = 0; j < nw; ++j) lmax = fmax(lmax, fabs(lam[j]));
+      int drop = -1;
+      for (int j = 0; j < nw; ++j)
+        if (lam[j] < -SF_STEP_TOL * (1.0 + lmax) && (drop < 0 || work[j] < work[drop])) drop = j;
+      if (drop < 0) { /* the certificate */
+        double size = scale, station2 = 0.0, gap = z[d - 1], vmax = -INFINITY, lmin = 0.0;
+        for (int j = 0; j < nw; ++j) size += fabs(lam[j]);
+        for (int i = 0; i < nr; ++i) vmax = fmax(vmax, sf_dot(d, rows[i], z) - rhs[i]);
+        for (int l = 0; l < d; ++l) {
+          double s = c[l];
+          for (int j = 0; j < nw; ++j) s += rows[work[j]][l] * lam[j];
+          station2 += s * s;
+        }
+        for (int j = 0; j < nw; ++j) { gap += lam[j] * rhs[work[j]]; lmin = fmin(lmin, lam[j]); }
+        *steps += step;
+        if (vmax > SF_CERT_TOL * size || sqrt(station2) > SF_CERT_TOL * size ||
+            fabs(gap) > SF_CERT_TOL * size || lmin < -SF_CERT_TOL * size)
+          return -1;
+        return 1;
+      }
+      /* leave row drop, keep the others tight: A_W p = -e_drop, p = Q1^T y, R^T y = -e */
+      double y[SF_L];
+      for (int j = 0; j < nw; ++j) {
+        double s = j == drop ? -1.0 : 0.0;
+        for (int i = 0; i < j; ++i) s -= rr[i][j] * y[i];
+        y[j] = s / rr[j][j];
+      }
+      for (int l = 0; l < d; ++l) {
+        p[l] = 0.0;
+        for (int j = 0; j < nw; ++j) p[l] += q1[j][l] * y[j];
+      }
+      for (int j = drop; j < nw - 1; ++j) work[j] = work[j + 1];
+      --nw;
+      if (valid > drop) valid = drop;
+    }
+    /* the ratio step: the first row that blocks p joins the working set */
+    double pn = sqrt(sf_dot(d, p, p)), best = INFINITY, floor = SF_STEP_TOL * pn;
+    double ratio[SF_ROWS];
+    unsigned char in[SF_ROWS];
+    memset(in, 0, (size_t)nr);
+    for (int j = 0; j < nw; ++j) in[work[j]] = 1;
+    double ap[SF_ROWS];
+    for (int i = 0; i < nr; ++i) {
+      ap[i] = sf_dot(d, rows[i], p);
+      ratio[i] = INFINITY;
+      if (in[i] || !(ap[i] > floor)) continue;
+      ratio[i] = (room[i] > 0.0 ? room[i] : 0.0) / ap[i];
+      if (ratio[i] < best) best = ratio[i];
+    }
+    if (isinf(best)) { *steps += step; return -1; } /* unbounded */
+    double tie = best + SF_STEP_TOL * (1.0 + best);
+    for (int i = 0; i < nr && enter < 0; ++i)
+      if (ratio[i] <= tie) enter = i;
+    for (int l = 0; l < d; ++l) z[l] += best * p[l];
+    for (int i = 0; i < nr; ++i) room[i] -= best * ap[i];
+    work[nw++] = enter;
+  }
+  *steps += limit;
+  return -1;
 }
 
-/* Phase one: t* = min over u in U of max_i (S_i u - s_i), by enumerating the vertices of
- * the LP in (u, t). Returns 1 with t*, u*; 0 when the hard rows alone are infeasible. */
+/* Phase one: t* = min over u in U of max_i (S_i u - s_i) by sf_lp, from the hard set's
+ * point nearest the box centre (sf_qp). Returns 1 with t*, u*; 0 when the hard rows
+ * alone are inconsistent (Farkas-certified); -1 when a certificate fails. */
 static int sf_phase_one(int k, const double* sa, const double* sb, int nh, const double* ha,
-                        const double* hb, double* tstar, double* uvert) {
+                        const double* hb, double* tstar, double* uvert, int* steps) {
   double rows[SF_ROWS][SF_L];
-  double rhs[SF_ROWS];
-  int nr = k + nh;
+  double rhs[SF_ROWS], eye[SF_M * SF_M], centre[SF_M], u0[SF_M], z[SF_L];
+  int nr = k + nh, certified;
+  for (int i = 0; i < SF_M * SF_M; ++i) eye[i] = (i % (SF_M + 1)) == 0;
+  for (int i = 0; i < SF_M; ++i) centre[i] = 0.5 * (sf_umin[i] + sf_umax[i]);
+  int rc = sf_qp(eye, eye, centre, nh, ha, hb, u0, &certified, steps);
+  if (rc < 0 || (rc == 0 && !certified)) return -1;
+  if (rc == 0) return 0;
+  double t0 = -INFINITY;
+  for (int i = 0; i < SF_M; ++i) u0[i] = fmin(fmax(u0[i], sf_umin[i]), sf_umax[i]);
+  for (int i = 0; i < k; ++i) t0 = fmax(t0, sf_dot(SF_M, sa + i * SF_M, u0) - sb[i]);
+  t0 += 1e-12 * (1.0 + fabs(t0));
   for (int i = 0; i < nr; ++i) {
     const double* src = i < k ? sa + i * SF_M : ha + (i - k) * SF_M;
     for (int j = 0; j < SF_M; ++j) rows[i][j] = src[j];
@@ -267,34 +391,12 @@ static int sf_phase_one(int k, const double* sa, const double* sb, int nh, const
       rhs[i] /= nrm;
     }
   }
-  int c[SF_L];
-  for (int j = 0; j < SF_L; ++j) c[j] = j;
-  int found = 0;
-  double best = INFINITY;
-  if (nr < SF_L) return 0;
-  while (c[0] < k) {
-    double mat[SF_L * SF_L], z[SF_L];
-    for (int j = 0; j < SF_L; ++j) {
-      memcpy(mat + j * SF_L, rows[c[j]], sizeof(double) * SF_L);
-      z[j] = rhs[c[j]];
-    }
-    if (sf_gauss(SF_L, mat, z) > 1e-12) {
-      int ok = 1;
-      for (int i = 0; i < nr && ok; ++i) ok = sf_dot(SF_L, rows[i], z) <= rhs[i] + 1e-10;
-      if (ok && z[SF_M] < best) {
-        best = z[SF_M];
-        memcpy(uvert, z, sizeof(double) * SF_M);
-        found = 1;
-      }
-    }
-    int j = SF_L - 1; /* next combination in lexicographic order */
-    while (j >= 0 && c[j] == nr - SF_L + j) --j;
-    if (j < 0) break;
-    ++c[j];
-    for (int l = j + 1; l < SF_L; ++l) c[l] = c[l - 1] + 1;
-  }
-  *tstar = best;
-  return found;
+  memcpy(z, u0, sizeof(double) * SF_M);
+  z[SF_M] = t0;
+  if (sf_lp(nr, rows, rhs, z, steps) < 0) return -1;
+  *tstar = z[SF_M];
+  memcpy(uvert, z, sizeof(double) * SF_M);
+  return 1;
 }
 
 #if SF_ADAPTED
@@ -365,9 +467,11 @@ static int sf_far(const double* uref) {
   return 0;
 }
 
-/* One problem. o: SF_K slots of SF_NO numbers; mask: 1 for a slot in use. */
+/* One problem. o: SF_K slots of SF_NO numbers; mask: 1 for a slot in use; *steps gets
+ * the solver steps taken. */
 static int sf_one(const double* x, const double* o, const double* mask, const double* uref,
-                  double* u, double* slack, double* phi, unsigned char* active, int* bad) {
+                  double* u, double* slack, double* phi, unsigned char* active, int* bad,
+                  int* steps) {
   double lf[SF_K], lg[SF_K * SF_M], lo[SF_R + 1], ain[SF_R * SF_M + 1], up[SF_R + 1];
   double s[SF_M * SF_M];
   double a[SF_ROWS * SF_M], b[SF_ROWS], relaxed[SF_ROWS];
@@ -375,6 +479,7 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
   casadi_real w[SF_SZ_W + 1];
   *bad = -1;
   *slack = 0.0;
+  *steps = 0;
   if (!sf_finite(SF_N, x) || !sf_finite(SF_M, uref)) return SF_ERR_NONFINITE;
   for (int j = 0; j < SF_K; ++j)
     if (mask[j] != 0.0 && !sf_finite(SF_NO, o + j * SF_NO)) { *bad = j; return SF_ERR_NONFINITE; }
@@ -419,16 +524,29 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
     memcpy(u, uref, sizeof(double) * SF_M);
     return SF_PASSTHROUGH;
   }
-  double q[SF_M * SF_M], qinv[SF_M * SF_M];
+  double q[SF_M * SF_M], chol[SF_M * SF_M];
 #if SF_ADAPTED
+  double qinv[SF_M * SF_M];
   sf_adapted_metric(s, q, qinv);
+  for (int i = 0; i < SF_M; ++i) /* Cholesky: q = L L^T */
+    for (int j = 0; j <= i; ++j) {
+      double v = q[i * SF_M + j];
+      for (int l = 0; l < j; ++l) v -= chol[i * SF_M + l] * chol[j * SF_M + l];
+      chol[i * SF_M + j] = i == j ? sqrt(v) : v / chol[j * SF_M + j];
+      if (i != j) chol[j * SF_M + i] = 0.0;
+    }
 #else
-  for (int i = 0; i < SF_M * SF_M; ++i) q[i] = qinv[i] = (i % (SF_M + 1)) == 0;
+  for (int i = 0; i < SF_M * SF_M; ++i) q[i] = chol[i] = (i % (SF_M + 1)) == 0;
 #endif
-  int status = SF_PROJECTED;
-  if (!sf_qp(q, qinv, uref, nrows, a, b, u)) {
+  int status = SF_PROJECTED, certified;
+  int rc = sf_qp(q, chol, uref, nrows, a, b, u, &certified, steps);
+  if (rc < 0) return SF_ERR_SOLVER;
+  if (rc == 0) {
     double tstar, uvert[SF_M];
-    if (k == 0 || !sf_phase_one(k, a, b, nh, ha, hb, &tstar, uvert)) return SF_ERR_EMPTY;
+    if (k == 0) return certified ? SF_ERR_EMPTY : SF_ERR_SOLVER;
+    int one = sf_phase_one(k, a, b, nh, ha, hb, &tstar, uvert, steps);
+    if (one < 0) return SF_ERR_SOLVER;
+    if (one == 0) return SF_ERR_EMPTY;
     double ubig = 0.0, scale = 0.0;
     for (int i = 0; i < SF_M; ++i) ubig = fmax(ubig, fmax(fabs(sf_umin[i]), fabs(sf_umax[i])));
     for (int i = 0; i < k; ++i) {
@@ -442,8 +560,9 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
     for (int attempt = 0; attempt < 3 && !found; ++attempt, widen *= 1e2) {
       for (int i = 0; i < nrows; ++i)
         relaxed[i] = i < k ? b[i] + fmax(tstar, 0.0) + widen * SF_RELAX_TOL * scale : b[i];
-      found = sf_qp(q, qinv, uref, nrows, a, relaxed, u) ||
-              sf_qp_enum(q, qinv, uref, nrows, a, relaxed, u);
+      int again = sf_qp(q, chol, uref, nrows, a, relaxed, u, &certified, steps);
+      if (again < 0) return SF_ERR_SOLVER;
+      found = again == 1;
     }
     if (!found) memcpy(u, uvert, sizeof(double) * SF_M);
     if (tstar > SF_INFEASIBLE_TOL * scale) {
@@ -455,24 +574,25 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
   return status;
 }
 
-/* One problem in the caller's buffers: ctx = {x, O, u_ref, u, slack, phi, active, bad}
- * (every call passes its own, so filters loaded from one library never share state);
- * the first k obstacle slots are in use. */
+/* One problem in the caller's buffers: ctx = {x, O, u_ref, u, slack, phi, active, bad,
+ * steps} (every call passes its own, so filters loaded from one library never share
+ * state); the first k obstacle slots are in use. */
 int sf_call(void** ctx, int k) {
   double mask[SF_K];
   for (int j = 0; j < SF_K; ++j) mask[j] = j < k;
-  return sf_one(ctx[0], ctx[1], mask, ctx[2], ctx[3], ctx[4], ctx[5], ctx[6], ctx[7]);
+  return sf_one(ctx[0], ctx[1], mask, ctx[2], ctx[3], ctx[4], ctx[5], ctx[6], ctx[7], ctx[8]);
 }
 
 /* n problems, arrays stacked row by row; returns the first error's problem index or -1
  * (SF_FAR is not an error: the caller solves those problems exactly). */
 int sf_batch(int n, const double* x, const double* o, const double* mask, const double* uref,
              double* u, double* slack, double* phi, unsigned char* active, int* status,
-             int* bad) {
+             int* bad, int* steps) {
   int first_error = -1;
   for (int i = 0; i < n; ++i) {
     status[i] = sf_one(x + i * SF_N, o + i * SF_K * SF_NO, mask + i * SF_K, uref + i * SF_M,
-                       u + i * SF_M, slack + i, phi + i * SF_K, active + i * SF_K, bad + i);
+                       u + i * SF_M, slack + i, phi + i * SF_K, active + i * SF_K, bad + i,
+                       steps + i);
     if (status[i] < 0 && status[i] != SF_FAR && first_error < 0) first_error = i;
   }
   return first_error;

@@ -1,0 +1,134 @@
+/* The single call as a CPython extension function, appended to sf_filter.c when Python's
+ * and NumPy's headers are there (safefilter/codegen.py): it reads the three arrays
+ * through the buffer protocol, runs sf_one with the GIL released and builds the
+ * FilterResult itself, so a call costs one C call instead of ctypes and a dozen Python
+ * steps. It takes only the common case (C-contiguous float64 arrays of the compiled
+ * shapes) and an answer without error; everything else returns None and the Python
+ * side does it the long way (checks, messages, the exact far-field path).
+ *
+ * The module keeps two references, set once by setup() under the GIL and never changed
+ * after: the FilterResult class and the status names. Every call's numbers live on its
+ * own stack, so any number of threads may call it at once.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#define NPY_NO_DEPRECATED_API NPY_1_7_API_VERSION
+#include <numpy/arrayobject.h>
+#include <time.h>
+
+static PyObject* sf_result_type = NULL;
+static PyObject* sf_names[3] = {NULL, NULL, NULL};
+static PyObject* sf_keys[6] = {NULL, NULL, NULL, NULL, NULL, NULL};
+
+static double sf_now(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+/* A C-contiguous float64 buffer of ndim dimensions, or 0 (no error set). */
+static int sf_view(PyObject* obj, Py_buffer* view, int ndim) {
+  if (!PyObject_CheckBuffer(obj) ||
+      PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) {
+    PyErr_Clear();
+    return 0;
+  }
+  const char* f = view->format;
+  if (view->ndim != ndim || view->itemsize != 8 || f == NULL ||
+      !(strcmp(f, "d") == 0 || strcmp(f, "<d") == 0 || strcmp(f, "=d") == 0)) {
+    PyBuffer_Release(view);
+    return 0;
+  }
+  return 1;
+}
+
+static PyObject* sf_py_setup(PyObject* self, PyObject* args) {
+  PyObject *cls, *a, *b, *c;
+  (void)self;
+  if (!PyArg_ParseTuple(args, "OOOO", &cls, &a, &b, &c)) return NULL;
+  if (sf_result_type == NULL) {
+    const char* keys[6] = {"u", "status", "slack", "phi", "active", "solve_time"};
+    for (int i = 0; i < 6; ++i) sf_keys[i] = PyUnicode_InternFromString(keys[i]);
+    Py_INCREF(cls); Py_INCREF(a); Py_INCREF(b); Py_INCREF(c);
+    sf_names[0] = a; sf_names[1] = b; sf_names[2] = c;
+    sf_result_type = cls;
+  }
+  Py_RETURN_NONE;
+}
+
+static PyObject* sf_py_solve(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
+  double start = sf_now();
+  (void)self;
+  if (nargs != 3 || sf_result_type == NULL) Py_RETURN_NONE;
+  Py_buffer vx, vo, vu;
+  if (!sf_view(args[0], &vx, 1)) Py_RETURN_NONE;
+  if (!sf_view(args[1], &vo, 2)) { PyBuffer_Release(&vx); Py_RETURN_NONE; }
+  if (!sf_view(args[2], &vu, 1)) {
+    PyBuffer_Release(&vx); PyBuffer_Release(&vo);
+    Py_RETURN_NONE;
+  }
+  Py_ssize_t k = vo.shape[0];
+  int ok = vx.shape[0] == SF_N && vu.shape[0] == SF_M && vo.shape[1] == SF_NO && k <= SF_K;
+  double x[SF_N], o[SF_K * SF_NO], mask[SF_K], uref[SF_M];
+  if (ok) {
+    memcpy(x, vx.buf, sizeof x);
+    memcpy(o, vo.buf, sizeof(double) * (size_t)(k * SF_NO));
+    memcpy(uref, vu.buf, sizeof uref);
+  }
+  PyBuffer_Release(&vx); PyBuffer_Release(&vo); PyBuffer_Release(&vu);
+  if (!ok) Py_RETURN_NONE;
+  for (Py_ssize_t j = 0; j < SF_K; ++j) mask[j] = j < k;
+  for (Py_ssize_t j = k * SF_NO; j < SF_K * SF_NO; ++j) o[j] = 0.0;
+  double u[SF_M], slack, phi[SF_K];
+  unsigned char active[SF_K];
+  int bad, steps, code;
+  Py_BEGIN_ALLOW_THREADS
+  code = sf_one(x, o, mask, uref, u, &slack, phi, active, &bad, &steps);
+  Py_END_ALLOW_THREADS
+  if (code < 0) Py_RETURN_NONE; /* an error or the far field: the long way */
+  npy_intp dm = SF_M, dk = k;
+  PyObject* pu = PyArray_SimpleNew(1, &dm, NPY_DOUBLE);
+  PyObject* pphi = PyArray_SimpleNew(1, &dk, NPY_DOUBLE);
+  PyObject* pact = PyArray_SimpleNew(1, &dk, NPY_BOOL);
+  PyObject* res = NULL;
+  PyObject* dict = NULL;
+  PyObject *pslack = NULL, *ptime = NULL;
+  if (pu == NULL || pphi == NULL || pact == NULL) goto done;
+  memcpy(PyArray_DATA((PyArrayObject*)pu), u, sizeof u);
+  memcpy(PyArray_DATA((PyArrayObject*)pphi), phi, sizeof(double) * (size_t)k);
+  memcpy(PyArray_DATA((PyArrayObject*)pact), active, (size_t)k);
+  PyArray_CLEARFLAGS((PyArrayObject*)pu, NPY_ARRAY_WRITEABLE);
+  PyArray_CLEARFLAGS((PyArrayObject*)pphi, NPY_ARRAY_WRITEABLE);
+  PyArray_CLEARFLAGS((PyArrayObject*)pact, NPY_ARRAY_WRITEABLE);
+  PyTypeObject* type = (PyTypeObject*)sf_result_type;
+  res = type->tp_alloc(type, 0);
+  if (res == NULL) goto done;
+  dict = PyObject_GenericGetDict(res, NULL);
+  pslack = PyFloat_FromDouble(slack);
+  if (dict == NULL || pslack == NULL) { Py_CLEAR(res); goto done; }
+  ptime = PyFloat_FromDouble(sf_now() - start);
+  PyObject* vals[6] = {pu, sf_names[code], pslack, pphi, pact, ptime};
+  for (int i = 0; i < 6; ++i)
+    if (vals[i] == NULL || PyDict_SetItem(dict, sf_keys[i], vals[i]) != 0) {
+      Py_CLEAR(res);
+      break;
+    }
+done:
+  Py_XDECREF(pu); Py_XDECREF(pphi); Py_XDECREF(pact);
+  Py_XDECREF(pslack); Py_XDECREF(ptime); Py_XDECREF(dict);
+  return res;
+}
+
+static PyMethodDef sf_methods[] = {
+    {"setup", sf_py_setup, METH_VARARGS, "setup(FilterResult, *status_names)"},
+    {"solve", (PyCFunction)(void (*)(void))sf_py_solve, METH_FASTCALL,
+     "solve(x, obstacles, u_ref) -> FilterResult, or None to take the long way"},
+    {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef sf_module = {PyModuleDef_HEAD_INIT, SF_MODULE_NAME, NULL, -1,
+                                       sf_methods, NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC SF_PYINIT(void) {
+  import_array();
+  return PyModule_Create(&sf_module);
+}
