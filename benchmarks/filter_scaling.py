@@ -1,11 +1,17 @@
-"""Per-call cost of the exact filter as controls and obstacles grow, next to HiGHS and qpOASES.
+"""Per-call cost of the exact filter as controls and obstacles grow, next to the solver it
+replaced, HiGHS and qpOASES.
 
 Scenes: a CBF filter (every obstacle constrained) on the distance index of an
 m-dimensional double integrator (m controls, |u_i| <= 0.04, |v + u| <= 0.02), with K
 obstacles placed around the robot so that most rows are active and a share of the
 scenes have no safe control. Per cell (m, K), over the same scenes:
 
-- safefilter compiled: ``CBF(...).compile(max_obstacles=K)``, one call per scene;
+- safefilter compiled: ``CBF(...).compile(max_obstacles=K)``, one call per scene (the
+  CPython entry point; the polynomial Goldfarb-Idnani QP and active-set LP);
+- enumerating (before): the same generated problem with the C driver of commit
+  ``BASELINE`` (vertex and active-set enumeration), read from git, built with the same
+  flags and called through ctypes with a minimal Python step (copy in, call, copy u out:
+  less than the old ``CompiledFilter`` did); without git history the column is skipped;
 - HiGHS: the phase-one LP ``min t s.t. S u - t <= s, H u <= h`` by
   ``scipy.optimize.linprog(method="highs")`` on the filter's own rows, one call per scene
   (the time includes scipy's Python layer, as a user would call it);
@@ -13,13 +19,13 @@ scenes have no safe control. Per cell (m, K), over the same scenes:
   per scene (dense, Python API; the infeasible scenes are skipped, qpOASES has no
   phase one).
 
-Each cell runs in a child process with a wall-clock limit, because today's solver
-enumerates vertices and active sets and a single call can take seconds: a cell that
-runs out of time says how many scenes it finished and its slowest call so far is a
-lower bound. Reported: median, p99 and max microseconds per call, and the share of
-infeasible scenes.
+The two compiled solvers run in child processes with a wall-clock limit, because the
+enumerating one can take seconds per call: a cell that runs out of time says how many
+scenes it finished and its slowest call so far is a lower bound. Reported: median, p99
+and max microseconds per call, the share of infeasible scenes, the most solver steps of
+the new solver, and the ratio of the medians.
 
-Run: python benchmarks/filter_scaling.py [--scenes 2000] [--limit 60] [--quick]
+Run: python benchmarks/filter_scaling.py [--scenes 2000] [--limit 30] [--quick]
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ import multiprocessing as mp
 import os
 import sys
 import time
+from importlib import resources
 
 import numpy as np
 
@@ -60,34 +67,94 @@ def build(m: int, k: int):  # type: ignore[no-untyped-def]
     return filt, filt.compile(max_obstacles=k)
 
 
-def _cell(m: int, k: int, n: int, queue) -> None:  # type: ignore[no-untyped-def]
-    """Time the compiled filter on the cell's scenes, reporting as it goes."""
-    _, fast = build(m, k)
-    times, infeasible = [], 0
+BASELINE = "be1cb2a"
+"""The last commit with the enumerating solvers (their C driver is read from it)."""
+
+
+def _baseline_driver() -> str | None:
+    """The enumerating C driver of :data:`BASELINE`, from git; None without the history."""
+    import subprocess
+
+    try:
+        return subprocess.run(
+            ["git", "show", f"{BASELINE}:safefilter/csrc/sf_filter.c"],
+            capture_output=True, text=True, check=True,
+            cwd=os.path.dirname(os.path.abspath(__file__)),
+        ).stdout  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def baseline_available() -> bool:
+    """Whether the enumerating solver can be built here (git and the history)."""
+    return _baseline_driver() is not None
+
+
+def baseline_source(filt, slots: int) -> str | None:  # type: ignore[no-untyped-def]
+    """The generated C of ``filt`` with the enumerating driver of :data:`BASELINE`."""
+    from safefilter.codegen import generate
+
+    old = _baseline_driver()
+    if old is None:
+        return None
+    source = generate(filt, slots)[0]
+    driver = resources.files("safefilter").joinpath("csrc/sf_filter.c").read_text()
+    return source[: source.index(driver)] + old  # the same defines and CasADi code
+
+
+def _cell(m: int, k: int, n: int, queue, solver: str) -> None:  # type: ignore[no-untyped-def]
+    """Time one solver on the cell's scenes, reporting as it goes."""
+    filt, fast = build(m, k)
+    call, steps = fast, None
+    if solver == "old":
+        import ctypes
+
+        from safefilter.cache import build_library
+        from safefilter.codegen import FILTER_CFLAGS
+
+        source = baseline_source(filt, k)
+        if source is None:
+            return
+        lib = ctypes.CDLL(str(build_library(source, None, FILTER_CFLAGS)[0]))
+        bufs = [np.zeros(2 * m), np.zeros((k, 2 * m)), np.zeros(m), np.zeros(m),
+                np.zeros(1), np.zeros(k), np.zeros(k, np.bool_), np.zeros(1, np.int32)]  # fmt: skip
+        ctx = (ctypes.c_void_p * 8)(*(a.ctypes.data for a in bufs))
+        lib.sf_call.argtypes = [ctypes.c_void_p, ctypes.c_int]
+
+        def call(x, obs, u_ref):  # type: ignore[no-untyped-def]
+            bufs[0][:], bufs[2][:] = x, u_ref
+            bufs[1][: len(obs)] = obs
+            code = lib.sf_call(ctx, len(obs))
+            return code, bufs[3].copy()
+
     cell = scenes(m, k, n)
+    if solver == "new":  # the solver steps, from one batch call on the same scenes
+        xs, os_, us = (np.array([s[i] for s in cell]) for i in range(3))
+        steps = int(fast.batch(xs, os_, np.ones((n, k)), us).steps.max())
+    times, infeasible = [], 0
     last = cell[-1][0]
     for x, obs, u_ref in cell:
         t = time.perf_counter_ns()
-        res = fast(x, obs, u_ref)
+        res = call(x, obs, u_ref)
         times.append((time.perf_counter_ns() - t) / 1e3)
-        infeasible += res.status == "infeasible"
+        infeasible += (res[0] == 2) if solver == "old" else (res.status == "infeasible")
         if len(times) == 50 or x is last:
-            queue.put((times, infeasible))
+            queue.put((times, infeasible, steps))
             times, infeasible = [], 0
 
 
-def time_cell(m: int, k: int, n: int, limit: float) -> dict[str, float]:
-    """The compiled filter on (m, k), in a child process stopped after ``limit`` seconds."""
+def time_cell(m: int, k: int, n: int, limit: float, solver: str = "new") -> dict[str, float]:
+    """One compiled solver on (m, k), in a child process stopped after ``limit`` seconds."""
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
-    proc = ctx.Process(target=_cell, args=(m, k, n, queue), daemon=True)
+    proc = ctx.Process(target=_cell, args=(m, k, n, queue, solver), daemon=True)
     proc.start()
     times: list[float] = []
-    infeasible = 0
+    infeasible, steps = 0, None
     deadline = time.monotonic() + limit
     while time.monotonic() < deadline and (proc.is_alive() or not queue.empty()):
         try:
-            chunk, inf = queue.get(timeout=0.5)
+            chunk, inf, steps = queue.get(timeout=0.5)
         except Exception:  # queue.Empty: nothing yet
             continue
         times += chunk
@@ -106,6 +173,7 @@ def time_cell(m: int, k: int, n: int, limit: float) -> dict[str, float]:
         "p99": float(np.percentile(t, 99)),
         "max": float(np.max(t)),
         "infeasible": infeasible / max(len(times), 1),
+        "steps": steps,
     }
 
 
@@ -166,28 +234,36 @@ def reference_times(m: int, k: int, n: int) -> dict[str, float]:
     }
 
 
-def main(n: int = 2000, limit: float = 60.0, quick: bool = False) -> list[dict]:
+def main(n: int = 2000, limit: float = 30.0, quick: bool = False) -> list[dict]:
     controls, obstacles = ((2, 3), (4, 8)) if quick else (CONTROLS, OBSTACLES)
     rows = []
     print(
         f"CBF, every obstacle constrained; {n} scenes per cell, at most {limit:.0f} s per "
-        "cell for the compiled filter; microseconds per call\n"
+        "cell and solver; microseconds per call\n"
     )
     print(
-        "| controls | K | scenes | infeasible | median | p99 | max | HiGHS median | "
-        "qpOASES median |"
+        "| controls | K | infeasible | median | p99 | max | most steps | enumerating "
+        "(before): median | max | speed-up (median) | HiGHS median | qpOASES median |"
     )
-    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for m in controls:
         for k in obstacles:
-            cell = time_cell(m, k, n, limit)
+            new = time_cell(m, k, n, limit, "new")
+            old = time_cell(m, k, n, limit, "old")
             ref = reference_times(m, k, min(n, 300))
-            rows.append({"controls": m, "K": k, **cell, **ref})
-            done = f"{cell['done']}" + ("" if cell["finished"] else " (time limit)")
-            bound = "" if cell["finished"] else ">= "
+            rows.append({"controls": m, "K": k, **new, **ref,
+                         "old": old})  # fmt: skip
+            before = "| n/a | n/a | n/a"
+            if old["done"]:
+                partial = "" if old["finished"] else f" ({old['done']} scenes in {limit:.0f} s)"
+                bound = "" if old["finished"] else ">= "
+                before = (
+                    f"| {old['median']:.1f}{partial} | {bound}{old['max']:.0f} "
+                    f"| {old['median'] / new['median']:.0f}x"
+                )
             print(
-                f"| {m} | {k} | {done} | {100 * cell['infeasible']:.0f}% | "
-                f"{cell['median']:.1f} | {cell['p99']:.1f} | {bound}{cell['max']:.0f} | "
+                f"| {m} | {k} | {100 * new['infeasible']:.0f}% | {new['median']:.1f} | "
+                f"{new['p99']:.1f} | {new['max']:.0f} | {new['steps']} {before} | "
                 f"{ref['highs']:.0f} | {ref['qpoases']:.0f} |",
                 flush=True,
             )
@@ -197,7 +273,7 @@ def main(n: int = 2000, limit: float = 60.0, quick: bool = False) -> list[dict]:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenes", type=int, default=2000, help="scenes per cell (2000)")
-    parser.add_argument("--limit", type=float, default=60.0, help="seconds per cell (60)")
+    parser.add_argument("--limit", type=float, default=30.0, help="seconds per cell, solver (30)")
     parser.add_argument("--quick", action="store_true", help="2-3 controls, K 4-8")
     args = parser.parse_args()
     main(args.scenes, args.limit, args.quick)

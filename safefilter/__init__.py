@@ -8,6 +8,7 @@ decreasing, reporting exactly when no such control exists.
 from .codegen import CompiledFilter
 from .errors import (
     CodegenError,
+    CompileFailedError,
     CompilerNotFoundError,
     ConfigurationError,
     EmptyControlSetError,
@@ -32,6 +33,7 @@ __version__ = "0.1.0"
 __all__ = [
     "CBF",
     "CodegenError",
+    "CompileFailedError",
     "CompilerNotFoundError",
     "CompiledFilter",
     "SSA",

@@ -27,7 +27,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from .errors import CodegenError, CompilerNotFoundError
+from .errors import CodegenError, CompileFailedError, CompilerNotFoundError
 
 log = logging.getLogger("safefilter.cache")
 
@@ -188,7 +188,7 @@ def build_library(
                 [cc, *flags, "-o", str(out), str(src), "-lm"], capture_output=True, text=True
             )
             if proc.returncode != 0:
-                raise CodegenError(
+                raise CompileFailedError(
                     f"the C compiler {cc!r} failed on the generated code:\n"
                     f"{proc.stderr[-2000:]}\nPlease report this; meanwhile use the uncompiled "
                     "filter (or the NumPy world)."

@@ -38,7 +38,7 @@ from .cache import CFLAGS, build_library, default_cache_dir, find_compiler, open
 from .cache import fingerprint as build_fingerprint
 from .errors import (
     CodegenError,
-    CompilerNotFoundError,
+    CompileFailedError,
     EmptyControlSetError,
     InputShapeError,
     NonFiniteInputError,
@@ -57,6 +57,9 @@ CASADI_VERSION = ca.CasadiMeta.version()
 MAX_SLOTS = 1024
 """The most obstacle slots a compiled filter may have (its per-call scratch is on the stack:
 about 0.2 MB at 1024 slots and 6 controls)."""
+FILTER_CFLAGS = (*CFLAGS, "-funroll-loops")
+"""The filter's flags: the cache's, with the solvers' short loops over the controls
+unrolled (8-20% faster at 64 obstacles, ``benchmarks/filter_scaling.py``)."""
 SF_FAR = -5
 """The C code's request to solve a u_ref far outside the box with the exact method."""
 __all__ = ["CFLAGS", "build_library", "default_cache_dir", "find_compiler"]
@@ -425,17 +428,25 @@ def compile_filter(
     _check_compilable(filt)
     source, fp = generate(filt, max_obstacles)
     cache = None if cache_dir is None else Path(cache_dir)
+    path, hit, extension = build_filter_library(source, cache)
+    return CompiledFilter(filt, max_obstacles, path, hit, fp, cache, extension=extension)
+
+
+def build_filter_library(source: str, cache_dir: Path | None = None) -> tuple[Path, bool, bool]:
+    """Build (or find in the cache) a filter's library as ``compile`` does: a CPython
+    extension too where :func:`extension_flags` allows, else for ctypes alone.
+
+    Returns ``(path, cache_hit, is_extension)``.
+    """
     flags = extension_flags()
     if flags:
         try:
-            path, hit = build_library(source, cache, CFLAGS + flags)
-            return CompiledFilter(filt, max_obstacles, path, hit, fp, cache, extension=True)
-        except CompilerNotFoundError:
-            raise
-        except CodegenError as exc:  # e.g. headers that do not compile: ctypes alone
+            path, hit = build_library(source, cache_dir, FILTER_CFLAGS + flags)
+            return path, hit, True
+        except CompileFailedError as exc:  # e.g. headers that do not compile: ctypes alone
             log.warning("building the CPython call failed; using ctypes: %s", exc)
-    path, hit = build_library(source, cache)
-    return CompiledFilter(filt, max_obstacles, path, hit, fp, cache)
+    path, hit = build_library(source, cache_dir, FILTER_CFLAGS)
+    return path, hit, False
 
 
 def extension_flags() -> tuple[str, ...]:

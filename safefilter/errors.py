@@ -51,6 +51,10 @@ class CodegenError(SafeFilterError, RuntimeError):
     """A filter could not be generated, compiled or loaded as C."""
 
 
+class CompileFailedError(CodegenError):
+    """The C compiler ran but rejected the generated code."""
+
+
 class CompilerNotFoundError(CodegenError):
     """No C compiler was found; the uncompiled filter (or the NumPy world) still works."""
 

@@ -9,8 +9,12 @@ explodes with the rows: 4 controls and 32 obstacles are 0.3 million, 6 controls 
 obstacles 1.3 billion. The active-set method here walks from a feasible point to the
 optimum along edges, adding one blocking row at a time and dropping one row with a
 negative multiplier at a vertex (Bland's rule, the lowest index, so it cannot cycle);
-each step costs O(n d + d^3) for n rows in d = m + 1 unknowns, and in practice the walk
-takes a few times d steps, at most ``max_steps``.
+each step costs O(n d + d^3) for n rows in d = m + 1 unknowns. Worst case: the walk is
+finite (Bland's rule visits no vertex twice) and is cut off at ``max_steps``, by default
+``20 (n + d) + 50``, with a :class:`~safefilter.errors.SolverError`; in practice it takes
+about d to 3 d steps (at most 24 steps, LP and QP together, over 2,000 random scenes at 4
+controls and 64 obstacles), so the cost grows linearly in the rows. ``csrc/sf_filter.c``
+runs the same steps in C.
 
 Its answer is reported only with a certificate that checks: the point is feasible, the
 rows it is tight on carry multipliers ``lam >= 0`` with ``sum lam_i a_i = -c``
@@ -35,6 +39,9 @@ CERT_TOL = 1e-9
 """Relative tolerance of the optimality certificate (feasibility, stationarity, gap)."""
 STEP_TOL = 1e-12
 """Ratios and multipliers within this (relative) of zero count as zero."""
+UNIQUE_TOL = 1e-9
+"""A multiplier above this share of their sum counts as strictly positive (for
+:attr:`LPResult.unique`)."""
 
 
 @dataclass(frozen=True)
@@ -46,6 +53,15 @@ class LPResult:
     active: list[int]
     lam: NDArray[np.float64]
     steps: int
+
+    @property
+    def unique(self) -> bool:
+        """True when ``z`` is the only optimum: ``d`` independent tight rows, every
+        multiplier above :data:`UNIQUE_TOL` of their sum (then every feasible direction
+        from ``z`` raises the objective)."""
+        d = self.z.size
+        lam = self.lam
+        return len(self.active) == d and bool(lam.min() > UNIQUE_TOL * (1.0 + lam.sum()))
 
 
 def active_set_lp(

@@ -15,7 +15,8 @@ program::
 
 is solved by the primal active-set method of :mod:`safefilter.lp`, its optimality
 certificate checked, and the least-violating control is the point of
-``{S u <= s + t*, H u <= h}`` closest to ``u_ref`` (the same QP again). Both methods are
+``{S u <= s + t*, H u <= h}`` closest to ``u_ref``: the LP's vertex where its
+multipliers show it is the only point of that set, else the same QP again. Both methods are
 polynomial: the cost grows linearly in the rows for a fixed number of controls (worst
 cases in their modules). A certificate that does not check raises
 :class:`~safefilter.errors.SolverError`; nothing is reported without one, and safety
@@ -181,11 +182,14 @@ def min_violation(c: Constraints) -> tuple[float, NDArray[np.float64]]:
         EmptyControlSetError: the hard rows alone admit no control (Farkas-certified).
         SolverError: a certificate does not check.
     """
-    return min_violation_steps(c)[:2]  # type: ignore[return-value]
+    t_star, u_star, _, _ = min_violation_steps(c)
+    return t_star, u_star
 
 
-def min_violation_steps(c: Constraints) -> tuple[float, NDArray[np.float64], int]:
-    """:func:`min_violation` and the solver steps it took (Goldfarb-Idnani's and the LP's)."""
+def min_violation_steps(c: Constraints) -> tuple[float, NDArray[np.float64], bool, int]:
+    """:func:`min_violation`, whether ``u*`` is the only control attaining ``t*``
+    (:attr:`safefilter.lp.LPResult.unique`), and the solver steps taken (Goldfarb-Idnani's
+    and the LP's)."""
     from .lp import active_set_lp
 
     m = c.hard_A.shape[1]
@@ -217,7 +221,7 @@ def min_violation_steps(c: Constraints) -> tuple[float, NDArray[np.float64], int
     t0 += 1e-12 * (1.0 + abs(t0))  # strictly inside the safety rows' slack
     objective = np.r_[np.zeros(m), 1.0]
     res = active_set_lp(rows_n, rhs_n, objective, np.r_[u0, t0])
-    return float(res.z[-1]), res.z[:m], start.steps + res.steps
+    return float(res.z[-1]), res.z[:m], res.unique, start.steps + res.steps
 
 
 def is_far(
@@ -253,11 +257,13 @@ def project(q: NDArray[np.float64], u_ref: NDArray[np.float64], c: Constraints) 
         return Projection(_into_box(first.u, c), "projected", 0.0, steps)
     if c.safety_b.size == 0:  # the control set's own rows are inconsistent
         raise _empty(c)
-    t_star, u_vertex, lp_steps = min_violation_steps(c)
+    t_star, u_vertex, unique, lp_steps = min_violation_steps(c)
     steps += lp_steps
     scale = _row_scale(c, t_star)
     u = None
-    for widen in (1.0, 1e2, 1e4):  # the relaxed rows are tight at t*: allow round-off
+    if unique and t_star >= 0.0:  # u* is the only control in the relaxed set: the answer
+        u = u_vertex
+    for widen in (1.0, 1e2, 1e4) if u is None else ():  # rows tight at t*: allow round-off
         relaxed = np.concatenate(
             [c.safety_b + max(t_star, 0.0) + widen * RELAX_TOL * scale, c.hard_b]
         )

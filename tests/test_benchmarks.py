@@ -57,5 +57,6 @@ def test_filter_scaling_runs(capsys):
     rows = filter_scaling.main(n=30, limit=60.0, quick=True)
     assert [(r["controls"], r["K"]) for r in rows] == [(2, 4), (2, 8), (3, 4), (3, 8)]
     assert all(r["finished"] and r["done"] == 30 and r["median"] > 0 for r in rows)
-    assert all(r["highs"] > 0 for r in rows)
-    assert "| controls | K | scenes |" in capsys.readouterr().out
+    assert all(r["highs"] > 0 and r["steps"] > 0 for r in rows)
+    assert all(r["old"]["done"] > 0 for r in rows) or not filter_scaling.baseline_available()
+    assert "| controls | K | infeasible | median |" in capsys.readouterr().out

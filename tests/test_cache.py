@@ -17,7 +17,7 @@ import envs  # noqa: F401  (registers the environment)
 import safefilter.cache as cache_mod
 from safefilter import SSA, CodegenError
 from safefilter.cache import build_library, default_cache_dir
-from safefilter.codegen import generate
+from safefilter.codegen import build_filter_library, generate
 
 pytestmark = pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
 
@@ -33,8 +33,8 @@ def plant(source_lib: Path, target_lib: Path) -> None:
 
 
 def test_planted_library_for_other_slots_is_refused(paper_index, tmp_path):
-    two, _ = build_library(generate(SSA(paper_index), 2)[0], tmp_path / "a")
-    eight, _ = build_library(generate(SSA(paper_index), 8)[0], tmp_path / "b")
+    two, _, _ = build_filter_library(generate(SSA(paper_index), 2)[0], tmp_path / "a")
+    eight, _, _ = build_filter_library(generate(SSA(paper_index), 8)[0], tmp_path / "b")
     plant(two, eight)
     with pytest.raises(CodegenError, match=r"reports the build .*K=2.*not the one asked.*K=8"):
         SSA(paper_index).compile(8, cache_dir=tmp_path / "b")
@@ -43,7 +43,7 @@ def test_planted_library_for_other_slots_is_refused(paper_index, tmp_path):
 
 
 def test_non_library_with_matching_checksum_is_a_codegen_error(paper_index, tmp_path):
-    lib, _ = build_library(generate(SSA(paper_index), 3)[0], tmp_path)
+    lib, _, _ = build_filter_library(generate(SSA(paper_index), 3)[0], tmp_path)
     junk = tmp_path / "junk"
     junk.write_bytes(b"#!/bin/sh\necho not a library\n")
     plant(junk, lib)
@@ -84,7 +84,7 @@ def test_entry_owned_by_someone_else_is_refused(paper_index, tmp_path, monkeypat
 
 
 def test_symlinked_entry_is_refused(paper_index, tmp_path):
-    lib, _ = build_library(generate(SSA(paper_index), 2)[0], tmp_path)
+    lib, _, _ = build_filter_library(generate(SSA(paper_index), 2)[0], tmp_path)
     real = tmp_path / "elsewhere.so"
     os.replace(lib, real)
     lib.symlink_to(real)

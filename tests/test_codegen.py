@@ -12,6 +12,7 @@ from safefilter import (
     SSA,
     AdaptedSSA,
     CodegenError,
+    FilterResult,
     InputShapeError,
     LinearCBF,
     NonFiniteInputError,
@@ -160,3 +161,42 @@ def test_two_compiled_copies_do_not_share_buffers(paper_index, cache):
     rb = b(x, far, [0.0, 0.005])
     assert ra.status == "projected" and rb.status == "passthrough"
     assert a(x, near, [0.0, 0.005]).u.tolist() == ra.u.tolist()
+
+
+def test_cpython_call_and_ctypes_call_agree(paper_index, tmp_path, monkeypatch):
+    """The fast entry point (a CPython extension in the same library) and the ctypes path
+    give identical results; without the extension (no headers) ctypes alone serves."""
+    from safefilter.codegen import extension_flags
+
+    fast = SSA(paper_index).compile(6, cache_dir=tmp_path)
+    assert (fast._solve is not None) == bool(extension_flags())
+    monkeypatch.setenv("SAFEFILTER_NO_EXTENSION", "1")
+    plain = SSA(paper_index).compile(6, cache_dir=tmp_path)
+    assert plain._solve is None and plain.library_path != fast.library_path
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        x = np.r_[rng.uniform(-0.5, 0.5, 2), rng.uniform(-0.02, 0.02, 2)]
+        k = int(rng.integers(0, 7))
+        obs = np.c_[x[:2] + rng.uniform(-0.15, 0.15, (k, 2)), rng.uniform(-0.01, 0.01, (k, 2))]
+        u_ref = rng.uniform(-0.04, 0.04, 2)
+        a, b = fast(x, obs, u_ref), plain(x, obs, u_ref)
+        np.testing.assert_array_equal(a.u, b.u)
+        np.testing.assert_array_equal(a.phi, b.phi)
+        np.testing.assert_array_equal(a.active, b.active)
+        assert (a.status, a.slack) == (b.status, b.slack)
+        assert not (a.u.flags.writeable or a.phi.flags.writeable or a.active.flags.writeable)
+        assert isinstance(a, FilterResult) and a.solve_time > 0
+    # what the fast path does not take goes the long way, with the same answer
+    x, obs, u_ref = np.zeros(4), np.array([[0.1, 0.0, 0.0, 0.0]]), np.array([0.04, 0.0])
+    want = plain(x, obs, u_ref)
+    other_forms = [
+        (list(x), obs, u_ref),
+        (x, obs.astype(np.float32), u_ref),
+        (x, np.r_[obs, obs][::2], u_ref),  # not contiguous
+        (x, obs, np.array([0.04, 0.0, 0.0])[:2]),
+    ]
+    for args in other_forms:
+        got = fast(*args)
+        assert got.status == want.status and got.u[0] == pytest.approx(want.u[0])
+    with pytest.raises(NonFiniteInputError):
+        fast(np.r_[np.nan, x[1:]], obs, u_ref)

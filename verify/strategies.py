@@ -128,3 +128,31 @@ def safe_starts(
     phi = np.array([float(phi_fn(x, o)) for o in obs])
     assume(np.all(phi <= 0.0))
     return x, obs
+
+
+@st.composite
+def crowds(
+    draw: st.DrawFn, dim: int, max_obstacles: int = 64, u_max: float = 0.04
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A ``dim``-dimensional double integrator among up to ``max_obstacles`` obstacles
+    0.1 to 0.3 away, and a reference control in the box ``|u| <= u_max``.
+
+    For the solvers' laws at sizes beyond the paper's. Shrinking moves every obstacle
+    onto one ray at one distance, so the degenerate scenes (duplicated obstacles, and
+    so duplicated or parallel rows) are among those drawn.
+    """
+    from hypothesis.extra.numpy import arrays
+
+    k = draw(st.integers(1, max_obstacles))
+    x = np.r_[
+        draw(arrays(np.float64, dim, elements=_floats(-0.5, 0.5))),
+        draw(arrays(np.float64, dim, elements=_floats(-V_MAX, V_MAX))),
+    ]
+    ray = draw(arrays(np.float64, (k, dim), elements=_floats(-1.0, 1.0)))
+    norm = np.linalg.norm(ray, axis=1, keepdims=True)
+    ray = np.where(norm > 1e-3, ray / np.maximum(norm, 1e-3), np.eye(dim)[0])
+    dist = draw(arrays(np.float64, (k, 1), elements=_floats(0.1, 0.3)))
+    vel = draw(arrays(np.float64, (k, dim), elements=_floats(-0.015, 0.015)))
+    obs = np.c_[x[:dim] + ray * dist, vel]
+    u_ref = draw(arrays(np.float64, dim, elements=_floats(-u_max, u_max)))
+    return x, obs, u_ref

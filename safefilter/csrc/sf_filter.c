@@ -1,4 +1,10 @@
-/* The filter's decision in C: the same algorithm as safefilter/qp.py, step for step.
+/* The filter's decision in C: the same algorithm as safefilter/qp.py, step for step:
+ * Goldfarb-Idnani for the projection (safefilter/gi.py), the primal active-set LP for
+ * phase one (safefilter/lp.py), each answer reported only once its certificate (KKT,
+ * Farkas, LP optimality) checks, SF_ERR_SOLVER otherwise. Linear algebra: the active
+ * rows are orthonormalised by Gram-Schmidt applied twice, extended row by row as the
+ * active set grows (NumPy's Householder QR in Python: the same steps, round-off apart).
+ * Cost: O(rows * m) per step plus O(m^3), and a bounded number of steps.
  *
  * Compiled together with (1) a block of #defines written by safefilter/codegen.py and
  * (2) the CasADi-generated function SF_PROBLEM(x, O, mask) -> (phi, Lf, Lg, lower, A,
@@ -31,6 +37,7 @@
 #define SF_DEPENDENT_TOL 1e-10 /* = safefilter.gi.DEPENDENT_TOL */
 #define SF_CERT_TOL 1e-9      /* = safefilter.lp.CERT_TOL */
 #define SF_STEP_TOL 1e-12     /* = safefilter.lp.STEP_TOL */
+#define SF_UNIQUE_TOL 1e-9    /* = safefilter.lp.UNIQUE_TOL */
 #define SF_ROWS (SF_K + 2 * SF_M + 2 * SF_R)
 #define SF_L (SF_M + 1)
 
@@ -61,8 +68,9 @@ static int sf_normalize(int nrows, const double* a, const double* b, double n[][
       if (b[i] < -SF_FEAS_TOL) return 0;
       continue;
     }
-    for (int j = 0; j < SF_M; ++j) n[*nk][j] = -a[i * SF_M + j] / nrm;
-    rhs[(*nk)++] = -b[i] / nrm;
+    double inv = -1.0 / nrm;
+    for (int j = 0; j < SF_M; ++j) n[*nk][j] = a[i * SF_M + j] * inv;
+    rhs[(*nk)++] = b[i] * inv;
   }
   return 1;
 }
@@ -271,7 +279,8 @@ static int sf_qp(const double* q, const double* chol, const double* uref, int nr
  * s.t. rows z <= rhs (unit norm) from the feasible z; Bland's rule. Returns 1 with z at
  * the optimum once its certificate checks; -1 otherwise (infeasible start, unbounded,
  * out of steps, certificate failed). */
-static int sf_lp(int nr, double rows[][SF_L], const double* rhs, double* z, int* steps) {
+static int sf_lp(int nr, double rows[][SF_L], const double* rhs, double* z, int* unique,
+                 int* steps) {
   const int d = SF_L;
   double c[SF_L] = {0.0};
   c[d - 1] = 1.0;
@@ -308,7 +317,13 @@ static int sf_lp(int nr, double rows[][SF_L], const double* rhs, double* z, int*
         if (lam[j] < -SF_STEP_TOL * (1.0 + lmax) && (drop < 0 || work[j] < work[drop])) drop = j;
       if (drop < 0) { /* the certificate */
         double size = scale, station2 = 0.0, gap = z[d - 1], vmax = -INFINITY, lmin = 0.0;
-        for (int j = 0; j < nw; ++j) size += fabs(lam[j]);
+        double lsum = 0.0, lpos = INFINITY;
+        for (int j = 0; j < nw; ++j) {
+          size += fabs(lam[j]);
+          lsum += lam[j];
+          lpos = fmin(lpos, lam[j]);
+        }
+        *unique = nw == d && lpos > SF_UNIQUE_TOL * (1.0 + lsum); /* lp.py LPResult.unique */
         for (int i = 0; i < nr; ++i) vmax = fmax(vmax, sf_dot(d, rows[i], z) - rhs[i]);
         for (int l = 0; l < d; ++l) {
           double s = c[l];
@@ -339,22 +354,20 @@ static int sf_lp(int nr, double rows[][SF_L], const double* rhs, double* z, int*
     }
     /* the ratio step: the first row that blocks p joins the working set */
     double pn = sqrt(sf_dot(d, p, p)), best = INFINITY, floor = SF_STEP_TOL * pn;
-    double ratio[SF_ROWS];
-    unsigned char in[SF_ROWS];
+    unsigned char in[SF_ROWS], block[SF_ROWS];
     memset(in, 0, (size_t)nr);
     for (int j = 0; j < nw; ++j) in[work[j]] = 1;
     double ap[SF_ROWS];
-    for (int i = 0; i < nr; ++i) {
+    for (int i = 0; i < nr; ++i) { /* best = min room_i / ap_i, one division per new best */
       ap[i] = sf_dot(d, rows[i], p);
-      ratio[i] = INFINITY;
-      if (in[i] || !(ap[i] > floor)) continue;
-      ratio[i] = (room[i] > 0.0 ? room[i] : 0.0) / ap[i];
-      if (ratio[i] < best) best = ratio[i];
+      block[i] = !in[i] && ap[i] > floor;
+      double r = room[i] > 0.0 ? room[i] : 0.0;
+      if (block[i] && r < best * ap[i]) best = r / ap[i];
     }
     if (isinf(best)) { *steps += step; return -1; } /* unbounded */
     double tie = best + SF_STEP_TOL * (1.0 + best);
     for (int i = 0; i < nr && enter < 0; ++i)
-      if (ratio[i] <= tie) enter = i;
+      if (block[i] && (room[i] > 0.0 ? room[i] : 0.0) <= tie * ap[i]) enter = i;
     for (int l = 0; l < d; ++l) z[l] += best * p[l];
     for (int i = 0; i < nr; ++i) room[i] -= best * ap[i];
     work[nw++] = enter;
@@ -364,10 +377,12 @@ static int sf_lp(int nr, double rows[][SF_L], const double* rhs, double* z, int*
 }
 
 /* Phase one: t* = min over u in U of max_i (S_i u - s_i) by sf_lp, from the hard set's
- * point nearest the box centre (sf_qp). Returns 1 with t*, u*; 0 when the hard rows
+ * point nearest the box centre (sf_qp). Returns 1 with t*, u* (*unique: the only control
+ * attaining t*); 0 when the hard rows
  * alone are inconsistent (Farkas-certified); -1 when a certificate fails. */
 static int sf_phase_one(int k, const double* sa, const double* sb, int nh, const double* ha,
-                        const double* hb, double* tstar, double* uvert, int* steps) {
+                        const double* hb, double* tstar, double* uvert, int* unique,
+                        int* steps) {
   double rows[SF_ROWS][SF_L];
   double rhs[SF_ROWS], eye[SF_M * SF_M], centre[SF_M], u0[SF_M], z[SF_L];
   int nr = k + nh, certified;
@@ -387,13 +402,14 @@ static int sf_phase_one(int k, const double* sa, const double* sb, int nh, const
     rhs[i] = i < k ? sb[i] : hb[i - k];
     double nrm = sqrt(sf_dot(SF_L, rows[i], rows[i]));
     if (nrm > 1e-300) {
-      for (int j = 0; j < SF_L; ++j) rows[i][j] /= nrm;
-      rhs[i] /= nrm;
+      double inv = 1.0 / nrm;
+      for (int j = 0; j < SF_L; ++j) rows[i][j] *= inv;
+      rhs[i] *= inv;
     }
   }
   memcpy(z, u0, sizeof(double) * SF_M);
   z[SF_M] = t0;
-  if (sf_lp(nr, rows, rhs, z, steps) < 0) return -1;
+  if (sf_lp(nr, rows, rhs, z, unique, steps) < 0) return -1;
   *tstar = z[SF_M];
   memcpy(uvert, z, sizeof(double) * SF_M);
   return 1;
@@ -452,9 +468,9 @@ static void sf_adapted_metric(const double* s, double* q, double* qinv) {
 #endif
 
 static int sf_finite(int n, const double* v) {
-  for (int i = 0; i < n; ++i)
-    if (!isfinite(v[i])) return 0;
-  return 1;
+  double acc = 0.0; /* inf * 0 and NaN * 0 are NaN: one test for all */
+  for (int i = 0; i < n; ++i) acc += v[i] * 0.0;
+  return acc == 0.0;
 }
 
 /* u_ref farther from the box centre than SF_FAR_FIELD box widths (in some axis). */
@@ -544,7 +560,8 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
   if (rc == 0) {
     double tstar, uvert[SF_M];
     if (k == 0) return certified ? SF_ERR_EMPTY : SF_ERR_SOLVER;
-    int one = sf_phase_one(k, a, b, nh, ha, hb, &tstar, uvert, steps);
+    int unique = 0;
+    int one = sf_phase_one(k, a, b, nh, ha, hb, &tstar, uvert, &unique, steps);
     if (one < 0) return SF_ERR_SOLVER;
     if (one == 0) return SF_ERR_EMPTY;
     double ubig = 0.0, scale = 0.0;
@@ -556,7 +573,8 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
     }
     scale += 1.0 + fabs(tstar);
     double widen = 1.0;
-    int found = 0;
+    int found = unique && tstar >= 0.0; /* u* is the only control in the relaxed set */
+    if (found) memcpy(u, uvert, sizeof(double) * SF_M);
     for (int attempt = 0; attempt < 3 && !found; ++attempt, widen *= 1e2) {
       for (int i = 0; i < nrows; ++i)
         relaxed[i] = i < k ? b[i] + fmax(tstar, 0.0) + widen * SF_RELAX_TOL * scale : b[i];
