@@ -21,9 +21,14 @@ scenes have no safe control. Per cell (m, K), over the same scenes:
 
 The two compiled solvers run in child processes with a wall-clock limit, because the
 enumerating one can take seconds per call: a cell that runs out of time says how many
-scenes it finished and its slowest call so far is a lower bound. Reported: median, p99
-and max microseconds per call, the share of infeasible scenes, the most solver steps of
-the new solver, and the ratio of the medians.
+scenes it finished and its slowest call so far is a lower bound. Each scene is called
+three times by the new solver: median, p99 and max are of the first call (the machine's
+noise included), "best of 3" is the slowest scene's fastest call (the solver's own worst
+case, without the machine's interruptions). Also: the share of infeasible scenes, the
+most solver steps, and the speed-up on the median, the mean and the median of the
+infeasible scenes (where the enumeration was spent). Python's garbage collector is off
+while a cell is timed, as in ``timeit`` (a collection's pause, about 1 ms here, belongs to
+the interpreter, not to the solver).
 
 Run: python benchmarks/filter_scaling.py [--scenes 2000] [--limit 30] [--quick]
 """
@@ -32,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import multiprocessing as mp
 import os
 import sys
@@ -131,16 +137,24 @@ def _cell(m: int, k: int, n: int, queue, solver: str) -> None:  # type: ignore[n
     if solver == "new":  # the solver steps, from one batch call on the same scenes
         xs, os_, us = (np.array([s[i] for s in cell]) for i in range(3))
         steps = int(fast.batch(xs, os_, np.ones((n, k)), us).steps.max())
-    times, infeasible = [], 0
-    last = cell[-1][0]
-    for x, obs, u_ref in cell:
-        t = time.perf_counter_ns()
-        res = call(x, obs, u_ref)
-        times.append((time.perf_counter_ns() - t) / 1e3)
-        infeasible += (res[0] == 2) if solver == "old" else (res.status == "infeasible")
-        if len(times) == 50 or x is last:
-            queue.put((times, infeasible, steps))
-            times, infeasible = [], 0
+    repeats = 3 if solver == "new" else 1
+    for x, obs, u_ref in cell[:20]:  # warm the caches and the stack (not timed)
+        call(x, obs, u_ref)
+    gc.collect()
+    gc.disable()  # as timeit does: a collection's pause is the interpreter's, not the solver's
+    times: list[tuple[float, float, bool]] = []  # (first call, best of repeats, infeasible)
+    sent = time.monotonic()
+    for i, (x, obs, u_ref) in enumerate(cell):
+        runs = []
+        for _ in range(repeats):
+            t = time.perf_counter_ns()
+            res = call(x, obs, u_ref)
+            runs.append((time.perf_counter_ns() - t) / 1e3)
+        infeasible = (res[0] == 2) if solver == "old" else (res.status == "infeasible")
+        times.append((runs[0], min(runs), bool(infeasible)))
+        if time.monotonic() - sent > 1.0 or i == n - 1:  # report about once a second
+            queue.put((times, steps))
+            times, sent = [], time.monotonic()
 
 
 def time_cell(m: int, k: int, n: int, limit: float, solver: str = "new") -> dict[str, float]:
@@ -149,30 +163,34 @@ def time_cell(m: int, k: int, n: int, limit: float, solver: str = "new") -> dict
     queue = ctx.Queue()
     proc = ctx.Process(target=_cell, args=(m, k, n, queue, solver), daemon=True)
     proc.start()
-    times: list[float] = []
-    infeasible, steps = 0, None
+    times: list[tuple[float, float, bool]] = []
+    steps = None
     deadline = time.monotonic() + limit
     while time.monotonic() < deadline and (proc.is_alive() or not queue.empty()):
         try:
-            chunk, inf, steps = queue.get(timeout=0.5)
+            chunk, steps = queue.get(timeout=0.5)
         except Exception:  # queue.Empty: nothing yet
             continue
         times += chunk
-        infeasible += inf
         if len(times) >= n:
             break
     finished = len(times) >= n
     if proc.is_alive():
         proc.kill()
     proc.join()
-    t = np.array(times) if times else np.array([np.nan])
+    first = np.array([t[0] for t in times]) if times else np.array([np.nan])
+    best = np.array([t[1] for t in times]) if times else np.array([np.nan])
+    infeasible = np.array([t[2] for t in times], dtype=bool)
     return {
         "done": len(times),
         "finished": finished,
-        "median": float(np.median(t)),
-        "p99": float(np.percentile(t, 99)),
-        "max": float(np.max(t)),
-        "infeasible": infeasible / max(len(times), 1),
+        "median": float(np.median(first)),
+        "p99": float(np.percentile(first, 99)),
+        "max": float(np.max(first)),
+        "max_best": float(np.max(best)),
+        "mean": float(np.mean(first)),
+        "median_infeasible": float(np.median(first[infeasible])) if infeasible.any() else np.nan,
+        "infeasible": float(infeasible.mean()) if times else 0.0,
         "steps": steps,
     }
 
@@ -242,29 +260,30 @@ def main(n: int = 2000, limit: float = 30.0, quick: bool = False) -> list[dict]:
         "cell and solver; microseconds per call\n"
     )
     print(
-        "| controls | K | infeasible | median | p99 | max | most steps | enumerating "
-        "(before): median | max | speed-up (median) | HiGHS median | qpOASES median |"
+        "| controls | K | infeasible | median | p99 | max | max, best of 3 | most steps | "
+        "enumerating (before): median | mean | max | speed-up: median | mean | median on "
+        "infeasible | HiGHS median | qpOASES median |"
     )
-    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("|" + " ---: |" * 16)
     for m in controls:
         for k in obstacles:
             new = time_cell(m, k, n, limit, "new")
             old = time_cell(m, k, n, limit, "old")
             ref = reference_times(m, k, min(n, 300))
-            rows.append({"controls": m, "K": k, **new, **ref,
-                         "old": old})  # fmt: skip
-            before = "| n/a | n/a | n/a"
+            rows.append({"controls": m, "K": k, **new, **ref, "old": old})
+            before = "| n/a | n/a | n/a | n/a | n/a | n/a"
             if old["done"]:
                 partial = "" if old["finished"] else f" ({old['done']} scenes in {limit:.0f} s)"
                 bound = "" if old["finished"] else ">= "
                 before = (
-                    f"| {old['median']:.1f}{partial} | {bound}{old['max']:.0f} "
-                    f"| {old['median'] / new['median']:.0f}x"
+                    f"| {old['median']:.1f}{partial} | {old['mean']:.0f} | {bound}{old['max']:.0f} "
+                    f"| {old['median'] / new['median']:.0f}x | {old['mean'] / new['mean']:.0f}x "
+                    f"| {old['median_infeasible'] / new['median_infeasible']:.0f}x"
                 )
             print(
                 f"| {m} | {k} | {100 * new['infeasible']:.0f}% | {new['median']:.1f} | "
-                f"{new['p99']:.1f} | {new['max']:.0f} | {new['steps']} {before} | "
-                f"{ref['highs']:.0f} | {ref['qpoases']:.0f} |",
+                f"{new['p99']:.1f} | {new['max']:.0f} | {new['max_best']:.0f} | {new['steps']} "
+                f"{before} | {ref['highs']:.0f} | {ref['qpoases']:.0f} |",
                 flush=True,
             )
     return rows

@@ -57,9 +57,10 @@ CASADI_VERSION = ca.CasadiMeta.version()
 MAX_SLOTS = 1024
 """The most obstacle slots a compiled filter may have (its per-call scratch is on the stack:
 about 0.2 MB at 1024 slots and 6 controls)."""
-FILTER_CFLAGS = (*CFLAGS, "-funroll-loops")
-"""The filter's flags: the cache's, with the solvers' short loops over the controls
-unrolled (8-20% faster at 64 obstacles, ``benchmarks/filter_scaling.py``)."""
+FILTER_CFLAGS = (*CFLAGS, "-O3", "-funroll-loops")
+"""The filter's flags: the cache's, at -O3 with the solvers' short loops over the controls
+unrolled (about 20% faster at 64 obstacles than -O2, ``benchmarks/filter_scaling.py``;
+-std=c99 keeps floating point strict: no contraction, no reassociation)."""
 SF_FAR = -5
 """The C code's request to solve a u_ref far outside the box with the exact method."""
 __all__ = ["CFLAGS", "build_library", "default_cache_dir", "find_compiler"]
