@@ -29,7 +29,6 @@ box widths from the control box's centre is solved in exact rational arithmetic
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -39,8 +38,6 @@ from numpy.typing import NDArray
 from .errors import EmptyControlSetError, SolverError
 from .gi import FEAS_TOL, KKT_TOL, check_farkas, check_kkt, goldfarb_idnani
 from .result import Status
-
-log = logging.getLogger("safefilter.qp")
 
 INFEASIBLE_TOL = 1e-12
 """Phase-one optimum (relative to the rows' size) above which the problem is infeasible."""
@@ -272,9 +269,12 @@ def project(q: NDArray[np.float64], u_ref: NDArray[np.float64], c: Constraints) 
         u = again.u
         if u is not None:
             break
-    if u is None:  # not seen in testing; the vertex attains t* but may not be the closest
-        log.warning("least-violating QP failed at t*=%.3g; using the phase-one vertex", t_star)
-        u = u_vertex
+    if u is None:  # not seen in testing: the vertex attains t*, but is it the closest?
+        raise SolverError(
+            f"the rows relaxed to the phase-one optimum t*={t_star:.17g} (widened by up to "
+            f"{1e4 * RELAX_TOL:g} of their size) were claimed inconsistent, though the "
+            f"phase-one vertex u={u_vertex.tolist()} meets them; please report the problem."
+        )
     u = _into_box(u, c)
     if t_star <= INFEASIBLE_TOL * scale:
         return Projection(u, "projected", 0.0, steps)

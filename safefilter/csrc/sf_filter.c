@@ -582,7 +582,7 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
       if (again < 0) return SF_ERR_SOLVER;
       found = again == 1;
     }
-    if (!found) memcpy(u, uvert, sizeof(double) * SF_M);
+    if (!found) return SF_ERR_SOLVER; /* as qp.py: the vertex may not be the closest */
     if (tstar > SF_INFEASIBLE_TOL * scale) {
       status = SF_INFEASIBLE;
       *slack = tstar;
