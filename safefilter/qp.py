@@ -208,11 +208,7 @@ def min_violation_steps(c: Constraints) -> tuple[float, NDArray[np.float64], boo
     if start.u is None:
         if start.certified:
             raise _empty(c)
-        raise SolverError(
-            "the active-set QP claimed the control set empty but its Farkas vector does not "
-            f"check (hard rows A u <= b with A={c.hard_A.tolist()}, b={c.hard_b.tolist()}); "
-            "please report the problem."
-        )
+        raise _uncertified_empty(c)
     u0 = _into_box(start.u, c)
     t0 = float(np.max(c.safety_A @ u0 - c.safety_b))
     t0 += 1e-12 * (1.0 + abs(t0))  # strictly inside the safety rows' slack
@@ -253,7 +249,9 @@ def project(q: NDArray[np.float64], u_ref: NDArray[np.float64], c: Constraints) 
     if first.u is not None:
         return Projection(_into_box(first.u, c), "projected", 0.0, steps)
     if c.safety_b.size == 0:  # the control set's own rows are inconsistent
-        raise _empty(c)
+        if first.certified:
+            raise _empty(c)
+        raise _uncertified_empty(c)
     t_star, u_vertex, unique, lp_steps = min_violation_steps(c)
     steps += lp_steps
     scale = _row_scale(c, t_star)
@@ -292,6 +290,14 @@ def _empty(c: Constraints) -> EmptyControlSetError:
         f"input constraints (hard rows A u <= b with A={c.hard_A.tolist()}, "
         f"b={c.hard_b.tolist()}); the state is outside what the system allows, e.g. a "
         "velocity beyond v_max + dt * u_max."
+    )
+
+
+def _uncertified_empty(c: Constraints) -> SolverError:
+    return SolverError(
+        "the active-set QP claimed the control set empty but its Farkas vector does not "
+        f"check (hard rows A u <= b with A={c.hard_A.tolist()}, b={c.hard_b.tolist()}); "
+        "please report the problem."
     )
 
 

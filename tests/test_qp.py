@@ -117,3 +117,29 @@ def test_empty_control_set_is_an_error():
     )
     with pytest.raises(EmptyControlSetError, match="input constraints"):
         project(np.eye(2), np.zeros(2), c)
+
+
+def test_goldfarb_idnani_certificates_check_and_refuse():
+    """An inconsistent pair of rows ends with a Farkas vector that checks; a consistent
+    problem with its optimum's KKT multipliers; a tampered certificate fails its check."""
+    from safefilter.gi import GIResult, check_farkas, check_kkt, goldfarb_idnani
+    from safefilter.qp import solve_qp_steps
+
+    box = np.full(2, 0.04)
+    a = np.array([[1.0, 0.0], [-1.0, 0.0], [1, 0], [-1, 0], [0, 1], [0, -1]], dtype=float)
+    b = np.r_[-0.01, -0.01, 0.04, 0.04, 0.04, 0.04]  # u1 <= -0.01 and u1 >= 0.01
+    out = solve_qp_steps(np.eye(2), np.zeros(2), a, b, box)
+    assert out.u is None and out.certified and out.steps >= 2
+    n, rhs = -a, -b
+    res = goldfarb_idnani(np.eye(2), np.zeros(2), n, rhs)
+    assert not res.optimal and res.farkas is not None
+    assert check_farkas(n, rhs, res.farkas, box)
+    assert not check_farkas(n, rhs, np.r_[1.0, 0.0, 0, 0, 0, 0], box)  # one row alone: no proof
+    b_ok = np.r_[0.02, 0.01, 0.04, 0.04, 0.04, 0.04]  # -0.01 <= u1 <= 0.02
+    res = goldfarb_idnani(np.eye(2), np.array([0.03, 0.0]), n, -b_ok)
+    assert res.optimal and np.allclose(res.u, [0.02, 0.0])
+    assert check_kkt(np.eye(2), np.array([0.03, 0.0]), n, -b_ok, res)
+    wrong = GIResult(True, np.array([0.015, 0.0]), res.active, res.lam, None, res.steps)
+    assert not check_kkt(np.eye(2), np.array([0.03, 0.0]), n, -b_ok, wrong)
+    negative = GIResult(True, res.u, res.active, -res.lam, None, res.steps)
+    assert not check_kkt(np.eye(2), np.array([0.03, 0.0]), n, -b_ok, negative)
