@@ -18,6 +18,7 @@
  * box that double rounding in the QP would show.
  */
 #include <math.h>
+#include <stdint.h>
 #include <string.h>
 
 #define SF_PASSTHROUGH 0
@@ -354,20 +355,22 @@ static int sf_lp(int nr, double rows[][SF_L], const double* rhs, double* z, int*
     }
     /* the ratio step: the first row that blocks p joins the working set */
     double pn = sqrt(sf_dot(d, p, p)), best = INFINITY, floor = SF_STEP_TOL * pn;
-    unsigned char in[SF_ROWS], block[SF_ROWS];
+    unsigned char in[SF_ROWS];
+    double ratio[SF_ROWS];
     memset(in, 0, (size_t)nr);
     for (int j = 0; j < nw; ++j) in[work[j]] = 1;
     double ap[SF_ROWS];
-    for (int i = 0; i < nr; ++i) { /* best = min room_i / ap_i, one division per new best */
-      ap[i] = sf_dot(d, rows[i], p);
-      block[i] = !in[i] && ap[i] > floor;
-      double r = room[i] > 0.0 ? room[i] : 0.0;
-      if (block[i] && r < best * ap[i]) best = r / ap[i];
+    for (int i = 0; i < nr; ++i) ap[i] = sf_dot(d, rows[i], p);
+    for (int i = 0; i < nr; ++i) { /* branch-free: which rows block is a coin toss */
+      int blk = !in[i] & (ap[i] > floor);
+      double q = (room[i] > 0.0 ? room[i] : 0.0) / (blk ? ap[i] : 1.0);
+      ratio[i] = blk ? q : INFINITY;
+      best = ratio[i] < best ? ratio[i] : best;
     }
     if (isinf(best)) { *steps += step; return -1; } /* unbounded */
     double tie = best + SF_STEP_TOL * (1.0 + best);
     for (int i = 0; i < nr && enter < 0; ++i)
-      if (block[i] && (room[i] > 0.0 ? room[i] : 0.0) <= tie * ap[i]) enter = i;
+      if (ratio[i] <= tie) enter = i;
     for (int l = 0; l < d; ++l) z[l] += best * p[l];
     for (int i = 0; i < nr; ++i) room[i] -= best * ap[i];
     work[nw++] = enter;
@@ -468,9 +471,13 @@ static void sf_adapted_metric(const double* s, double* q, double* qinv) {
 #endif
 
 static int sf_finite(int n, const double* v) {
-  double acc = 0.0; /* inf * 0 and NaN * 0 are NaN: one test for all */
-  for (int i = 0; i < n; ++i) acc += v[i] * 0.0;
-  return acc == 0.0;
+  int bad = 0; /* branch-free: an all-ones exponent is inf or NaN */
+  for (int i = 0; i < n; ++i) {
+    uint64_t bits;
+    memcpy(&bits, v + i, sizeof bits);
+    bad |= (bits & 0x7ff0000000000000ULL) == 0x7ff0000000000000ULL;
+  }
+  return !bad;
 }
 
 /* u_ref farther from the box centre than SF_FAR_FIELD box widths (in some axis). */
