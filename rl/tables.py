@@ -321,14 +321,33 @@ def write_tables(
 def plot_curves(out: Path, smooth: int = 10, min_episodes: int = 50) -> list[Path]:
     """Fig. 4: episode reward (moving mean over ``smooth`` episodes) per variant, mean over
     seeds with a 95% bootstrap band, against training episodes; runs with fewer than
-    ``min_episodes`` episodes are left out, the others cut to the shortest."""
+    ``min_episodes`` episodes are left out, the others cut to the shortest. The paper's
+    variants go into ``fig4_training_curves.png``; where Table III's baselines have run,
+    they and SSA+RL go into ``table3_training_curves.png``."""
+    runs = load_runs(out)
+    table3 = {*BASELINES, "SSA+RL"}
+    figures = [
+        (out / "fig4_training_curves.png", [n for n in runs if n.split(" (")[0] in VARIANTS],
+         "Training curves (mean over seeds, 95% bootstrap band)"),
+        (out / "table3_training_curves.png", [n for n in runs if n.split(" (")[0] in table3],
+         "SSA+RL and Table III's baselines (mean over seeds, 95% bootstrap band)"),
+    ]  # fmt: skip
+    paths = []
+    for path, names, title in figures:
+        if path.name.startswith("table3") and not any(n in BASELINES for n in names):
+            continue
+        _plot({n: runs[n] for n in names}, path, title, smooth, min_episodes)
+        paths.append(path)
+    return paths
+
+
+def _plot(runs: dict, path: Path, title: str, smooth: int, min_episodes: int) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from scipy.stats import bootstrap
 
-    runs = load_runs(out)
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for name in _order(list(runs)):
         curves = [np.array([r["reward"] for r in recs]) for _, recs in runs[name]]
@@ -355,10 +374,8 @@ def plot_curves(out: Path, smooth: int = 10, min_episodes: int = 50) -> list[Pat
             ax.fill_between(x, ci.low, ci.high, color=line.get_color(), alpha=0.2)
     ax.set_xlabel("training episode")
     ax.set_ylabel(f"episode reward (mean of {smooth})")
-    ax.set_title("Training curves (mean over seeds, 95% bootstrap band)")
+    ax.set_title(title)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
-    path = out / "fig4_training_curves.png"
     fig.savefig(path, dpi=120)
     plt.close(fig)
-    return [path]
