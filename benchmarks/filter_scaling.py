@@ -26,7 +26,8 @@ three times by the new solver: median, p99 and max are of the first call (the ma
 noise included), "best of 3" is the slowest scene's fastest call (the solver's own worst
 case, without the machine's interruptions). Also: the share of infeasible scenes, the
 most solver steps, and the speed-up on the median, the mean and the median of the
-infeasible scenes (where the enumeration was spent). Python's garbage collector is off
+infeasible scenes (where the enumeration was spent). The timing process is pinned to
+one core (no migrations between calls), and Python's garbage collector is off
 while a cell is timed, as in ``timeit`` (a collection's pause, about 1 ms here, belongs to
 the interpreter, not to the solver).
 
@@ -110,6 +111,8 @@ def baseline_source(filt, slots: int) -> str | None:  # type: ignore[no-untyped-
 
 def _cell(m: int, k: int, n: int, queue, solver: str) -> None:  # type: ignore[no-untyped-def]
     """Time one solver on the cell's scenes, reporting as it goes."""
+    if hasattr(os, "sched_setaffinity"):  # one core: no migrations between calls
+        os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
     filt, fast = build(m, k)
     call, steps = fast, None
     if solver == "old":

@@ -355,18 +355,21 @@ static int sf_lp(int nr, double rows[][SF_L], const double* rhs, double* z, int*
     }
     /* the ratio step: the first row that blocks p joins the working set */
     double pn = sqrt(sf_dot(d, p, p)), best = INFINITY, floor = SF_STEP_TOL * pn;
-    unsigned char in[SF_ROWS];
     double ratio[SF_ROWS];
-    memset(in, 0, (size_t)nr);
-    for (int j = 0; j < nw; ++j) in[work[j]] = 1;
     double ap[SF_ROWS];
     for (int i = 0; i < nr; ++i) ap[i] = sf_dot(d, rows[i], p);
     for (int i = 0; i < nr; ++i) { /* branch-free: which rows block is a coin toss */
-      int blk = !in[i] & (ap[i] > floor);
+      int blk = ap[i] > floor;
       double q = (room[i] > 0.0 ? room[i] : 0.0) / (blk ? ap[i] : 1.0);
       ratio[i] = blk ? q : INFINITY;
-      best = ratio[i] < best ? ratio[i] : best;
     }
+    for (int j = 0; j < nw; ++j) ratio[work[j]] = INFINITY; /* the working rows stay */
+    double b4[4] = {INFINITY, INFINITY, INFINITY, INFINITY}; /* four chains: min in parallel */
+    int i4 = 0;
+    for (; i4 + 3 < nr; i4 += 4)
+      for (int l = 0; l < 4; ++l) b4[l] = ratio[i4 + l] < b4[l] ? ratio[i4 + l] : b4[l];
+    for (; i4 < nr; ++i4) b4[0] = ratio[i4] < b4[0] ? ratio[i4] : b4[0];
+    for (int l = 0; l < 4; ++l) best = b4[l] < best ? b4[l] : best;
     if (isinf(best)) { *steps += step; return -1; } /* unbounded */
     double tie = best + SF_STEP_TOL * (1.0 + best);
     for (int i = 0; i < nr && enter < 0; ++i)
