@@ -128,7 +128,7 @@ def generate(filt: SafetyFilter, slots: int) -> tuple[str, str]:
     )
     shape = {k: config[k] for k in ("SF_N", "SF_NO", "SF_M", "SF_K", "SF_R", "SF_ADAPTED")}
     fp = build_fingerprint("safefilter-filter/2", shape, body)
-    module = "sf_" + fp.rsplit("src=", 1)[1][:24]
+    module = _module_name(fp)
     head = (
         "#ifdef SF_PYTHON\n#define _POSIX_C_SOURCE 200809L /* as Python.h, before any header */\n"
         "#endif\n"
@@ -136,6 +136,11 @@ def generate(filt: SafetyFilter, slots: int) -> tuple[str, str]:
         f"#define SF_PYINIT PyInit_{module}\n"
     )
     return head + body, fp
+
+
+def _module_name(fingerprint: str) -> str:
+    """The CPython module a library of this build defines (PyInit_<name>)."""
+    return "sf_" + fingerprint.rsplit("src=", 1)[1][:24]
 
 
 def generate_source(filt: SafetyFilter, slots: int) -> str:
@@ -352,7 +357,7 @@ _F64 = np.dtype(np.float64)
 
 def _load_extension(path: Path, fingerprint: str):  # type: ignore[no-untyped-def]
     """The library's CPython entry point ``solve`` (already checked by its fingerprint)."""
-    name = "sf_" + fingerprint.rsplit("src=", 1)[1][:24]
+    name = _module_name(fingerprint)
     loader = importlib.machinery.ExtensionFileLoader(name, str(path))
     spec = importlib.util.spec_from_loader(name, loader)
     if spec is None:  # pragma: no cover - spec_from_loader always returns a spec here

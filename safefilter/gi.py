@@ -73,9 +73,11 @@ def goldfarb_idnani(
     limit = 10 * (len(rhs) + m) + 50
     steps = 0
 
-    def result(optimal: bool, farkas: NDArray[np.float64] | None = None) -> GIResult:
+    def result(
+        optimal: bool, farkas: NDArray[np.float64] | None = None, exhausted: bool = False
+    ) -> GIResult:
         u = np.linalg.solve(chol.T, w)
-        return GIResult(optimal, u, list(active), lam.copy(), farkas, steps)
+        return GIResult(optimal, u, list(active), lam.copy(), farkas, steps, exhausted)
 
     while steps < limit:
         slack = g @ w - rhs
@@ -121,8 +123,7 @@ def goldfarb_idnani(
                 break
             del active[drop]
             lam = np.delete(lam, drop)
-    out = result(False)
-    return GIResult(False, out.u, out.active, out.lam, None, steps, exhausted=True)
+    return result(False, exhausted=True)
 
 
 def check_kkt(

@@ -116,12 +116,11 @@ def _ratio_step(a, room, z, p, work):  # type: ignore[no-untyped-def]
     """Step from z along p to the first row that blocks it; that row joins the work set.
     ``room`` (``b - a z``) is updated in place."""
     ap = a @ p
-    slack = room
     blocking = np.flatnonzero(ap > STEP_TOL * np.linalg.norm(p))
     blocking = blocking[~np.isin(blocking, work)]
     if blocking.size == 0:
         raise SolverError("active-set LP: the problem is unbounded in the search direction")
-    ratios = np.maximum(slack[blocking], 0.0) / ap[blocking]
+    ratios = np.maximum(room[blocking], 0.0) / ap[blocking]
     best = ratios.min()
     tie = blocking[ratios <= best + STEP_TOL * (1.0 + best)]
     enter = int(tie.min())  # Bland: the lowest row index among ties

@@ -134,12 +134,12 @@ def solve_qp_steps(
         SolverError: the method ran out of steps, or its optimum's KKT certificate does
             not check.
     """
-    m = np.asarray(u_ref).size
+    u_ref = np.asarray(u_ref, dtype=float)
     rows = _normalized(a, b)
     if rows is None:
         return QPSolve(None, True, 0)  # a zero row 0 <= b < 0
     n, rhs = -rows[0], -rows[1]  # n_i . u >= rhs_i
-    u_ref = np.asarray(u_ref, dtype=float)
+    m = u_ref.size
     res = goldfarb_idnani(q, u_ref, n.reshape(-1, m), rhs)
     if res.exhausted:
         raise SolverError(

@@ -422,10 +422,10 @@ static int sf_phase_one(int k, const double* sa, const double* sb, int nh, const
 }
 
 #if SF_ADAPTED
-/* Q and Q^{-1} of the adapted metric from the scatter matrix s (column-major): Jacobi
+/* Q of the adapted metric from the scatter matrix s (column-major): Jacobi
  * eigenvalues w, normalised by the largest and floored at SF_MIN_EIG; identity if
  * the largest is not positive. */
-static void sf_adapted_metric(const double* s, double* q, double* qinv) {
+static void sf_adapted_metric(const double* s, double* q) {
   double a[SF_M][SF_M], v[SF_M][SF_M];
   for (int i = 0; i < SF_M; ++i)
     for (int j = 0; j < SF_M; ++j) { a[i][j] = s[j * SF_M + i]; v[i][j] = i == j; }
@@ -460,15 +460,10 @@ static void sf_adapted_metric(const double* s, double* q, double* qinv) {
   for (int i = 0; i < SF_M; ++i) wmax = fmax(wmax, a[i][i]);
   for (int i = 0; i < SF_M; ++i)
     for (int j = 0; j < SF_M; ++j) {
-      double sum = 0.0, sum_inv = 0.0;
+      double sum = 0.0;
       if (wmax > 0.0)
-        for (int k = 0; k < SF_M; ++k) {
-          double w = fmax(a[k][k] / wmax, SF_MIN_EIG);
-          sum += v[i][k] * v[j][k] * w;
-          sum_inv += v[i][k] * v[j][k] / w;
-        }
+        for (int k = 0; k < SF_M; ++k) sum += v[i][k] * v[j][k] * fmax(a[k][k] / wmax, SF_MIN_EIG);
       q[i * SF_M + j] = wmax > 0.0 ? sum : (double)(i == j);
-      qinv[i * SF_M + j] = wmax > 0.0 ? sum_inv : (double)(i == j);
     }
 }
 #endif
@@ -552,8 +547,7 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
   }
   double q[SF_M * SF_M], chol[SF_M * SF_M];
 #if SF_ADAPTED
-  double qinv[SF_M * SF_M];
-  sf_adapted_metric(s, q, qinv);
+  sf_adapted_metric(s, q);
   for (int i = 0; i < SF_M; ++i) /* Cholesky: q = L L^T */
     for (int j = 0; j <= i; ++j) {
       double v = q[i * SF_M + j];
