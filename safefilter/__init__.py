@@ -22,10 +22,19 @@ from .errors import (
     SolverError,
     UndefinedIndexError,
 )
-from .filters import CBF, SSA, AdaptedSSA, LinearCBF, ProbabilisticShield, SafetyFilter
+from .filters import (
+    CBF,
+    SSA,
+    AdaptedSSA,
+    LinearCBF,
+    ProbabilisticShield,
+    SafetyFilter,
+    linear_barrier,
+)
 from .index import SafetyIndex
 from .qp import Constraints
-from .result import FilterResult
+from .result import FilterResult, RowLabel, RowLayout
+from .state_index import StateIndex
 from .systems import ControlAffineSystem, ObstacleModel
 
 __version__ = "0.1.0"
@@ -56,5 +65,9 @@ __all__ = [
     "SafetyFilter",
     "SafetyIndex",
     "SolverError",
+    "StateIndex",
+    "RowLabel",
+    "RowLayout",
+    "linear_barrier",
     "UndefinedIndexError",
 ]

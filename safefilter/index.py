@@ -5,9 +5,18 @@ For a system ``x_dot = f(x) + g(x) u`` and an obstacle ``o_dot = h(o)``::
     phi_dot = L_f phi + L_g phi u
     L_f phi = d phi/dx f(x) + d phi/do h(o)     (the obstacle's own motion included)
     L_g phi = d phi/dx g(x)
+
+A row of relative degree two (``L_g phi`` identically zero, the control reaching only
+``phi_ddot``) is lifted where the user asks, ``phi + k phi_dot`` (SSA's own construction;
+for a CBF it is the high-order barrier ``psi = phi_dot + phi / k``, since
+``psi_dot <= -gamma psi`` and ``(phi + k phi_dot)_dot <= -gamma (phi + k phi_dot)`` are
+the same row times k). :class:`SafetyIndex` is one row per sensed obstacle;
+:class:`~safefilter.state_index.StateIndex` is rows in the robot state alone.
 """
 
 from __future__ import annotations
+
+import re
 
 import casadi as ca
 import numpy as np
@@ -15,6 +24,111 @@ from numpy.typing import NDArray
 
 from .errors import ConfigurationError, IndexDefinitionError, RelativeDegreeError
 from .systems import ControlAffineSystem, ObstacleModel
+
+
+def function_name(name: str, suffix: str) -> str:
+    """A valid CasADi function name from an index's (free-form) name."""
+    stem = re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9]", "_", str(name))).strip("_")
+    if not stem or not stem[0].isalpha():
+        stem = "index_" + stem
+    return re.sub(r"_+", "_", f"{stem}_{suffix}")
+
+
+def check_lifts(lift: object, rows: int, what: str) -> list[float | None]:
+    """One lift gain (or None) per row: a number for every row, or one per row."""
+    if lift is None or isinstance(lift, (int, float, np.integer, np.floating)):
+        lifts = [lift] * rows
+    else:
+        try:
+            lifts = list(lift)  # type: ignore[call-overload]
+        except TypeError:
+            raise ConfigurationError(
+                f"{what}: lift must be a positive number, None, or one of those per row; got "
+                f"{lift!r}."
+            ) from None
+        if len(lifts) != rows:
+            raise ConfigurationError(
+                f"{what}: lift has {len(lifts)} entries for {rows} rows; give one per row "
+                "(None for a row of relative degree one) or a single number."
+            )
+    out: list[float | None] = []
+    for i, k in enumerate(lifts):
+        if k is None:
+            out.append(None)
+            continue
+        if (
+            isinstance(k, (bool, np.bool_))
+            or not isinstance(k, (int, float, np.integer, np.floating))
+            or not (np.isfinite(k) and k > 0)
+        ):
+            raise ConfigurationError(
+                f"{what}: the lift of row {i} must be a finite positive number (the k in "
+                f"phi + k phi_dot); got {k!r}."
+            )
+        out.append(float(k))
+    return out
+
+
+def lie_rows(
+    phi: ca.SX,
+    system: ControlAffineSystem,
+    lifts: list[float | None],
+    what: str,
+    obstacle_state: ca.SX | None = None,
+    obstacle_dot: ca.SX | None = None,
+    hint: str = "",
+) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """``(phi, L_f phi, L_g phi)`` of the rows of ``phi`` (R x 1), each lifted where its
+    lift is a number; L_g is R x m.
+
+    Raises:
+        RelativeDegreeError: a row with ``L_g phi = 0`` and no lift (relative degree two or
+            more), a lift on a row of relative degree one, or a lifted row whose
+            ``L_g`` is still zero (relative degree above two).
+    """
+    x = system.state
+
+    def lf_of(e: ca.SX) -> ca.SX:
+        out = ca.jacobian(e, x) @ system.f
+        if obstacle_state is not None and obstacle_dot is not None:
+            out = out + ca.jacobian(e, obstacle_state) @ obstacle_dot
+        return out
+
+    def zero(row: ca.SX) -> bool:
+        return all(row[j].is_zero() for j in range(row.numel()))
+
+    phis, lfs, lgs = [], [], []
+    for i, k in enumerate(lifts):
+        row = phi[i]
+        lg = ca.jacobian(row, x) @ system.g
+        where = f"{what} row {i}" if len(lifts) > 1 else what
+        if zero(lg) and k is None:
+            raise RelativeDegreeError(
+                f"L_g phi of {where} is identically zero: the control does not appear in "
+                "phi_dot (relative degree above one), so the filter could never act. Pass "
+                "lift=k to constrain phi + k phi_dot instead (relative degree two: a "
+                f"position limit under acceleration control, say){hint}."
+            )
+        if k is not None:
+            if not zero(lg):
+                raise RelativeDegreeError(
+                    f"{where} has relative degree one (the control appears in phi_dot), so "
+                    f"lift={k} is not needed and would change the constraint; drop the lift "
+                    "for this row (None in a per-row list)."
+                )
+            row = row + k * lf_of(row)
+            lg = ca.jacobian(row, x) @ system.g
+            if zero(lg):
+                raise RelativeDegreeError(
+                    f"{where} has relative degree above two: the control appears neither in "
+                    "phi_dot nor in phi_ddot, and only one lift is supported. Write the "
+                    "index in terms of a higher derivative of the state (e.g. include the "
+                    "velocity in phi) so that phi_dot or phi_ddot reaches the control."
+                )
+        phis.append(row)
+        lfs.append(lf_of(row))
+        lgs.append(lg)
+    return ca.vertcat(*phis), ca.vertcat(*lfs), ca.vertcat(*lgs)
 
 
 class SafetyIndex:
@@ -26,11 +140,19 @@ class SafetyIndex:
         phi: a scalar ``SX`` expression in ``system.state`` and ``obstacle.state``.
         robot_only: differentiate only with respect to the robot state, ignoring the
             obstacle's motion (the paper's reference implementation; for comparison only).
+        name: names the index in messages and in ``FilterResult.active_rows``.
+        lift: for a phi of relative degree two, constrain ``phi + lift * phi_dot``
+            (see the module docstring); ``phi`` and its derivatives are then the lifted
+            row's.
 
     Raises:
         IndexDefinitionError: phi is not scalar, uses other symbols, or ignores the state.
-        RelativeDegreeError: ``L_g phi`` is identically zero.
+        RelativeDegreeError: ``L_g phi`` is identically zero and no lift was given, a lift
+            was given for a phi of relative degree one, or the relative degree is above two.
     """
+
+    per_obstacle = True
+    """One constraint row per sensed obstacle (a state index has fixed rows)."""
 
     def __init__(
         self,
@@ -40,11 +162,13 @@ class SafetyIndex:
         *,
         robot_only: bool = False,
         name: str = "phi",
+        lift: float | None = None,
     ) -> None:
         self.system = system
         self.obstacle = obstacle
         self.robot_only = robot_only
         self.name = name
+        (self.lift,) = check_lifts(lift, 1, f"index {name!r}")
         phi = ca.SX(phi)
         if phi.shape != (1, 1):
             raise IndexDefinitionError(f"phi must be a scalar expression; got shape {phi.shape}.")
@@ -61,25 +185,26 @@ class SafetyIndex:
                 "phi does not depend on the robot state, so no control can change it; "
                 "write phi in terms of system.state (e.g. the robot-obstacle distance)."
             )
-        dphi_dx = ca.jacobian(phi, x)
-        lf = dphi_dx @ system.f
-        if not robot_only:
-            lf = lf + ca.jacobian(phi, o) @ obstacle.state_dot
-        lg = dphi_dx @ system.g
-        if all(lg[i].is_zero() for i in range(lg.numel())):
-            raise RelativeDegreeError(
-                "L_g phi is identically zero: the control does not appear in phi_dot "
-                "(relative degree above one), so the filter could never act. Add a "
-                "derivative term, e.g. phi = d_min**2 - d**2 - k * d_dot."
-            )
+        self.base_phi = phi
+        phi, lf, lg = lie_rows(
+            phi,
+            system,
+            [self.lift],
+            f"index {name!r}",
+            None if robot_only else o,
+            None if robot_only else obstacle.state_dot,
+            hint=", or add a derivative term, e.g. phi = d_min**2 - d**2 - k * d_dot",
+        )
         self.phi = phi
         self.lf = lf
         self.lg = lg
         self.function = ca.Function(
-            f"{name}_lie", [x, o], [phi, lf, lg.T], ["x", "o"], ["phi", "Lf", "Lg"]
+            function_name(name, "lie"), [x, o], [phi, lf, lg.T], ["x", "o"], ["phi", "Lf", "Lg"]
         )
         self._maps: dict[int, ca.Function] = {}
-        self._phi_fn = ca.Function(f"{name}_expr", [x, o], [phi], ["x", "o"], ["phi"])
+        self._phi_fn = ca.Function(
+            function_name(name, "expr"), [x, o], [self.base_phi], ["x", "o"], ["phi"]
+        )
         try:
             sep = system.robot_position(obstacle.dim) - obstacle.position
             self._separation: ca.Function | None = ca.Function(
@@ -92,7 +217,7 @@ class SafetyIndex:
         """Pickle by the system, the obstacle model and phi as a serialised CasADi function."""
         return (
             _rebuild_index,
-            (self.system, self.obstacle, self._phi_fn, self.robot_only, self.name),
+            (self.system, self.obstacle, self._phi_fn, self.robot_only, self.name, self.lift),
         )
 
     def undefined_message(
@@ -185,6 +310,7 @@ def _rebuild_index(
     phi_fn: ca.Function,
     robot_only: bool,
     name: str,
+    lift: float | None = None,
 ) -> SafetyIndex:
     phi = phi_fn(system.state, obstacle.state)
-    return SafetyIndex(system, obstacle, phi, robot_only=robot_only, name=name)
+    return SafetyIndex(system, obstacle, phi, robot_only=robot_only, name=name, lift=lift)

@@ -2,13 +2,62 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal
+from dataclasses import dataclass, field
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
 Status = Literal["passthrough", "projected", "infeasible"]
+
+
+class RowLabel(NamedTuple):
+    """One constraint row of a filter: which index (its ``name`` and its position in
+    ``filter.indices``), which of its rows, and which obstacle (None for a state index)."""
+
+    name: str
+    position: int
+    row: int
+    obstacle: int | None
+
+
+@dataclass(frozen=True)
+class RowLayout:
+    """How a filter's rows are ordered in ``phi`` and ``active``.
+
+    First every per-obstacle index, one row per obstacle passed in (index by index, the
+    obstacles in the order given), then every state index's rows. With one per-obstacle
+    index and nothing else this is one row per obstacle, as the paper has it.
+
+    Attributes:
+        obstacle_indices: (name, position in ``filter.indices``) of each per-obstacle index.
+        state_indices: (name, position, rows) of each state index.
+    """
+
+    obstacle_indices: tuple[tuple[str, int], ...]
+    state_indices: tuple[tuple[str, int, int], ...]
+
+    @property
+    def state_rows(self) -> int:
+        """Rows of the state indices together."""
+        return sum(r for _, _, r in self.state_indices)
+
+    def size(self, k: int) -> int:
+        """Rows with ``k`` obstacles."""
+        return len(self.obstacle_indices) * k + self.state_rows
+
+    def labels(self, k: int) -> tuple[RowLabel, ...]:
+        """Every row's label, in order, with ``k`` obstacles."""
+        out = [RowLabel(name, pos, 0, j) for name, pos in self.obstacle_indices for j in range(k)]
+        out += [
+            RowLabel(name, pos, i, None) for name, pos, r in self.state_indices for i in range(r)
+        ]
+        return tuple(out)
+
+    def obstacles_of(self, n_rows: int) -> int:
+        """The obstacle count ``k`` that gives ``n_rows`` rows."""
+        p = len(self.obstacle_indices)
+        return (n_rows - self.state_rows) // p if p else 0
 
 
 @dataclass(frozen=True)
@@ -25,9 +74,13 @@ class FilterResult:
         slack: 0 unless infeasible; then the smallest achievable worst violation,
             ``min_{u in U} max_i (L_f phi_i + L_g phi_i u + eta phi_i)`` (in units of phi_dot),
             or the filter's own measure where its docstring says so.
-        phi: phi of every obstacle passed in, shape (K,).
-        active: which obstacles were constrained, shape (K,) bool.
+        phi: phi of every row (lifted where the index lifts it): with one per-obstacle
+            index, one per obstacle passed in, shape (K,); in general the order of
+            :class:`RowLayout` (``rows``).
+        active: which rows were constrained, same shape as ``phi``.
         solve_time: wall-clock seconds spent in the call.
+        rows: the filter's row layout, which names each row (``active_rows``); None only
+            for results made by hand.
     """
 
     u: NDArray[np.float64]
@@ -36,6 +89,7 @@ class FilterResult:
     phi: NDArray[np.float64]
     active: NDArray[np.bool_]
     solve_time: float
+    rows: RowLayout | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         for arr in (self.u, self.phi, self.active):
@@ -50,6 +104,7 @@ class FilterResult:
         phi: NDArray[np.float64],
         active: NDArray[np.bool_],
         solve_time: float,
+        rows: RowLayout | None = None,
     ) -> FilterResult:
         """The compiled filter's hot path: fields set directly, arrays made read-only.
 
@@ -60,9 +115,27 @@ class FilterResult:
         active.setflags(write=False)
         obj = cls.__new__(cls)
         obj.__dict__.update(
-            u=u, status=status, slack=slack, phi=phi, active=active, solve_time=solve_time
+            u=u,
+            status=status,
+            slack=slack,
+            phi=phi,
+            active=active,
+            solve_time=solve_time,
+            rows=rows,
         )
         return obj
+
+    @property
+    def row_labels(self) -> tuple[RowLabel, ...]:
+        """The label of every row of ``phi`` and ``active`` (see :class:`RowLayout`)."""
+        if self.rows is None:
+            return tuple(RowLabel("phi", 0, 0, j) for j in range(self.phi.size))
+        return self.rows.labels(self.rows.obstacles_of(self.phi.size))
+
+    @property
+    def active_rows(self) -> list[RowLabel]:
+        """The constrained rows, by index name, row and obstacle."""
+        return [lab for lab, on in zip(self.row_labels, self.active, strict=True) if on]
 
     @property
     def intervened(self) -> bool:
@@ -71,7 +144,7 @@ class FilterResult:
 
     @property
     def safety_intervened(self) -> bool:
-        """True when the filter changed u_ref while some obstacle was constrained.
+        """True when the filter changed u_ref while some row was constrained.
 
         A u_ref that only leaves the control set (the robot at its speed limit pushing
         on, no obstacle near) comes back ``"projected"`` onto U(x), but that is the

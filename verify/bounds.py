@@ -21,11 +21,11 @@ for operation, and the tests check that both give the same boxes.
 
 from __future__ import annotations
 
+from typing import Any
+
 import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
-
-from safefilter import SafetyIndex
 
 from .interval import IntervalFunction, _down, _mul, _up
 
@@ -49,10 +49,16 @@ def centred_form_applies(fn: ca.Function) -> bool:
     return not any(names.get(fn.instruction_id(k)) in _JUMPS for k in range(fn.n_instructions()))
 
 
-def gradient_function(index: SafetyIndex, margin_fn: ca.Function) -> ca.Function | None:
+def obstacle_state(index: object) -> ca.SX:
+    """The obstacle symbols of a per-obstacle index; an empty column for a state index."""
+    model = getattr(index, "obstacle", None)
+    return model.state if model is not None else ca.SX.sym("no_obstacle", 0)
+
+
+def gradient_function(index: Any, margin_fn: ca.Function) -> ca.Function | None:
     """(x, o) -> [d phi / d(x, o), d margin / d(x, o)], or None where the centred form
     does not apply to phi and the margin (the first two outputs of ``margin_fn``)."""
-    x, o = index.system.state, index.obstacle.state
+    x, o = index.system.state, obstacle_state(index)
     phi_margin = ca.SX(margin_fn(x, o))[:2]
     if not centred_form_applies(ca.Function("phi_margin", [x, o], [phi_margin])):
         return None

@@ -36,16 +36,17 @@ import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safefilter import SSA, SafetyIndex
+from safefilter import SSA, SafetyIndex, StateIndex
 from safefilter.errors import CodegenError, CompilerNotFoundError
 from safefilter.qp import min_violation
 
-from .bounds import NumpyStep, gradient_function
+from .bounds import NumpyStep, gradient_function, obstacle_state
 from .frontier import Frontier
 from .interval_c import CompiledIntervalFunction
 
@@ -79,7 +80,7 @@ class UnsupportedControlSet(ValueError):
     """U(x) is not a box per control, so the closed-form best control does not apply."""
 
 
-def _box_control_set(index: SafetyIndex) -> tuple[ca.SX, ca.SX, ca.SX]:
+def _box_control_set(index: SafetyIndex | StateIndex) -> tuple[ca.SX, ca.SX, ca.SX]:
     """``(ulo(x), uhi(x), empty(x))``: per-control bounds from every row, and conditions
     that must be <= 0 for U(x) to be nonempty (from rows that involve no control)."""
     sys = index.system
@@ -118,22 +119,25 @@ def _box_control_set(index: SafetyIndex) -> tuple[ca.SX, ca.SX, ca.SX]:
     return ca.vertcat(*ulo), ca.vertcat(*uhi), ca.vertcat(*empty)
 
 
-def margin_function(index: SafetyIndex, eta: float, where: Sequence[ca.SX] = ()) -> ca.Function:
-    """(x, o) -> [phi, margin, gap, where...]; gap > 0 means U(x) is empty."""
-    sys, obs = index.system, index.obstacle
+def margin_function(
+    index: SafetyIndex | StateIndex, eta: float, where: Sequence[ca.SX] = ()
+) -> ca.Function:
+    """(x, o) -> [phi, margin, gap, where...]; gap > 0 means U(x) is empty. For a
+    one-row state index, o is an empty column."""
+    sys = index.system
     ulo, uhi, empty = _box_control_set(index)
     lg = index.lg.T
     best = sum(ca.fmin(lg[i] * ulo[i], lg[i] * uhi[i]) for i in range(sys.n_u))
     margin = index.lf + eta * index.phi + best
     gap = ca.mmax(ca.vertcat(ulo - uhi, empty))
     outs = [index.phi, margin, gap, *[ca.SX(w) for w in where]]
-    return ca.Function("certify_margin", [sys.state, obs.state], [ca.vertcat(*outs)])
+    return ca.Function("certify_margin", [sys.state, obstacle_state(index)], [ca.vertcat(*outs)])
 
 
 def certify(
-    index: SafetyIndex,
+    index: SafetyIndex | StateIndex,
     x_box: tuple[ArrayLike, ArrayLike],
-    o_box: tuple[ArrayLike, ArrayLike],
+    o_box: tuple[ArrayLike, ArrayLike] | None,
     eta: float,
     *,
     where: Sequence[ca.SX] = (),
@@ -148,9 +152,15 @@ def certify(
 ) -> Certificate:
     """Decide the claim in the module docstring over ``x_box`` x ``o_box``.
 
+    For a :class:`~safefilter.StateIndex` the claim is over the state box alone
+    (``o_box`` None) and is made for each row on its own, as for one obstacle at a time:
+    "proved" when every row is, "refuted" at the first row refuted (its counterexample),
+    else "unknown"; ``max_boxes`` is the budget of each row, the counts are summed.
+
     Args:
         index: the safety index (its system's control set must be box-shaped).
-        x_box, o_box: (lo, hi) bounds of the robot and the obstacle state.
+        x_box, o_box: (lo, hi) bounds of the robot and the obstacle state (None for a
+            state index).
         eta: the decay rate of the safety condition.
         where: expressions in the two states; only states where all are >= 0 count
             (e.g. a distance range).
@@ -173,6 +183,20 @@ def certify(
             open (:class:`~verify.frontier.Frontier`); memory is about 8 bytes x the
             number of dimensions x ``max_boxes`` at worst.
     """
+    if not index.per_obstacle:
+        if o_box is not None and np.asarray(o_box[0]).size + np.asarray(o_box[1]).size:
+            raise ValueError(
+                f"state index {index.name!r} involves no obstacle; pass o_box=None (got {o_box!r})."
+            )
+        o_box = (np.zeros(0), np.zeros(0))
+        if isinstance(index, StateIndex) and index.n_rows > 1:
+            return _certify_rows(
+                index, x_box, eta, where=where, max_boxes=max_boxes, batch=batch,
+                progress=progress, resume_from=resume_from, compiled=compiled, search=search,
+                tighten=tighten, max_open=max_open,
+            )  # fmt: skip
+    if o_box is None:
+        raise ValueError("o_box is None, but a per-obstacle index needs the obstacle's bounds.")
     start = time.perf_counter()
     fn = margin_function(index, eta, where)
     grad_fn = gradient_function(index, fn) if tighten else None
@@ -268,6 +292,35 @@ def certify(
     if not len(frontier):
         return Certificate("proved", None, -np.inf, [], boxes, 1.0, seconds)
     return Certificate("unknown", None, np.nan, frontier.boxes(), boxes, decided, seconds)
+
+
+def _certify_rows(
+    index: StateIndex, x_box: tuple[ArrayLike, ArrayLike], eta: float, **kw: Any
+) -> Certificate:
+    """:func:`certify` of every row of a state index, one at a time (see its docstring)."""
+    if kw.get("resume_from") is not None:
+        raise ValueError(
+            "resume_from names boxes of one claim; certify the rows one at a time "
+            "(index.row(i)) to resume a state index of several rows."
+        )
+    done: list[Certificate] = []
+    for i in range(index.n_rows):
+        done.append(certify(index.row(i), x_box, None, eta, **kw))
+        if done[-1].status == "refuted":
+            break
+    last = done[-1]
+    proved = all(c.status == "proved" for c in done)
+    status = "refuted" if last.status == "refuted" else ("proved" if proved else "unknown")
+    violation = last.violation if status == "refuted" else (-np.inf if proved else np.nan)
+    return Certificate(
+        status,
+        last.counterexample if status == "refuted" else None,
+        violation,
+        [b for c in done for b in c.undecided],
+        sum(c.boxes for c in done),
+        float(np.mean([c.proved_fraction for c in done])),
+        sum(c.seconds for c in done),
+    )
 
 
 def interval_evaluator(

@@ -183,10 +183,13 @@ def rollout(
 
 @dataclass(frozen=True)
 class Simulation:
-    """A closed loop of any control-affine system among constant-velocity obstacles.
+    """A closed loop of any control-affine system, with or without obstacles.
 
     Attributes: ``t`` (T,), ``x`` (T, n) states, ``obstacles`` (T, K, n_o), ``u`` (T-1, m)
-    applied controls, ``status`` (T-1,) the filter's statuses, ``phi`` (T, K).
+    applied controls, ``status`` (T-1,) the filter's statuses, ``phi`` (T, K) the first
+    per-obstacle index's phi per obstacle as written (not lifted; (T, 0) without one),
+    ``rows`` (T, R) every row of the filter as it constrains them (lifted where the index
+    lifts it, the order of ``FilterResult.rows``), ``u_ref`` (T-1, m) the references.
     """
 
     t: NDArray[np.float64]
@@ -195,12 +198,14 @@ class Simulation:
     u: NDArray[np.float64]
     status: list[str]
     phi: NDArray[np.float64]
+    rows: NDArray[np.float64] | None = None
+    u_ref: NDArray[np.float64] | None = None
 
 
 def simulate(
     filt: Any,
     x0: NDArray[np.float64],
-    obstacles0: NDArray[np.float64],
+    obstacles0: NDArray[np.float64] | None,
     policy: Any,
     duration: float,
     dt: float,
@@ -208,24 +213,39 @@ def simulate(
 ) -> Simulation:
     """Integrate ``x_dot = f(x) + g(x) u`` (RK4, ``substeps`` per control period ``dt``)
     with ``u = filt(x, obstacles, policy(x, t))`` held for ``dt``; the obstacles move
-    as their model says (constant velocity: position += velocity * dt)."""
-    system = filt.system if hasattr(filt, "system") else filt.filter.system
-    index = filt.index if hasattr(filt, "index") else filt.filter.index
+    as their model says (forward Euler over ``dt``: exact at constant velocity).
+    ``obstacles0`` is None for a filter without per-obstacle indices."""
+    plain = filt if hasattr(filt, "indices") else filt.filter
+    system = plain.system
     dyn = system.dynamics_fn
-    obs_dot = ca.Function("o_dot", [index.obstacle.state], [index.obstacle.state_dot])
-    phi_fn = ca.Function("phi", [system.state, index.obstacle.state], [index.phi])
+    model = plain.obstacle
+    if model is not None:
+        obs_dot = ca.Function("o_dot", [model.state], [model.state_dot])
+        phi_fn = ca.Function("phi", [system.state, model.state], [plain.index.base_phi])
+    n_o = plain.n_obstacle
 
     def rate(x: NDArray[np.float64], u: NDArray[np.float64]) -> NDArray[np.float64]:
         f, g = dyn(x)
         return (np.asarray(f).ravel() + np.asarray(g) @ u).astype(float)
 
-    x, obs = np.asarray(x0, float).copy(), np.asarray(obstacles0, float).copy()
+    def phis(x: NDArray[np.float64], obs: NDArray[np.float64]) -> tuple[list[float], Any]:
+        per = [float(phi_fn(x, o)) for o in obs] if model is not None else []
+        with np.errstate(all="ignore"):
+            rows = plain.evaluate_index(x, obs)[0] if len(obs) or n_o == 0 else np.zeros(0)
+        return per, rows
+
+    x = np.asarray(x0, float).copy()
+    obs = np.zeros((0, n_o)) if obstacles0 is None else np.asarray(obstacles0, float).copy()
     n = int(round(duration / dt))
-    xs, os_, us, st, ph = [x.copy()], [obs.copy()], [], [], []
-    ph.append([float(phi_fn(x, o)) for o in obs])
+    xs, os_, us, refs, st, ph, rows = [x.copy()], [obs.copy()], [], [], [], [], []
+    p, r_ = phis(x, obs)
+    ph.append(p)
+    rows.append(r_)
     h = dt / substeps
     for k in range(n):
-        r = filt(x, obs, policy(x, k * dt))
+        u_ref = np.asarray(policy(x, k * dt), float)
+        r = filt(x, obs if model is not None else None, u_ref)
+        refs.append(u_ref)
         us.append(r.u.copy())
         st.append(r.status)
         for _ in range(substeps):
@@ -234,12 +254,24 @@ def simulate(
             k3 = rate(x + 0.5 * h * k2, r.u)
             k4 = rate(x + h * k3, r.u)
             x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        obs = obs + dt * np.array([np.asarray(obs_dot(o)).ravel() for o in obs])
+        if model is not None and len(obs):
+            obs = obs + dt * np.array([np.asarray(obs_dot(o)).ravel() for o in obs])
         xs.append(x.copy())
         os_.append(obs.copy())
-        ph.append([float(phi_fn(x, o)) for o in obs])
+        p, r_ = phis(x, obs)
+        ph.append(p)
+        rows.append(r_)
     t = np.arange(n + 1, dtype=np.float64) * dt
-    return Simulation(t, np.array(xs), np.array(os_), np.array(us), st, np.array(ph))
+    return Simulation(
+        t,
+        np.array(xs),
+        np.array(os_),
+        np.array(us),
+        st,
+        np.array(ph).reshape(n + 1, -1),
+        np.array(rows).reshape(n + 1, -1),
+        np.array(refs),
+    )
 
 
 def silent_collisions(

@@ -8,7 +8,9 @@
  *
  * Compiled together with (1) a block of #defines written by safefilter/codegen.py and
  * (2) the CasADi-generated function SF_PROBLEM(x, O, mask) -> (phi, Lf, Lg, lower, A,
- * upper[, S]) for SF_K obstacle slots. Reentrant: nothing here is static and mutable;
+ * upper[, S]) for SF_K obstacle slots: SF_NS safety rows, first SF_P per-obstacle
+ * indices of SF_K slots each (row p * SF_K + j: index p, slot j; used where mask[j] is
+ * set), then SF_S rows of state indices (always used); row j decays at SF_DECAY_OF(j). Reentrant: nothing here is static and mutable;
  * every scratch array lives on the caller's stack and every call gets its own buffers,
  * so any number of threads may call one library at once.
  *
@@ -39,7 +41,9 @@
 #define SF_CERT_TOL 1e-9      /* = safefilter.lp.CERT_TOL */
 #define SF_STEP_TOL 1e-12     /* = safefilter.lp.STEP_TOL */
 #define SF_UNIQUE_TOL 1e-9    /* = safefilter.lp.UNIQUE_TOL */
-#define SF_ROWS (SF_K + 2 * SF_M + 2 * SF_R)
+#define SF_PK (SF_P * SF_K)
+#define SF_NS (SF_PK + SF_S)
+#define SF_ROWS (SF_NS + 2 * SF_M + 2 * SF_R)
 #define SF_L (SF_M + 1)
 
 static const double sf_umin[SF_M] = SF_UMIN;
@@ -488,12 +492,12 @@ static int sf_far(const double* uref) {
   return 0;
 }
 
-/* One problem. o: SF_K slots of SF_NO numbers; mask: 1 for a slot in use; *steps gets
- * the solver steps taken. */
+/* One problem. o: SF_K slots of SF_NO numbers; mask: 1 for a slot in use; phi and
+ * active: SF_NS rows; *steps gets the solver steps taken. */
 static int sf_one(const double* x, const double* o, const double* mask, const double* uref,
                   double* u, double* slack, double* phi, unsigned char* active, int* bad,
                   int* steps) {
-  double lf[SF_K], lg[SF_K * SF_M], lo[SF_R + 1], ain[SF_R * SF_M + 1], up[SF_R + 1];
+  double lf[SF_NS + 1], lg[SF_NS * SF_M + 1], lo[SF_R + 1], ain[SF_R * SF_M + 1], up[SF_R + 1];
   double s[SF_M * SF_M];
   double a[SF_ROWS * SF_M], b[SF_ROWS], relaxed[SF_ROWS];
   casadi_int iw[SF_SZ_IW + 1];
@@ -508,8 +512,8 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
   casadi_real* res[SF_SZ_RES + 1] = {phi, lf, lg, lo, ain, up, s};
   if (SF_PROBLEM(arg, res, iw, w, 0)) return SF_ERR_SOLVER;
   int k = 0;
-  for (int j = 0; j < SF_K; ++j) {
-    int on = mask[j] != 0.0;
+  for (int j = 0; j < SF_NS; ++j) {
+    int on = j >= SF_PK || mask[j % SF_K] != 0.0;
     if (on && !(isfinite(phi[j]) && isfinite(lf[j]) && sf_finite(SF_M, lg + j * SF_M))) {
       *bad = j;
       return SF_ERR_UNDEFINED;
@@ -517,7 +521,7 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
     active[j] = on && (SF_SELECT_ALL || phi[j] >= 0.0);
     if (!active[j]) continue;
     for (int i = 0; i < SF_M; ++i) a[k * SF_M + i] = lg[j * SF_M + i];
-    b[k++] = -lf[j] - SF_DECAY * phi[j];
+    b[k++] = -lf[j] - SF_DECAY_OF(j) * phi[j];
   }
   int nh = 0;
   double* ha = a + k * SF_M;
@@ -613,7 +617,7 @@ int sf_batch(int n, const double* x, const double* o, const double* mask, const 
   int first_error = -1;
   for (int i = 0; i < n; ++i) {
     status[i] = sf_one(x + i * SF_N, o + i * SF_K * SF_NO, mask + i * SF_K, uref + i * SF_M,
-                       u + i * SF_M, slack + i, phi + i * SF_K, active + i * SF_K, bad + i,
+                       u + i * SF_M, slack + i, phi + i * SF_NS, active + i * SF_NS, bad + i,
                        steps + i);
     if (status[i] < 0 && status[i] != SF_FAR && first_error < 0) first_error = i;
   }

@@ -18,7 +18,7 @@
 
 static PyObject* sf_result_type = NULL;
 static PyObject* sf_names[3] = {NULL, NULL, NULL};
-static PyObject* sf_keys[6] = {NULL, NULL, NULL, NULL, NULL, NULL};
+static PyObject* sf_keys[7] = {NULL, NULL, NULL, NULL, NULL, NULL, NULL};
 
 static double sf_now(void) {
   struct timespec ts;
@@ -47,8 +47,8 @@ static PyObject* sf_py_setup(PyObject* self, PyObject* args) {
   (void)self;
   if (!PyArg_ParseTuple(args, "OOOO", &cls, &a, &b, &c)) return NULL;
   if (sf_result_type == NULL) {
-    const char* keys[6] = {"u", "status", "slack", "phi", "active", "solve_time"};
-    for (int i = 0; i < 6; ++i) sf_keys[i] = PyUnicode_InternFromString(keys[i]);
+    const char* keys[7] = {"u", "status", "slack", "phi", "active", "solve_time", "rows"};
+    for (int i = 0; i < 7; ++i) sf_keys[i] = PyUnicode_InternFromString(keys[i]);
     Py_INCREF(cls); Py_INCREF(a); Py_INCREF(b); Py_INCREF(c);
     sf_names[0] = a; sf_names[1] = b; sf_names[2] = c;
     sf_result_type = cls;
@@ -56,37 +56,43 @@ static PyObject* sf_py_setup(PyObject* self, PyObject* args) {
   Py_RETURN_NONE;
 }
 
+/* solve(x, obstacles, u_ref, rows): obstacles may be None when the filter has no
+ * per-obstacle index (SF_P == 0); rows (the filter's RowLayout) goes into the result. */
 static PyObject* sf_py_solve(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
   double start = sf_now();
   (void)self;
-  if (nargs != 3 || sf_result_type == NULL) Py_RETURN_NONE;
+  if (nargs != 4 || sf_result_type == NULL) Py_RETURN_NONE;
   Py_buffer vx, vo, vu;
+  int has_o = !(SF_P == 0 && args[1] == Py_None);
   if (!sf_view(args[0], &vx, 1)) Py_RETURN_NONE;
-  if (!sf_view(args[1], &vo, 2)) { PyBuffer_Release(&vx); Py_RETURN_NONE; }
+  if (has_o && !sf_view(args[1], &vo, 2)) { PyBuffer_Release(&vx); Py_RETURN_NONE; }
   if (!sf_view(args[2], &vu, 1)) {
-    PyBuffer_Release(&vx); PyBuffer_Release(&vo);
+    PyBuffer_Release(&vx);
+    if (has_o) PyBuffer_Release(&vo);
     Py_RETURN_NONE;
   }
-  Py_ssize_t k = vo.shape[0];
-  int ok = vx.shape[0] == SF_N && vu.shape[0] == SF_M && vo.shape[1] == SF_NO && k <= SF_K;
-  double x[SF_N], o[SF_K * SF_NO], mask[SF_K], uref[SF_M];
+  Py_ssize_t k = has_o ? vo.shape[0] : 0;
+  int ok = vx.shape[0] == SF_N && vu.shape[0] == SF_M && k <= SF_K &&
+           (!has_o || vo.shape[1] == SF_NO) && (SF_P > 0 || k == 0);
+  double x[SF_N], o[SF_K * SF_NO + 1], mask[SF_K], uref[SF_M];
   if (ok) {
     memcpy(x, vx.buf, sizeof x);
-    memcpy(o, vo.buf, sizeof(double) * (size_t)(k * SF_NO));
+    if (k > 0) memcpy(o, vo.buf, sizeof(double) * (size_t)(k * SF_NO));
     memcpy(uref, vu.buf, sizeof uref);
   }
-  PyBuffer_Release(&vx); PyBuffer_Release(&vo); PyBuffer_Release(&vu);
+  PyBuffer_Release(&vx); PyBuffer_Release(&vu);
+  if (has_o) PyBuffer_Release(&vo);
   if (!ok) Py_RETURN_NONE;
   for (Py_ssize_t j = 0; j < SF_K; ++j) mask[j] = j < k;
   for (Py_ssize_t j = k * SF_NO; j < SF_K * SF_NO; ++j) o[j] = 0.0;
-  double u[SF_M], slack, phi[SF_K];
-  unsigned char active[SF_K];
+  double u[SF_M], slack, phi[SF_NS];
+  unsigned char active[SF_NS];
   int bad, steps, code;
   Py_BEGIN_ALLOW_THREADS
   code = sf_one(x, o, mask, uref, u, &slack, phi, active, &bad, &steps);
   Py_END_ALLOW_THREADS
   if (code < 0) Py_RETURN_NONE; /* an error or the far field: the long way */
-  npy_intp dm = SF_M, dk = k;
+  npy_intp dm = SF_M, dk = SF_P * k + SF_S;
   PyObject* pu = PyArray_SimpleNew(1, &dm, NPY_DOUBLE);
   PyObject* pphi = PyArray_SimpleNew(1, &dk, NPY_DOUBLE);
   PyObject* pact = PyArray_SimpleNew(1, &dk, NPY_BOOL);
@@ -95,8 +101,16 @@ static PyObject* sf_py_solve(PyObject* self, PyObject* const* args, Py_ssize_t n
   PyObject *pslack = NULL, *ptime = NULL;
   if (pu == NULL || pphi == NULL || pact == NULL) goto done;
   memcpy(PyArray_DATA((PyArrayObject*)pu), u, sizeof u);
-  memcpy(PyArray_DATA((PyArrayObject*)pphi), phi, sizeof(double) * (size_t)k);
-  memcpy(PyArray_DATA((PyArrayObject*)pact), active, (size_t)k);
+  { /* the rows in use, compacted: each index's first k slots, then the state rows */
+    double* dphi = PyArray_DATA((PyArrayObject*)pphi);
+    unsigned char* dact = PyArray_DATA((PyArrayObject*)pact);
+    for (int p = 0; p < SF_P; ++p) {
+      memcpy(dphi + p * k, phi + p * SF_K, sizeof(double) * (size_t)k);
+      memcpy(dact + p * k, active + p * SF_K, (size_t)k);
+    }
+    memcpy(dphi + SF_P * k, phi + SF_PK, sizeof(double) * SF_S);
+    memcpy(dact + SF_P * k, active + SF_PK, SF_S);
+  }
   PyArray_CLEARFLAGS((PyArrayObject*)pu, NPY_ARRAY_WRITEABLE);
   PyArray_CLEARFLAGS((PyArrayObject*)pphi, NPY_ARRAY_WRITEABLE);
   PyArray_CLEARFLAGS((PyArrayObject*)pact, NPY_ARRAY_WRITEABLE);
@@ -107,8 +121,8 @@ static PyObject* sf_py_solve(PyObject* self, PyObject* const* args, Py_ssize_t n
   pslack = PyFloat_FromDouble(slack);
   if (dict == NULL || pslack == NULL) { Py_CLEAR(res); goto done; }
   ptime = PyFloat_FromDouble(sf_now() - start);
-  PyObject* vals[6] = {pu, sf_names[code], pslack, pphi, pact, ptime};
-  for (int i = 0; i < 6; ++i)
+  PyObject* vals[7] = {pu, sf_names[code], pslack, pphi, pact, ptime, args[3]};
+  for (int i = 0; i < 7; ++i)
     if (vals[i] == NULL || PyDict_SetItem(dict, sf_keys[i], vals[i]) != 0) {
       Py_CLEAR(res);
       break;
@@ -122,7 +136,7 @@ done:
 static PyMethodDef sf_methods[] = {
     {"setup", sf_py_setup, METH_VARARGS, "setup(FilterResult, *status_names)"},
     {"solve", (PyCFunction)(void (*)(void))sf_py_solve, METH_FASTCALL,
-     "solve(x, obstacles, u_ref) -> FilterResult, or None to take the long way"},
+     "solve(x, obstacles, u_ref, rows) -> FilterResult, or None to take the long way"},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef sf_module = {PyModuleDef_HEAD_INIT, SF_MODULE_NAME, NULL, -1,

@@ -4,15 +4,23 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..errors import InputShapeError, InputTypeError, NonFiniteInputError, UndefinedIndexError
+from ..errors import (
+    ConfigurationError,
+    InputShapeError,
+    InputTypeError,
+    NonFiniteInputError,
+    UndefinedIndexError,
+)
 from ..index import SafetyIndex
 from ..qp import Constraints, project
-from ..result import FilterResult
+from ..result import FilterResult, RowLayout
+from ..state_index import StateIndex
 
 if TYPE_CHECKING:
     from ..codegen import CompiledFilter
@@ -47,12 +55,94 @@ def as_real(name: str, value: ArrayLike) -> NDArray[np.float64]:
     return arr.astype(np.float64, copy=False)
 
 
+Index = SafetyIndex | StateIndex
+Indices = Index | Sequence[Index]
+
+
+def index_list(indices: object, what: str) -> tuple[Index, ...]:
+    """One index or a sequence of them, as a tuple; a clear error for anything else."""
+    items: Any = [indices] if isinstance(indices, (SafetyIndex, StateIndex)) else indices
+    try:
+        items = list(items)  # type: ignore[call-overload]
+    except TypeError:
+        items = [indices]
+    if not items:
+        raise ConfigurationError(
+            f"{what} got an empty list of indices; pass a SafetyIndex, a StateIndex, or a "
+            "list with at least one of them."
+        )
+    for i, idx in enumerate(items):
+        if not isinstance(idx, (SafetyIndex, StateIndex)):
+            raise ConfigurationError(
+                f"{what}: entry {i} of the indices is {type(idx).__name__} ({idx!r:.60}), not "
+                "a SafetyIndex or StateIndex; build it with SafetyIndex(system, obstacle, phi) "
+                "or StateIndex(system, rows)."
+            )
+    system = items[0].system
+    for i, idx in enumerate(items):
+        if any(other is idx for other in items[:i]):
+            raise ConfigurationError(
+                f"{what}: index {idx.name!r} appears twice in the list (entries "
+                f"{[j for j, o in enumerate(items) if o is idx]}); pass each index once."
+            )
+        if idx.system is not system:
+            raise ConfigurationError(
+                f"{what}: index {i} ({idx.name!r}) is built on another system than index 0 "
+                f"({items[0].name!r}); build every index of one filter on one "
+                "ControlAffineSystem."
+            )
+    obstacle = [idx for idx in items if idx.per_obstacle]
+    for idx in obstacle[1:]:
+        if idx.obstacle.n_o != obstacle[0].obstacle.n_o:
+            raise ConfigurationError(
+                f"{what}: the per-obstacle indices {obstacle[0].name!r} and {idx.name!r} read "
+                f"obstacle rows of {obstacle[0].obstacle.n_o} and {idx.obstacle.n_o} numbers; "
+                "all per-obstacle indices of one filter see the same obstacle array."
+            )
+    return tuple(items)  # type: ignore[arg-type]
+
+
+def gains(value: object, n: int, name: str, allow_zero: bool = False) -> tuple[float, ...]:
+    """One gain per index: a single number for all, or one per index."""
+    if isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+        value, (bool, np.bool_)
+    ):
+        values = [value] * n
+    else:
+        try:
+            values = list(value)  # type: ignore[call-overload]
+        except TypeError:
+            raise ConfigurationError(
+                f"{name} must be a number or one per index; got {value!r}."
+            ) from None
+        if len(values) != n:
+            raise ConfigurationError(
+                f"{name} has {len(values)} entries for {n} indices; give one per index (in "
+                f"the order of the list) or a single number for all."
+            )
+    out = []
+    for v in values:
+        ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(
+            v, (bool, np.bool_)
+        )
+        if not ok or not (np.isfinite(v) and (v >= 0 if allow_zero else v > 0)):
+            raise ConfigurationError(
+                f"{name} must be {'nonnegative' if allow_zero else 'positive'} and finite; "
+                f"got {value!r}."
+            )
+        out.append(float(v))
+    return tuple(out)
+
+
 class SafetyFilter:
     """Projects a reference control onto the controls that keep phi decreasing.
 
-    Subclasses choose which obstacles are constrained (``constrain_all``), the decay rate
+    A filter is built over one index or a list of them: each per-obstacle index
+    (:class:`~safefilter.SafetyIndex`) gives one row per obstacle passed in, each state
+    index (:class:`~safefilter.StateIndex`) its rows once; every row has its index's decay
+    rate. Subclasses choose which rows are constrained (``constrain_all``), the decay rates
     and the QP metric; the call ``filter(x, obstacles, u_ref)`` (or ``filter.filter(...)``)
-    is the same for all.
+    is the same for all, and ``obstacles`` may be None when no index is per-obstacle.
 
     A filter holds no per-call state: one filter may be called from several threads at
     once. Filters pickle and deep-copy by what defines them (their CasADi functions are
@@ -62,13 +152,41 @@ class SafetyFilter:
     constrain_all: bool = False
     """Constrain every obstacle passed in (CBF) rather than those with phi >= 0 (SSA)."""
 
-    def __init__(self, index: SafetyIndex, decay: float) -> None:
-        self.index = index
-        self.system = index.system
-        self.decay = float(decay)  # c in the safety rows L_f phi + L_g phi u <= -c phi
+    def __init__(self, index: Indices, decay: float | Sequence[float]) -> None:
+        what = type(self).__name__
+        self.indices = index_list(index, what)
+        self.obstacle_indices: tuple[SafetyIndex, ...] = tuple(
+            i for i in self.indices if isinstance(i, SafetyIndex)
+        )
+        self.state_indices: tuple[StateIndex, ...] = tuple(
+            i for i in self.indices if isinstance(i, StateIndex)
+        )
+        self.index: Any = self.obstacle_indices[0] if self.obstacle_indices else self.indices[0]
+        """The (first) per-obstacle index, else the first index."""
+        self.system = self.indices[0].system
+        self.obstacle = self.obstacle_indices[0].obstacle if self.obstacle_indices else None
+        """The obstacle model of the per-obstacle indices; None when there are none."""
+        self.n_obstacle = self.obstacle.n_o if self.obstacle is not None else 0
+        self.decays = gains(decay, len(self.indices), "decay", allow_zero=True)
+        # c in the safety rows L_f phi + L_g phi u <= -c phi, per index, then per row
+        self.decay = self.decays[0] if len(set(self.decays)) == 1 else None
+        """The decay rate when every index has the same one (else None: see ``decays``)."""
+        pos = {id(idx): p for p, idx in enumerate(self.indices)}
+        self.rows = RowLayout(
+            tuple((i.name, pos[id(i)]) for i in self.obstacle_indices),
+            tuple((i.name, pos[id(i)], i.n_rows) for i in self.state_indices),
+        )
+        self._obstacle_decay = np.array([self.decays[pos[id(i)]] for i in self.obstacle_indices])
+        self._state_decay = np.array(
+            [self.decays[pos[id(i)]] for i in self.state_indices for _ in range(i.n_rows)]
+        )
+
+    def row_decays(self, k: int) -> NDArray[np.float64]:
+        """The decay rate of every row with ``k`` obstacles (the order of :attr:`rows`)."""
+        return np.concatenate([np.repeat(self._obstacle_decay, k), self._state_decay])
 
     def _select(self, phi: NDArray[np.float64]) -> NDArray[np.bool_]:
-        """Which obstacles get a constraint."""
+        """Which rows get a constraint."""
         return np.ones(phi.shape, dtype=bool) if self.constrain_all else phi >= 0.0
 
     def metric(self, x: NDArray[np.float64], obstacles: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -78,16 +196,23 @@ class SafetyFilter:
 
     # -- the shared call ----------------------------------------------------------
     def check_inputs(
-        self, x: ArrayLike, obstacles: ArrayLike, u_ref: ArrayLike | None = None
+        self, x: ArrayLike, obstacles: ArrayLike | None, u_ref: ArrayLike | None = None
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]:
         """Convert and validate; raise a clear error naming the bad value."""
-        n, n_o, m = self.system.n_x, self.index.n_obstacle, self.system.n_u
+        n, n_o, m = self.system.n_x, self.n_obstacle, self.system.n_u
         xa = as_real("x", x)
         if xa.shape != (n,):
             raise InputShapeError(f"x must have shape ({n},); got {xa.shape}.")
-        oa = as_real("obstacles", obstacles)
+        oa = np.zeros((0, n_o)) if obstacles is None else as_real("obstacles", obstacles)
         if oa.shape == (0,):  # an empty list: no obstacles
             oa = oa.reshape(0, n_o)
+        if not self.obstacle_indices:
+            if oa.size:
+                raise InputShapeError(
+                    f"this filter has no per-obstacle index, so it takes no obstacles; got "
+                    f"obstacles of shape {oa.shape}. Pass None (or add a SafetyIndex)."
+                )
+            oa = np.zeros((0, 0))
         if oa.ndim != 2 or oa.shape[1] != n_o:
             raise InputShapeError(
                 f"obstacles must have shape (K, {n_o}) (one row per obstacle, K may be 0); "
@@ -106,21 +231,57 @@ class SafetyFilter:
     def evaluate_index(
         self, x: NDArray[np.float64], obstacles: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """phi, L_f phi, L_g phi per obstacle; raises where they are not finite."""
+        """phi, L_f phi, L_g phi of every row (see :attr:`rows`); raises where one is not
+        finite, naming the index, the row and the obstacle."""
+        parts: list[tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]] = []
         with np.errstate(over="ignore", invalid="ignore"):
-            phi, lf, lg = self.index.evaluate(x, obstacles)
+            for idx in self.obstacle_indices:
+                parts.append(idx.evaluate(x, obstacles))
+            for sidx in self.state_indices:
+                parts.append(sidx.evaluate(x))
+        if len(parts) == 1:
+            phi, lf, lg = parts[0]
+        else:
+            phi, lf, lg = (np.concatenate([p[i] for p in parts]) for i in range(3))
         bad = ~(np.isfinite(phi) & np.isfinite(lf) & np.all(np.isfinite(lg), axis=1))
         if np.any(bad):
-            i = int(np.argmax(bad))
-            raise UndefinedIndexError(
-                self.index.undefined_message(
-                    x, obstacles[i], float(phi[i]), float(lf[i]), lg[i], f"obstacle {i}"
-                )
-            )
+            self._raise_undefined(int(np.argmax(bad)), x, obstacles, phi, lf, lg)
         return phi, lf, lg
 
+    def _raise_undefined(
+        self,
+        row: int,
+        x: NDArray[np.float64],
+        obstacles: NDArray[np.float64],
+        phi: NDArray[np.float64],
+        lf: NDArray[np.float64],
+        lg: NDArray[np.float64],
+        slots: int | None = None,
+    ) -> None:
+        """UndefinedIndexError for ``row`` (``slots``: rows per per-obstacle index, when
+        they are the compiled filter's slots rather than the obstacles)."""
+        per = obstacles.shape[0] if slots is None else slots
+        head = len(self.obstacle_indices) * per
+        if row < head:
+            idx, j = self.obstacle_indices[row // per], row % per
+            where = f"obstacle {j}" if slots is None else f"obstacle slot {j}"
+            if len(self.indices) > 1:
+                where = f"index {idx.name!r}, {where}"
+            raise UndefinedIndexError(
+                idx.undefined_message(
+                    x, obstacles[j], float(phi[row]), float(lf[row]), lg[row], where
+                )
+            )
+        row -= head
+        for sidx in self.state_indices:
+            if row < sidx.n_rows:
+                values = f"phi={phi[head + row]}, L_f phi={lf[head + row]}"
+                raise UndefinedIndexError(sidx.undefined_message(x, row, values))
+            row -= sidx.n_rows
+        raise AssertionError("row out of range")  # pragma: no cover
+
     def constraints(
-        self, x: ArrayLike, obstacles: ArrayLike
+        self, x: ArrayLike, obstacles: ArrayLike | None
     ) -> tuple[Constraints, NDArray[np.float64], NDArray[np.bool_]]:
         """The rows the filter would impose at this state: ``(constraints, phi, active)``."""
         xa, oa, _ = self.check_inputs(x, obstacles)
@@ -131,6 +292,7 @@ class SafetyFilter:
     ) -> tuple[Constraints, NDArray[np.float64], NDArray[np.bool_]]:
         phi, lf, lg = self.evaluate_index(x, obstacles)
         active = self._select(phi)
+        decay: Any = self.decay if self.decay is not None else self.row_decays(obstacles.shape[0])
         lower, a_in, upper = (
             np.asarray(v, dtype=float) for v in self.system.input_constraint_fn(x)
         )
@@ -139,7 +301,7 @@ class SafetyFilter:
         has_up, has_low = np.isfinite(upper), np.isfinite(lower)
         c = Constraints(
             safety_A=lg[active],
-            safety_b=-lf[active] - self.decay * phi[active],
+            safety_b=-lf[active] - (decay if self.decay is not None else decay[active]) * phi[active],
             u_min=self.system.u_min,
             u_max=self.system.u_max,
             input_A=np.vstack([a_in[has_up], -a_in[has_low]]),
@@ -147,12 +309,13 @@ class SafetyFilter:
         )
         return c, phi, active
 
-    def filter(self, x: ArrayLike, obstacles: ArrayLike, u_ref: ArrayLike) -> FilterResult:
+    def filter(self, x: ArrayLike, obstacles: ArrayLike | None, u_ref: ArrayLike) -> FilterResult:
         """Project ``u_ref`` onto the safe controls at state ``x``.
 
         Args:
             x: robot state, shape (n,).
-            obstacles: obstacle states, shape (K, n_o); K may be 0 (passthrough).
+            obstacles: obstacle states, shape (K, n_o); K may be 0 and None means none
+                (the only value a filter without per-obstacle indices takes).
             u_ref: reference control, shape (m,).
         """
         start = time.perf_counter()
@@ -169,9 +332,10 @@ class SafetyFilter:
             phi=phi,
             active=active,
             solve_time=time.perf_counter() - start,
+            rows=self.rows,
         )
 
-    def __call__(self, x: ArrayLike, obstacles: ArrayLike, u_ref: ArrayLike) -> FilterResult:
+    def __call__(self, x: ArrayLike, obstacles: ArrayLike | None, u_ref: ArrayLike) -> FilterResult:
         return self.filter(x, obstacles, u_ref)
 
     def compile(self, max_obstacles: int = 8, **options: Any) -> CompiledFilter:

@@ -23,10 +23,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..errors import ConfigurationError
-from ..index import SafetyIndex
 from ..qp import Constraints, project
 from ..result import FilterResult
-from .base import SafetyFilter
+from .base import Indices, SafetyFilter
 
 PAPER_CANDIDATES = (
     0.0,
@@ -49,7 +48,9 @@ class ProbabilisticShield(SafetyFilter):
     """Sampling shield (``../shared/reference-setup.md``, Table III baseline).
 
     Args:
-        index: decides when the shield acts (any phi >= 0).
+        index: decides when the shield acts (any phi >= 0): one per-obstacle index or a
+            list of them. State indices are refused: the score is the forecast distance
+            to the obstacles, which says nothing of a state row (use SSA or CBF for those).
         d_min: the safety distance of the score.
         candidates: values per control axis; the grid is their m-fold product.
         horizon: forecast steps.
@@ -58,13 +59,20 @@ class ProbabilisticShield(SafetyFilter):
 
     def __init__(
         self,
-        index: SafetyIndex,
+        index: Indices,
         d_min: float = 0.12,
         candidates: Sequence[float] = PAPER_CANDIDATES,
         horizon: int = 5,
         dt: float = 1.0,
     ) -> None:
         super().__init__(index, decay=0.0)  # no Lie-derivative rows: the score decides
+        if self.state_indices or self.obstacle is None:
+            names = [i.name for i in self.state_indices]
+            raise ConfigurationError(
+                f"ProbabilisticShield scores controls by their forecast distance to the "
+                f"obstacles, so it takes per-obstacle indices only; got state indices "
+                f"{names}. Filter state rows with SSA or CBF."
+            )
         if d_min <= 0 or horizon < 1 or dt <= 0 or len(candidates) == 0:
             raise ConfigurationError(
                 f"need d_min > 0, horizon >= 1, dt > 0 and candidates; got d_min={d_min}, "
@@ -73,7 +81,7 @@ class ProbabilisticShield(SafetyFilter):
         self.d_min, self.horizon, self.dt = float(d_min), int(horizon), float(dt)
         m = self.system.n_u
         self.grid = np.array(list(itertools.product(candidates, repeat=m)), dtype=float)
-        sys, obs = self.system, index.obstacle
+        sys, obs = self.system, self.obstacle
         x, u = sys.state, sys.control
         dim = obs.dim
         x_next = x + self.dt * (sys.f + sys.g @ u)
@@ -83,7 +91,7 @@ class ProbabilisticShield(SafetyFilter):
         self._robot_forecast = ca.Function("shield_robot", [x, u], [ca.vec(robot)])
         self._steps = np.arange(1, self.horizon + 1) * self.dt
 
-    def filter(self, x: ArrayLike, obstacles: ArrayLike, u_ref: ArrayLike) -> FilterResult:
+    def filter(self, x: ArrayLike, obstacles: ArrayLike | None, u_ref: ArrayLike) -> FilterResult:
         start = time.perf_counter()
         xa, oa, ua = self.check_inputs(x, obstacles, u_ref)
         assert ua is not None
@@ -93,7 +101,9 @@ class ProbabilisticShield(SafetyFilter):
         )
         if not np.any(active):
             sol = project(np.eye(ua.size), ua, box)
-            return FilterResult(sol.u, sol.status, 0.0, phi, active, time.perf_counter() - start)
+            return FilterResult(
+                sol.u, sol.status, 0.0, phi, active, time.perf_counter() - start, self.rows
+            )
         inside = self.grid @ box.hard_A.T <= box.hard_b + 1e-12
         cands = self.grid[np.all(inside, axis=1)]
         if cands.shape[0] == 0:
@@ -120,4 +130,4 @@ class ProbabilisticShield(SafetyFilter):
         u = cands[best].copy()
         if status == "projected" and np.array_equal(u, ua):
             status = "passthrough"
-        return FilterResult(u, status, slack, phi, active, time.perf_counter() - start)  # type: ignore[arg-type]
+        return FilterResult(u, status, slack, phi, active, time.perf_counter() - start, self.rows)  # type: ignore[arg-type]

@@ -3,36 +3,39 @@
 SSA solves, at each state::
 
     minimize_u  ||u - u_ref||^2_Q
-    subject to  L_f phi_i + L_g phi_i u <= -eta phi_i   for every obstacle i with phi_i >= 0
+    subject to  L_f phi_i + L_g phi_i u <= -eta phi_i   for every row i with phi_i >= 0
                 u in U(x)
 
-with Q = I (vanilla) or the adapted metric below.
+with Q = I (vanilla) or the adapted metric below. A row is one obstacle of a per-obstacle
+index or one row of a state index; ``eta`` may differ per index.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import ConfigurationError
-from ..index import SafetyIndex
-from .base import SafetyFilter
+from .base import Indices, SafetyFilter, gains, index_list
 
 
 class SSA(SafetyFilter):
-    """The safe set algorithm: constrain the obstacles whose phi is nonnegative.
+    """The safe set algorithm: constrain the rows whose phi is nonnegative.
 
     Args:
-        index: the safety index.
-        eta: the decay rate in ``phi_dot <= -eta phi`` (the paper's 0.5).
+        index: the safety index, or a list of indices (per-obstacle and state ones mixed).
+        eta: the decay rate in ``phi_dot <= -eta phi`` (the paper's 0.5); one number for
+            every index, or one per index.
     """
 
-    def __init__(self, index: SafetyIndex, eta: float = 0.5) -> None:
-        if not eta > 0:
-            raise ConfigurationError(f"eta must be positive; got {eta}.")
-        super().__init__(index, decay=eta)
-        self.eta = float(eta)
+    def __init__(self, index: Indices, eta: float | Sequence[float] = 0.5) -> None:
+        self.etas = gains(eta, len(index_list(index, type(self).__name__)), "eta")
+        super().__init__(index, decay=self.etas)
+        self.eta = self.decay
+        """eta when every index has the same one (else None: see ``etas``)."""
 
 
 class AdaptedSSA(SSA):
@@ -53,8 +56,9 @@ class AdaptedSSA(SSA):
     stays positive definite; with no obstacles Q = I.
 
     Args:
-        index: the safety index; the control must act on the position directly
-            (as many controls as position dimensions).
+        index: the safety index, or a list of indices with at least one per-obstacle index
+            (the metric comes from its obstacles); the control must act on the position
+            directly (as many controls as position dimensions).
         eta: decay rate.
         horizon: forecast steps (the paper's 3).
         dt: time between forecast steps (the paper's 1).
@@ -63,18 +67,25 @@ class AdaptedSSA(SSA):
 
     def __init__(
         self,
-        index: SafetyIndex,
-        eta: float = 0.5,
+        index: Indices,
+        eta: float | Sequence[float] = 0.5,
         horizon: int = 3,
         dt: float = 1.0,
         min_eigenvalue: float = 1e-3,
     ) -> None:
         super().__init__(index, eta)
-        dim = index.obstacle.dim
-        if index.system.n_u != dim:
+        first = self.obstacle_indices[0] if self.obstacle_indices else None
+        if self.obstacle is None:
+            raise ConfigurationError(
+                "AdaptedSSA weighs controls by the obstacles' forecast positions, but none of "
+                "its indices is per-obstacle; use SSA for state indices alone."
+            )
+        assert first is not None
+        dim = self.obstacle.dim
+        if self.system.n_u != dim:
             raise ConfigurationError(
                 f"AdaptedSSA weighs controls by position directions, so it needs as many "
-                f"controls ({index.system.n_u}) as position dimensions ({dim}); use SSA."
+                f"controls ({self.system.n_u}) as position dimensions ({dim}); use SSA."
             )
         if horizon < 1 or dt <= 0 or not 0 < min_eigenvalue <= 1:
             raise ConfigurationError(
@@ -82,9 +93,9 @@ class AdaptedSSA(SSA):
                 f"dt={dt}, min_eigenvalue={min_eigenvalue}."
             )
         self.horizon, self.dt, self.min_eigenvalue = int(horizon), float(dt), float(min_eigenvalue)
-        x, o = index.system.state, index.obstacle.state
-        rel = index.obstacle.position - index.system.robot_position(dim)
-        steps = [rel + j * self.dt * index.obstacle.velocity for j in range(self.horizon)]
+        x, o = self.system.state, first.obstacle.state
+        rel = first.obstacle.position - self.system.robot_position(dim)
+        steps = [rel + j * self.dt * first.obstacle.velocity for j in range(self.horizon)]
         points = ca.horzcat(*steps)
         self._scatter = ca.Function(
             "adapted_ssa_scatter", [x, o], [points @ points.T], ["x", "o"], ["S"]
