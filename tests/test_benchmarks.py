@@ -60,3 +60,27 @@ def test_filter_scaling_runs(capsys):
     assert all(r["highs"] > 0 and r["steps"] > 0 for r in rows)
     assert all(r["old"]["done"] > 0 for r in rows) or not filter_scaling.baseline_available()
     assert "| controls | K | infeasible | median |" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+def test_constraint_sets_speed_runs(capsys):
+    import constraint_sets_speed
+
+    med = constraint_sets_speed.main(problems=30, rounds=1)
+    assert med["paper_single"] > 0 and med["box_batch"] > 0
+    out = capsys.readouterr().out
+    assert "| paper's SSA + 6-row box now |" in out
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+def test_peer_cbf_agrees_with_cbfpy(capsys):
+    import peer_cbf
+
+    if not peer_cbf.cbfpy_available():
+        assert peer_cbf.main(["--states", "5"]) == 0
+        assert "pip install cbfpy" in capsys.readouterr().out
+        pytest.skip("cbfpy is not installed (pip install cbfpy): the comparison is skipped")
+    for name in ("joint limits", "point robot", "cruise control"):
+        r = peer_cbf.compare(name, n=60, repeats=1)
+        assert r["compared"] >= 30, r
+        assert r["max_rel_diff"] <= 1e-8, r

@@ -1,5 +1,6 @@
 """The notebooks run top to bottom as stored (without outputs); a failing cell fails CI."""
 
+import os
 import shutil
 from pathlib import Path
 
@@ -11,7 +12,11 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.i
 
 
 def test_notebooks_exist():
-    assert {p.name for p in NOTEBOOKS} >= {"ssa_vs_cbf.ipynb", "define_your_own_index.ipynb"}
+    assert {p.name for p in NOTEBOOKS} >= {
+        "ssa_vs_cbf.ipynb",
+        "define_your_own_index.ipynb",
+        "any_robot.ipynb",
+    }
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
@@ -24,7 +29,11 @@ def test_notebook_is_stored_without_outputs(path):
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="the notebooks compile filters")
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs(path, tmp_path):
+def test_notebook_runs(path, tmp_path, monkeypatch):
+    root = str(Path(__file__).resolve().parents[1])  # the kernel imports examples/ from here
+    monkeypatch.setenv(
+        "PYTHONPATH", os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))
+    )
     nb = nbformat.read(path, as_version=4)
     NotebookClient(
         nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
@@ -41,6 +50,10 @@ def test_notebook_runs(path, tmp_path):
     if path.stem == "ssa_vs_cbf":
         assert images == 6, f"2 control spaces and 4 episodes; drew {images}"
         assert "infeasible" in text and "paths split at step" in text
+    elif path.stem == "any_robot":
+        assert images == 3, f"the three closed loops; drew {images}"
+        assert "RelativeDegreeError" in text and "proved" in text
+        assert "smallest margin" in text and "headway barrier" in text
     else:
         assert images == 1, f"the closed loop; drew {images}"
         assert "refuted" in text or "proved" in text

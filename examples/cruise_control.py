@@ -1,0 +1,116 @@
+"""Adaptive cruise control: a barrier in the robot's own state, no obstacle model.
+
+State ``(v_f, v_l, D)``: the follower's and the leader's speed and the gap; control the
+follower's wheel force ``F`` in ``[-c_d m g, c_a m g]``; quadratic drag
+``F_r(v) = 0.1 + 5 v + 0.25 v^2``; the leader at constant speed::
+
+    v_f_dot = (F - F_r(v_f)) / m,   v_l_dot = 0,   D_dot = v_l - v_f
+
+The headway barrier ``h = D - T v_f - (v_l - v_f)^2 / (2 c_d g)`` (phi = -h) is a state
+index; a proportional controller drives toward ``v_des = 24`` m/s, faster than the leader.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from safefilter import CBF, ControlAffineSystem, StateIndex
+from verify import Simulation, simulate
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+G = 9.81
+MASS = 1650.0
+DRAG = (0.1, 5.0, 0.25)
+V_DES = 24.0
+T_HEADWAY = 1.8
+C_D = C_A = 0.3
+GAMMA = 1.0
+GAIN = 1000.0
+X0 = np.array([20.0, 14.0, 100.0])
+
+
+def drag(v: object) -> object:
+    """F_r(v) = f0 + f1 v + f2 v^2, in newtons."""
+    return DRAG[0] + DRAG[1] * v + DRAG[2] * v**2  # type: ignore[operator]
+
+
+def system() -> ControlAffineSystem:
+    """The follower and leader, force control within the braking and throttle limits."""
+    z, u = ca.SX.sym("z", 3), ca.SX.sym("F", 1)
+    v_f, v_l = z[0], z[1]
+    z_dot = ca.vertcat((u[0] - drag(v_f)) / MASS, 0.0, v_l - v_f)
+    return ControlAffineSystem.from_dynamics(
+        z, u, x_dot=z_dot, u_min=[-C_D * MASS * G], u_max=[C_A * MASS * G], name="acc"
+    )
+
+
+def headway(car: ControlAffineSystem) -> StateIndex:
+    """phi = -h of the headway barrier."""
+    v_f, v_l, gap = car.state[0], car.state[1], car.state[2]
+    h = gap - T_HEADWAY * v_f - 0.5 * (v_l - v_f) ** 2 / (C_D * G)
+    return StateIndex(car, -h, name="headway")
+
+
+def build() -> CBF:
+    """The filter: a CBF (gain 1) on the headway row."""
+    return CBF(headway(system()), gamma=GAMMA)
+
+
+def nominal(z: NDArray[np.float64], t: float) -> NDArray[np.float64]:
+    """Proportional control of the follower's speed toward V_DES."""
+    del t
+    return np.array([GAIN * (V_DES - z[0])])
+
+
+def run(filt: object | None = None, duration: float = 60.0, dt: float = 0.05) -> Simulation:
+    """The closed loop (``filt`` may be the compiled filter)."""
+    return simulate(filt or build(), X0, None, nominal, duration, dt, substeps=5)
+
+
+def safety(sim: Simulation) -> NDArray[np.float64]:
+    """(T, 1) the barrier h in metres; >= 0 where the headway holds."""
+    v_f, v_l, gap = sim.x.T
+    return (gap - T_HEADWAY * v_f - 0.5 * (v_l - v_f) ** 2 / (C_D * G))[:, None]
+
+
+def plot(sim: Simulation, path: str | Path | None = None) -> Figure:
+    """Speeds, the gap against the headway it needs, and the force."""
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(1, 3, figsize=(12, 3.4))
+    axs[0].plot(sim.t, sim.x[:, 0], label="follower")
+    axs[0].plot(sim.t, sim.x[:, 1], label="leader")
+    axs[0].axhline(V_DES, color="k", ls=":", label="v_des")
+    axs[0].set_ylabel("speed [m/s]")
+    axs[0].legend(fontsize=7)
+    axs[1].plot(sim.t, sim.x[:, 2], label="gap D")
+    axs[1].plot(sim.t, sim.x[:, 2] - safety(sim)[:, 0], "--", label="needed")
+    axs[1].set_ylabel("[m]")
+    axs[1].legend(fontsize=7)
+    axs[2].plot(sim.t[:-1], sim.u_ref[:, 0], ":", label="nominal")
+    axs[2].plot(sim.t[:-1], sim.u[:, 0], label="filtered")
+    axs[2].set_ylabel("force [N]")
+    axs[2].legend(fontsize=7)
+    for ax in axs:
+        ax.set_xlabel("t [s]")
+    fig.suptitle("adaptive cruise control: a CBF on the headway (state index, no obstacle)")
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(Path(path), dpi=90)
+    return fig
+
+
+if __name__ == "__main__":
+    import matplotlib
+
+    matplotlib.use("Agg")
+    sim = run(build().compile())
+    print(f"smallest margin {safety(sim).min():.4f} m; saved", "docs/cruise_control.png")
+    plot(sim, "docs/cruise_control.png")
