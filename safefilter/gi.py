@@ -41,6 +41,8 @@ squared norm counts as dependent on them (no primal step along it)."""
 KKT_TOL = 1e-9
 """Relative tolerance of both certificates: feasibility and complementarity relative to
 ``1 + |u|``, stationarity relative to ``|Q (u - u_ref)| + sum lam``."""
+EPS = float(np.finfo(np.float64).eps)
+"""Machine epsilon of double precision (C's DBL_EPSILON)."""
 
 
 @dataclass(frozen=True)
@@ -134,7 +136,10 @@ def check_kkt(
     res: GIResult,
 ) -> bool:
     """The optimality certificate: every row met, the active rows tight, ``lam >= 0`` and
-    ``Q (u - u_ref) = sum_j lam_j n_j``, each to :data:`KKT_TOL` (relative)."""
+    ``Q (u - u_ref) = sum_j lam_j n_j``, each to :data:`KKT_TOL` (relative). Stationarity
+    is also allowed the rounding floor of forming ``Q (u - u_ref)`` (:func:`rounding_floor`):
+    when ``u`` is within rounding of ``u_ref`` (a reference a hair outside the control set),
+    the gradient is itself rounding, and a relative test would fail any answer."""
     u, active, lam = res.u, res.active, res.lam
     size = 1.0 + float(np.max(np.abs(u), initial=0.0))
     if rhs.size and float(np.min(n @ u - rhs)) < -KKT_TOL * size:
@@ -146,7 +151,17 @@ def check_kkt(
     if lam.size and float(lam.min()) < -KKT_TOL * scale:
         return False
     resid = grad - n[active].T @ lam if active else grad
-    return bool(float(np.linalg.norm(resid)) <= KKT_TOL * scale + 1e-300)
+    floor = rounding_floor(q, u, u_ref)
+    return bool(float(np.linalg.norm(resid)) <= KKT_TOL * scale + floor + 1e-300)
+
+
+def rounding_floor(
+    q: NDArray[np.float64], u: NDArray[np.float64], u_ref: NDArray[np.float64]
+) -> float:
+    """A bound on the rounding error of ``Q (u - u_ref)`` in double precision (16 ulps of
+    the operands times the metric's largest row sum; the C code's sf_kkt uses the same)."""
+    size = float(np.max(np.abs(u), initial=0.0)) + float(np.max(np.abs(u_ref), initial=0.0))
+    return 16.0 * EPS * float(np.max(np.abs(q).sum(axis=1), initial=0.0)) * size
 
 
 def check_farkas(

@@ -219,3 +219,36 @@ def test_reference_outside_the_control_set_is_brought_inside(filters, name):
     r = filters[name](x, np.zeros((0, 4)), np.array([0.01, 0.0]))
     assert r.status == "projected"
     np.testing.assert_allclose(r.u, [0.0, 0.0], atol=1e-15)
+
+
+def test_a_reference_a_hair_outside_the_control_set_is_certified(paper_system, obstacle):
+    """Found by the notebook's episodes once observations became float32: u_ref leaves
+    |v + u| <= 0.02 by 3e-10, the adapted metric is anisotropic (eigenvalue 0.0017), so
+    Q (u - u_ref) is itself at the rounding floor and a purely relative stationarity test
+    refused the (correct) projection as a SolverError. Both worlds must certify it."""
+    from safefilter import ControlAffineSystem, SafetyIndex
+
+    system = ControlAffineSystem.double_integrator(2, u_max=0.04, v_max=0.02, one_step=True)
+    index = SafetyIndex.distance(system, obstacle, d_min=0.12, k=1.0)
+    adapted = AdaptedSSA(index, eta=0.5, horizon=3)
+    x = np.array([-0.06, -0.6612099434535419, -0.02, 0.01740583476178884])
+    obs = np.array([[0.06317150858757864, -0.5877755146025022, -0.00787104307528617,
+                     -0.01176702076856287]])  # fmt: skip
+    u_ref = np.array([0.004, 0.0025941655], dtype=np.float32).astype(float)
+    for f in (adapted, adapted.compile(max_obstacles=8)):
+        r = f(x, obs, u_ref)
+        assert r.status == "projected"
+        assert x[3] + r.u[1] <= 0.02 + 1e-15 and np.abs(r.u - u_ref).max() < 1e-9
+    rng = np.random.default_rng(5)  # the same at random: references within 1e-16..1e-9 outside
+    fast = adapted.compile(max_obstacles=8)
+    for _ in range(300):
+        x = np.r_[rng.uniform(-0.5, 0.5, 2), rng.uniform(-0.02, 0.02, 2)]
+        obs = np.c_[x[:2] + rng.uniform(-0.3, 0.3, (2, 2)), rng.uniform(-0.015, 0.015, (2, 2))]
+        u_ref = rng.uniform(-0.005, 0.005, 2)
+        axis = int(rng.integers(2))
+        u_ref[axis] = 0.02 - x[2 + axis] + 10 ** rng.uniform(-16, -9)
+        if abs(u_ref[axis]) > 0.04:
+            continue
+        r, rc = adapted(x, obs, u_ref), fast(x, obs, u_ref)
+        assert r.status == rc.status
+        np.testing.assert_allclose(rc.u, r.u, atol=1e-12)

@@ -19,6 +19,7 @@
  * the exact (rational) method of safefilter/qp.py, for a u_ref so far outside the control
  * box that double rounding in the QP would show.
  */
+#include <float.h>
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
@@ -216,7 +217,17 @@ static int sf_kkt(const double* q, const double* uref, int nk, double n[][SF_M],
   double scale = sqrt(g2) + lsum;
   for (int j = 0; j < na; ++j)
     if (lam[j] < -SF_KKT_TOL * scale) return 0;
-  return sqrt(res2) <= SF_KKT_TOL * scale + 1e-300;
+  /* plus the rounding floor of Q (u - uref), as safefilter.gi.rounding_floor */
+  double qrow = 0.0, umax = 0.0, rmax = 0.0;
+  for (int i = 0; i < SF_M; ++i) {
+    double row = 0.0;
+    for (int j = 0; j < SF_M; ++j) row += fabs(q[i * SF_M + j]);
+    qrow = fmax(qrow, row);
+    umax = fmax(umax, fabs(u[i]));
+    rmax = fmax(rmax, fabs(uref[i]));
+  }
+  double floor_ = 16.0 * DBL_EPSILON * qrow * (umax + rmax);
+  return sqrt(res2) <= SF_KKT_TOL * scale + floor_ + 1e-300;
 }
 
 /* The Farkas certificate of safefilter/gi.py check_farkas, y = 1 on row p and
