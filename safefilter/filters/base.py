@@ -293,6 +293,8 @@ class SafetyFilter:
         phi, lf, lg = self.evaluate_index(x, obstacles)
         active = self._select(phi)
         decay: Any = self.decay if self.decay is not None else self.row_decays(obstacles.shape[0])
+        if self.decay is None:
+            decay = decay[active]
         lower, a_in, upper = (
             np.asarray(v, dtype=float) for v in self.system.input_constraint_fn(x)
         )
@@ -301,7 +303,7 @@ class SafetyFilter:
         has_up, has_low = np.isfinite(upper), np.isfinite(lower)
         c = Constraints(
             safety_A=lg[active],
-            safety_b=-lf[active] - (decay if self.decay is not None else decay[active]) * phi[active],
+            safety_b=-lf[active] - decay * phi[active],
             u_min=self.system.u_min,
             u_max=self.system.u_max,
             input_A=np.vstack([a_in[has_up], -a_in[has_low]]),
