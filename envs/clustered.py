@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import numbers
+from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
@@ -44,15 +46,54 @@ def check_action(action: Any, shape: tuple[int, ...], what: str = "action") -> N
 
 
 def observation_space(cfg: ClusteredConfig) -> spaces.Box:
-    """Box of the 6 observed numbers (x, y, vx, vy, x - x_o, y - y_o)."""
+    """Box of the 6 observed numbers (x, y, vx, vy, x - x_o, y - y_o), in
+    ``cfg.observation_dtype``."""
     width = cfg.arena_x[1] - cfg.arena_x[0]
     span_y = max(cfg.goal_y[1], cfg.field_y[1]) - min(cfg.robot_y_min, cfg.field_y[0]) + 1.0
     low = np.array([cfg.arena_x[0], cfg.robot_y_min, -cfg.v_max, -cfg.v_max, -width / 2, -span_y])
     high = np.array([cfg.arena_x[1], cfg.goal_y[1] + 1.0, cfg.v_max, cfg.v_max, width / 2, span_y])
-    return spaces.Box(low, high, dtype=np.float64)
+    dtype = np.dtype(cfg.observation_dtype)
+    return spaces.Box(low.astype(dtype), high.astype(dtype), dtype=dtype)
 
 
-class ClusteredDynamicEnv(gym.Env[np.ndarray, np.ndarray]):
+class ControlAuthority:
+    """The two control ranges of the clustered environments and the switch between them.
+
+    ``action_space`` is the learner's range (``policy_u_max``, the paper's +-0.005): what
+    ``step`` accepts, clipping anything outside it to +-``policy_u_max`` (so a generic
+    library's policy, scaled to ``action_space``, has the paper's authority and no more).
+    ``filter_action_space`` is what a safety filter may apply (``filter_u_max``, +-0.04);
+    ``step`` accepts it only inside ``with env.filter_authority():``, the path
+    :class:`envs.SafetyFilterWrapper` takes, clipping to +-``filter_u_max`` there. The
+    spaces are float32, as learners use; the clip is to the exact (float64) bounds, so an
+    action of exactly +-0.005 passes unchanged.
+    """
+
+    cfg: ClusteredConfig
+    _filtering = False
+
+    @contextlib.contextmanager
+    def filter_authority(self) -> Iterator[None]:
+        """Within this block ``step`` takes controls in ``filter_action_space``."""
+        before = self._filtering
+        self._filtering = True
+        try:
+            yield
+        finally:
+            self._filtering = before
+
+    def _clip(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        bound = self.cfg.filter_u_max if self._filtering else self.cfg.policy_u_max
+        return np.clip(u, -bound, bound)
+
+
+def control_spaces(cfg: ClusteredConfig) -> tuple[spaces.Box, spaces.Box]:
+    """(the learner's action space, the filter's), one robot each, float32."""
+    p, u = cfg.policy_u_max, cfg.filter_u_max
+    return spaces.Box(-p, p, (2,), dtype=np.float32), spaces.Box(-u, u, (2,), dtype=np.float32)
+
+
+class ClusteredDynamicEnv(ControlAuthority, gym.Env[np.ndarray, np.ndarray]):
     """A robot crosses a field of 50 moving obstacles to reach a goal band.
 
     ## Description
@@ -62,12 +103,17 @@ class ClusteredDynamicEnv(gym.Env[np.ndarray, np.ndarray]):
     obstacle field; one that leaves the field is replaced by a new one.
 
     ## Action Space
-    ``Box(-0.04, 0.04, (2,))``: the acceleration, what a safety filter may apply. A
-    learning policy's range is ``policy_action_space`` (+-0.005); ``SafetyFilterWrapper``
-    exposes that range as its action space.
+    ``Box(-0.005, 0.005, (2,))``: the acceleration a learning policy may ask for
+    (``policy_u_max``); ``step`` clips an action outside it to it. A safety filter may
+    apply more, ``filter_action_space`` (+-0.04, ``filter_u_max``), and only through
+    ``with env.unwrapped.filter_authority(): env.step(u)``, which is what
+    ``SafetyFilterWrapper`` does (see :class:`ControlAuthority`). Libraries that want
+    [-1, 1] wrap the env in ``gymnasium.wrappers.RescaleAction(env, -1.0, 1.0)``.
 
     ## Observation Space
-    6 numbers: (x, y, vx, vy, x - x_o, y - y_o) for the nearest obstacle (wrap-aware).
+    6 numbers: (x, y, vx, vy, x - x_o, y - y_o) for the nearest obstacle (wrap-aware),
+    float32 by default (``observation_dtype="float64"`` for doubles; the world and
+    ``info`` are float64 either way).
 
     ## Rewards
     +2000 on reaching the goal, -500 on a collision, 0 otherwise.
@@ -104,14 +150,17 @@ class ClusteredDynamicEnv(gym.Env[np.ndarray, np.ndarray]):
                 f"got {render_mode!r}."
             )
         self.render_mode = render_mode
-        u = self.cfg.filter_u_max
-        self.action_space = spaces.Box(-u, u, (2,), dtype=np.float64)
-        p = self.cfg.policy_u_max
-        self.policy_action_space = spaces.Box(-p, p, (2,), dtype=np.float64)
+        self.action_space, self.filter_action_space = control_spaces(self.cfg)
         self.observation_space = observation_space(self.cfg)
+        self._obs_dtype = np.dtype(self.cfg.observation_dtype)
         self.world = World(self.cfg, 1, cap=self.cfg.num_obstacles, backend=backend)
         self._renderer: Any = None
         self._started = False
+
+    @property
+    def policy_action_space(self) -> spaces.Box:
+        """The learner's range: ``action_space`` (kept for code written before it was)."""
+        return self.action_space  # type: ignore[return-value]
 
     @property
     def obstacle_states(self) -> NDArray[np.float64]:
@@ -141,19 +190,19 @@ class ClusteredDynamicEnv(gym.Env[np.ndarray, np.ndarray]):
         self._started = True
         if self.render_mode == "human":
             self.render()
-        return self.world.out["obs"][0].copy(), self._info()
+        return self.world.out["obs"][0].astype(self._obs_dtype), self._info()
 
     def step(
         self, action: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], float, bool, bool, dict[str, Any]]:
         if not self._started:
             raise RuntimeError("call reset() before step().")
-        u = check_action(action, (2,)).reshape(1, 2)
+        u = self._clip(check_action(action, (2,))).reshape(1, 2)
         with self.world.guard:
             self.world.step(u)
             out = self.world.out
             info = self._info()
-            obs, reward = out["obs"][0].copy(), float(out["reward"][0])
+            obs, reward = out["obs"][0].astype(self._obs_dtype), float(out["reward"][0])
         terminated = info["collision"] or info["success"]
         if self.render_mode == "human":
             self.render()

@@ -4,15 +4,17 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
-from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
 from .render import Episode, figure_axes
 from .wrappers import SafetyFilterWrapper
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 Policy = Callable[[NDArray[np.float64]], NDArray[np.float64]]
 MARKERS = ("o", "s", "^", "D", "v", "P", "X")

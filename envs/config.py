@@ -30,10 +30,12 @@ class ClusteredConfig:
     v_max: float = 0.02
     """Per-axis velocity bound: v <- clip(v + u, -v_max, v_max)."""
     policy_u_max: float = 0.005
-    """Per-axis acceleration range of a learning policy (``policy_action_space``)."""
+    """Per-axis acceleration range of a learning policy: the environment's
+    ``action_space`` (what generic RL libraries scale their policies to)."""
     filter_u_max: float = 0.04
-    """Per-axis acceleration range the environment accepts (``action_space``): a safety
-    filter may use this much (8x the policy's authority)."""
+    """Per-axis acceleration range a safety filter may apply (8x the policy's authority):
+    ``filter_action_space``, used only inside ``env.filter_authority()`` (see
+    :class:`envs.ClusteredDynamicEnv`)."""
     b_range: tuple[float, float] = (1e-3, 1e-2)
     """|b| of an obstacle path x(s) = a s^2 + b s + c, per axis, random sign."""
     a_range: tuple[float, float] = (5e-6 / 5, 1e-4 / 5)
@@ -54,6 +56,9 @@ class ClusteredConfig:
     """Reward on a collision."""
     max_sensed: int = 8
     """Vector env only: sensed obstacles reported per env (nearest first, padded)."""
+    observation_dtype: str = "float32"
+    """dtype of the observations, "float32" (what learners use) or "float64"; ``info``'s
+    robot state and obstacles, which safety filters read, stay float64."""
 
     def __post_init__(self) -> None:
         positive = (
@@ -72,6 +77,10 @@ class ClusteredConfig:
             lo, hi = getattr(self, name)
             if not lo < hi:
                 raise ValueError(f"{name} must be (low, high) with low < high; got {(lo, hi)}.")
+        if self.observation_dtype not in ("float32", "float64"):
+            raise ValueError(
+                f"observation_dtype must be 'float32' or 'float64'; got {self.observation_dtype!r}."
+            )
         if self.policy_u_max > self.filter_u_max:
             raise ValueError(
                 f"policy_u_max {self.policy_u_max} exceeds filter_u_max {self.filter_u_max}; "

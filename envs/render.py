@@ -5,20 +5,24 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
 from .config import ClusteredConfig
+
+if TYPE_CHECKING:  # matplotlib is imported where a picture is drawn: `import envs` needs none
+    from matplotlib.figure import Figure
 
 
 def figure_axes(ax: Any = None, size: float = 5.5) -> tuple[Figure, Any]:
     """``(figure, axes)``: the given axes and their figure, or a new off-screen square one."""
     if ax is not None:
         return ax.figure, ax
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(size, size), dpi=100)
     FigureCanvasAgg(fig)
     return fig, fig.add_subplot(1, 1, 1)
@@ -55,6 +59,9 @@ class Renderer:
             plt.ion()
             self.fig = plt.figure(figsize=(5, 5.5))
         else:
+            from matplotlib.backends.backend_agg import FigureCanvasAgg
+            from matplotlib.figure import Figure
+
             self.fig = Figure(figsize=(5, 5.5), dpi=80)
             FigureCanvasAgg(self.fig)
         self.ax = self.fig.add_subplot(1, 1, 1)
@@ -147,6 +154,9 @@ def plot_trajectory(
     are dashed, the goal band is green, and steps where the filter acted are orange.
     Obstacle tracks show their last ``obstacle_tail`` steps.
     """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     cfg = cfg or ClusteredConfig()
     fig = Figure(figsize=(6, 6.6), dpi=100)
     FigureCanvasAgg(fig)

@@ -11,12 +11,18 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from .clustered import check_action, check_seed, observation_space
+from .clustered import (
+    ControlAuthority,
+    check_action,
+    check_seed,
+    control_spaces,
+    observation_space,
+)
 from .config import ClusteredConfig
 from .core import World
 
 
-class ClusteredDynamicVectorEnv(VectorEnv):
+class ClusteredDynamicVectorEnv(ControlAuthority, VectorEnv):
     """``num_envs`` copies of :class:`envs.ClusteredDynamicEnv` in one set of arrays.
 
     Sub-environment i seeded with s behaves exactly as a single environment seeded with
@@ -50,17 +56,26 @@ class ClusteredDynamicVectorEnv(VectorEnv):
         self.cfg = ClusteredConfig.from_kwargs(**config)
         self.num_envs = num_envs
         self.max_episode_steps = max_episode_steps
-        u, p = self.cfg.filter_u_max, self.cfg.policy_u_max
-        self.single_action_space = spaces.Box(-u, u, (2,), dtype=np.float64)
-        self.single_policy_action_space = spaces.Box(-p, p, (2,), dtype=np.float64)
+        self.single_action_space, self.single_filter_action_space = control_spaces(self.cfg)
         self.single_observation_space = observation_space(self.cfg)
         self.action_space = batch_space(self.single_action_space, num_envs)
-        self.policy_action_space = batch_space(self.single_policy_action_space, num_envs)
+        self.filter_action_space = batch_space(self.single_filter_action_space, num_envs)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self._obs_dtype = np.dtype(self.cfg.observation_dtype)
         self.world = World(self.cfg, num_envs, cap=self.cfg.max_sensed, backend=backend)
         self._rngs: list[np.random.Generator] = []
         self._needs_reset = np.zeros(num_envs, dtype=bool)
         self._started = False
+
+    @property
+    def policy_action_space(self) -> spaces.Box:
+        """The learner's range: ``action_space`` (kept for code written before it was)."""
+        return self.action_space  # type: ignore[return-value]
+
+    @property
+    def single_policy_action_space(self) -> spaces.Box:
+        """The learner's range: ``single_action_space``."""
+        return self.single_action_space  # type: ignore[return-value]
 
     def _reset_envs(self, envs: NDArray[np.intp]) -> None:
         keys = np.array(
@@ -83,14 +98,14 @@ class ClusteredDynamicVectorEnv(VectorEnv):
             self._reset_envs(np.arange(self.num_envs))
         self._needs_reset[:] = False
         self._started = True
-        return self.world.out["obs"].copy(), self._info()
+        return self.world.out["obs"].astype(self._obs_dtype), self._info()
 
     def step(
         self, actions: NDArray[np.float64]
     ) -> tuple[NDArray, NDArray, NDArray, NDArray, dict[str, Any]]:
         if not self._started:
             raise RuntimeError("call reset() before step().")
-        u = check_action(actions, (self.num_envs, 2), "actions")
+        u = self._clip(check_action(actions, (self.num_envs, 2), "actions"))
         with self.world.guard:
             resetting = self._needs_reset.copy()
             self.world.step(u)
@@ -101,7 +116,7 @@ class ClusteredDynamicVectorEnv(VectorEnv):
             truncated = (self.world.t >= self.max_episode_steps) & ~resetting  # as TimeLimit
             reward = np.where(resetting, 0.0, out["reward"])
             self._needs_reset = terminated | truncated
-            return out["obs"].copy(), reward, terminated, truncated, self._info()
+            return out["obs"].astype(self._obs_dtype), reward, terminated, truncated, self._info()
 
     def _info(self) -> dict[str, Any]:
         out = self.world.out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any
 
 import gymnasium as gym
@@ -12,11 +13,19 @@ from numpy.typing import NDArray
 STATUS_CODES = {"passthrough": 0, "projected": 1, "infeasible": 2}
 
 
+def _authority(env: Any) -> contextlib.AbstractContextManager[None]:
+    """The environment's filter-authority block (see :class:`envs.clustered.ControlAuthority`),
+    or nothing for an environment without one (its action space is the filter's then)."""
+    grant = getattr(env.unwrapped, "filter_authority", None)
+    return grant() if grant is not None else contextlib.nullcontext()
+
+
 class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Filters every action through ``filt(robot_state, sensed_obstacles, action)``.
 
-    The wrapper's action space is the policy's range (``policy_action_space``); the
-    environment receives the filter's control, which may use the filter's full range.
+    The wrapper's action space is the environment's (the learner's range); the
+    environment receives the filter's control inside its ``filter_authority()`` block,
+    so the filter may use its full range (``filter_action_space``).
     ``info`` gains ``u_ref`` (the policy's action), ``u_applied``, ``filter_status``,
     ``slack``, ``safety_intervened`` (this step), and the per-episode counts
     ``interventions`` (steps the filter changed the action while some obstacle was
@@ -39,8 +48,6 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(self, filt=filt)  # so gym can recreate it
         gym.Wrapper.__init__(self, env)
         self.filter = filt
-        # the learner's range where the environment declares one (ClusteredDynamicEnv does)
-        self.action_space = getattr(env.unwrapped, "policy_action_space", env.action_space)
         self._slots = getattr(filt, "max_obstacles", None)
         self._state: dict[str, Any] = {}
         self.interventions = 0
@@ -63,7 +70,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             dropped = len(obstacles) - self._slots
             obstacles = obstacles[: self._slots]  # nearest first
         result = self.filter(self._state["robot_state"], obstacles, action)
-        obs, reward, terminated, truncated, info = self.env.step(result.u)
+        with _authority(self.env):
+            obs, reward, terminated, truncated, info = self.env.step(result.u)
         safety = result.safety_intervened
         self.interventions += safety
         self.projections += result.status != "passthrough"
@@ -96,11 +104,6 @@ class SafetyFilterVectorWrapper(VectorWrapper):
     def __init__(self, env: VectorEnv, filt: Any) -> None:
         super().__init__(env)
         self.filter = filt
-        base = env.unwrapped
-        self.action_space = getattr(base, "policy_action_space", env.action_space)
-        self.single_action_space = getattr(
-            base, "single_policy_action_space", env.single_action_space
-        )
         n = env.num_envs
         self.interventions = np.zeros(n, dtype=np.int64)
         self.projections = np.zeros(n, dtype=np.int64)
@@ -123,8 +126,21 @@ class SafetyFilterVectorWrapper(VectorWrapper):
         return obs, info
 
     def _filter(self, action: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        """Filter the sub-environments that step now; those about to reset (their action
+        is ignored) keep their action, unfiltered: their state is an episode's last, which
+        the filter need not be defined at (an obstacle inside a collision, say)."""
+        n = len(action)
+        u, codes = action.copy(), np.zeros(n, dtype=np.int64)
+        slack, safety = np.zeros(n), np.zeros(n, dtype=bool)
+        live = np.flatnonzero(~self._ended)
+        if not len(live):
+            return u, codes, slack, safety
         info = self._info
-        x, obs, mask = info["robot_state"], info["obstacles"], info["obstacles_mask"]
+        x, obs, mask = (
+            info["robot_state"][live],
+            info["obstacles"][live],
+            info["obstacles_mask"][live],
+        )
         if hasattr(self.filter, "batch"):
             slots = self.filter.max_obstacles
             k = obs.shape[1]
@@ -133,13 +149,12 @@ class SafetyFilterVectorWrapper(VectorWrapper):
             else:
                 obs = np.concatenate([obs, np.zeros((len(x), slots - k, 4))], axis=1)
                 mask = np.concatenate([mask, np.zeros((len(x), slots - k), bool)], axis=1)
-            res = self.filter.batch(x, obs, mask, action)
-            return res.u, res.status_code.astype(np.int64), res.slack, res.safety_intervened
-        u = np.empty_like(action)
-        codes, slack = np.empty(len(x), dtype=np.int64), np.empty(len(x))
-        safety = np.empty(len(x), dtype=bool)
-        for i in range(len(x)):
-            r = self.filter(x[i], obs[i][mask[i]], action[i])
+            res = self.filter.batch(x, obs, mask, action[live])
+            u[live], codes[live], slack[live] = res.u, res.status_code, res.slack
+            safety[live] = res.safety_intervened
+            return u, codes, slack, safety
+        for j, i in enumerate(live):
+            r = self.filter(x[j], obs[j][mask[j]], action[i])
             u[i], codes[i], slack[i] = r.u, STATUS_CODES[r.status], r.slack
             safety[i] = r.safety_intervened
         return u, codes, slack, safety
@@ -154,7 +169,8 @@ class SafetyFilterVectorWrapper(VectorWrapper):
         self.interventions[self._ended] = 0
         self.projections[self._ended] = 0
         self.infeasible_steps[self._ended] = 0
-        obs, reward, terminated, truncated, info = self.env.step(u)
+        with _authority(self.env):
+            obs, reward, terminated, truncated, info = self.env.step(u)
         self.interventions += safety
         self.projections += codes != 0
         self.infeasible_steps += codes == 2

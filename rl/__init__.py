@@ -6,6 +6,14 @@
 - :mod:`rl.experiments` the command line: sweeps, tables, plots; :mod:`rl.tables`.
 """
 
+try:
+    import torch  # noqa: F401
+except ImportError as exc:  # the base install has no PyTorch
+    raise ImportError(
+        "rl needs PyTorch and the plotting and statistics packages of the '[all]' extra: "
+        "pip install 'safefilter-toolkit[all]' (or -e '.[all]' in a checkout)."
+    ) from exc
+
 from .config import RunConfig, StopRule, TD3Config
 from .runner import RunPaths, Trainer, run
 from .td3 import TD3

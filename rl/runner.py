@@ -52,8 +52,9 @@ def environment(cfg: RunConfig) -> tuple[Any, np.ndarray]:
         variant(cfg.variant), cfg.robot_model, cfg.filter_slots, cfg.max_episode_steps,
         cfg.index_k,
     )  # fmt: skip
-    space = getattr(env.unwrapped, "policy_action_space", env.action_space)
-    return env, np.asarray(space.high, dtype=np.float64)  # type: ignore[union-attr]
+    # the exact float64 bound of the learner's range (the float32 space's is 1e-10 short)
+    bound = env.unwrapped.cfg.policy_u_max  # type: ignore[attr-defined]
+    return env, np.full(2, bound, dtype=np.float64)
 
 
 class Trainer:

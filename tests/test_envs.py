@@ -34,8 +34,8 @@ def test_registration_sets_the_time_limit():
 def test_defaults_are_the_papers():
     env = ClusteredDynamicEnv()
     assert env.cfg.num_obstacles == 50 and env.cfg.sensing_range == 0.18
-    assert env.action_space.high.tolist() == [0.04, 0.04]
-    assert env.policy_action_space.high.tolist() == [0.005, 0.005]
+    np.testing.assert_allclose(env.action_space.high, [0.005, 0.005])  # the learner's
+    np.testing.assert_allclose(env.filter_action_space.high, [0.04, 0.04])  # a filter's
     obs, info = env.reset(seed=0)
     np.testing.assert_array_equal(obs[:4], [0.0, -1.0, 0.0, 0.0])
     assert obs.shape == (6,) and info["robot_state"].tolist() == [0.0, -1.0, 0.0, 0.0]
@@ -146,11 +146,15 @@ def test_wrap_around_and_wrap_aware_distance():
 
 def test_y_clamp_and_velocity_clipping():
     env = _quiet_env()
-    obs, *_ = env.step(np.array([0.04, -0.04]))
+    with env.filter_authority():  # a filter's authority: 0.04 per step
+        obs, *_ = env.step(np.array([0.04, -0.04]))
     assert obs[2] == pytest.approx(0.02) and obs[3] == pytest.approx(-0.02)  # clipped to 0.02
     assert obs[1] == -1.0  # clamped from below
-    obs, *_ = env.step(np.array([1.0, 0.0]))  # beyond the action space: clipped to 0.04
-    assert obs[2] == pytest.approx(0.02)
+    with env.filter_authority():
+        obs, *_ = env.step(np.array([-1.0, 0.0]))  # beyond even a filter's: clipped to 0.04
+    assert obs[2] == pytest.approx(-0.02)
+    obs, *_ = env.step(np.array([1.0, 0.0]))  # the learner's authority: clipped to 0.005
+    assert obs[2] == pytest.approx(-0.015)
 
 
 def test_obstacle_leaving_the_field_respawns_clear_of_the_robot():

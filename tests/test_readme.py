@@ -22,9 +22,13 @@ ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 
 
+SB3 = "from stable_baselines3"  # the block that needs the optional extra runs on its own
+
+
 def test_snippets_run_as_written(capsys):
     blocks = re.findall(r"```python\n(.*?)```", README, flags=re.S)
     assert len(blocks) >= 3, "README lost a python snippet"
+    blocks = [b for b in blocks if SB3 not in b]
     namespace: dict = {}
     for block in blocks:  # in order, sharing names, as a reader would type them
         exec(compile(block, "README.md", "exec"), namespace)
@@ -32,6 +36,20 @@ def test_snippets_run_as_written(capsys):
     assert "projected" in capsys.readouterr().out
     assert (namespace["batch"].status == "projected").all()
     assert namespace["info"]["interventions"] >= 0
+
+
+def test_stable_baselines3_example_learns_behind_the_filter(capsys):
+    (block,) = [b for b in re.findall(r"```python\n(.*?)```", README, flags=re.S) if SB3 in b]
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        pytest.skip("stable-baselines3 is not installed (pip install -e '.[sb3]')")
+    namespace: dict = {}
+    exec(compile(block, "README.md", "exec"), namespace)
+    log, model = namespace["log"], namespace["model"]
+    assert model.num_timesteps == 3000 and log.episodes >= 1
+    assert log.interventions > 0  # the filter acted while TD3 learned
+    assert "the filter intervened" in capsys.readouterr().out
 
 
 def test_ci_runs_the_readme_test_command():

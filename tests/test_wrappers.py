@@ -34,7 +34,7 @@ def _head_on(env):
 
 def test_wrapper_acts_and_counts(ssa):
     env = SafetyFilterWrapper(ClusteredDynamicEnv(), ssa)
-    assert env.action_space.high.tolist() == [0.005, 0.005]
+    np.testing.assert_allclose(env.action_space.high, [0.005, 0.005])
     _, info = env.reset(seed=0)
     assert info["interventions"] == 0 and info["infeasible_steps"] == 0
     _head_on(env)
