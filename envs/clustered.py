@@ -29,8 +29,18 @@ def check_seed(seed: Any) -> int | None:
 
 def check_action(action: Any, shape: tuple[int, ...], what: str = "action") -> NDArray[np.float64]:
     """``action`` as a finite float array of exactly ``shape``; a clear error otherwise."""
+    if isinstance(action, np.ma.MaskedArray):
+        raise ValueError(
+            f"{what} is a masked array, whose mask a step cannot honour; pass "
+            f"{what}.filled(value) (or a plain array)."
+        )
     a = np.asarray(action)
-    if a.dtype.kind not in "biuf":
+    if a.dtype.kind == "b":
+        raise ValueError(
+            f"{what} must hold numbers, not booleans (True would be an acceleration of 1); "
+            f"got {action!r:.80}."
+        )
+    if a.dtype.kind not in "iuf":
         raise ValueError(f"{what} must hold real numbers; got dtype {a.dtype}: {action!r:.80}.")
     if a.shape != shape:
         raise ValueError(f"{what} must have shape {shape}; got shape {a.shape}: {action!r:.80}.")
@@ -43,6 +53,16 @@ def check_action(action: Any, shape: tuple[int, ...], what: str = "action") -> N
             "(check the policy's output)."
         )
     return a
+
+
+def check_options(options: Any) -> None:
+    """The clustered environments take no reset options: None or an empty dict."""
+    if options is None or (isinstance(options, dict) and not options):
+        return
+    raise ValueError(
+        f"reset takes no options (the environment has none); got options={options!r:.80}. "
+        "Configure the environment with keywords at construction instead."
+    )
 
 
 def observation_space(cfg: ClusteredConfig) -> spaces.Box:
@@ -183,6 +203,7 @@ class ClusteredDynamicEnv(ControlAuthority, gym.Env[np.ndarray, np.ndarray]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray[np.float64], dict[str, Any]]:
+        check_options(options)
         super().reset(seed=check_seed(seed))
         key = self.np_random.integers(0, 2**63, dtype=np.uint64)
         with self.world.guard:

@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 from .clustered import (
     ControlAuthority,
     check_action,
+    check_options,
     check_seed,
     control_spaces,
     observation_space,
@@ -48,6 +49,9 @@ class ClusteredDynamicVectorEnv(ControlAuthority, VectorEnv):
     def __init__(
         self, num_envs: int, max_episode_steps: int = 1000, backend: str = "auto", **config: Any
     ) -> None:
+        for name, value in (("num_envs", num_envs), ("max_episode_steps", max_episode_steps)):
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+                raise TypeError(f"{name} must be a positive integer; got {value!r}.")
         if num_envs < 1 or max_episode_steps < 1:
             raise ValueError(
                 f"num_envs and max_episode_steps must be positive; got {num_envs}, "
@@ -86,6 +90,7 @@ class ClusteredDynamicVectorEnv(ControlAuthority, VectorEnv):
     def reset(
         self, *, seed: Any = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray, dict[str, Any]]:
+        check_options(options)
         if seed is None or np.ndim(seed) == 0:
             first = check_seed(seed)
             seeds = [None if first is None else first + i for i in range(self.num_envs)]

@@ -20,33 +20,87 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import multiprocessing
 import os
 import sys
 import time
-from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 
 from .config import RunConfig, StopRule
-from .runner import RunPaths, read_records, run
+from .processes import run_all
+from .records import RecordsError, read_records
+from .runner import RunPaths, run
 from .variants import BASELINES, VARIANTS, variant
 
 QUICK_VARIANTS = ("RL", "SSA+RL", "LfD+SSA+RL")
 
 
+MAX_SEED = 2**32 - 1
+MAX_SEEDS = 10_000
+
+
 def parse_seeds(text: str) -> list[int]:
-    """ "0-9" -> 0..9, "0,3,5" -> [0, 3, 5], "4" -> [4]."""
+    """ "0-9" -> 0..9, "0,3,5" -> [0, 3, 5], "4" -> [4]; each in [0, 2**32), at most
+    10,000 of them, none twice."""
     seeds: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if "-" in part:
-            lo, hi = part.split("-", 1)
-            seeds.extend(range(int(lo), int(hi) + 1))
-        elif part:
-            seeds.append(int(part))
-    if not seeds or min(seeds) < 0:
-        raise argparse.ArgumentTypeError(f"seeds must be nonnegative integers; got {text!r}.")
+    try:
+        for part in text.split(","):
+            part = part.strip()
+            if "-" in part[1:]:
+                lo, hi = (int(v) for v in part.split("-", 1))
+                if hi < lo:
+                    raise argparse.ArgumentTypeError(
+                        f"the range {part!r} is empty (write LOW-HIGH)"
+                    )
+                if hi - lo + 1 > MAX_SEEDS:
+                    raise argparse.ArgumentTypeError(
+                        f"{part!r} is {hi - lo + 1:,} seeds; at most {MAX_SEEDS:,} per sweep"
+                    )
+                seeds.extend(range(lo, hi + 1))
+            elif part:
+                seeds.append(int(part))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"seeds must be integers like 0-9 or 0,2,4; got {text!r}"
+        ) from None
+    if not seeds:
+        raise argparse.ArgumentTypeError(f"no seeds in {text!r}")
+    if min(seeds) < 0 or max(seeds) > MAX_SEED:
+        raise argparse.ArgumentTypeError(f"seeds must lie in 0..{MAX_SEED}; got {text!r}")
+    if len(seeds) > MAX_SEEDS:
+        raise argparse.ArgumentTypeError(f"{len(seeds):,} seeds; at most {MAX_SEEDS:,} per sweep")
+    if len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"a seed is given twice in {text!r}")
     return seeds
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer; got {text!r}")
+    return value
+
+
+def _nonnegative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0; got {text!r}")
+    return value
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number; got {text!r}")
+    return value
 
 
 def _positive_float(text: str) -> float:
@@ -59,11 +113,36 @@ def _positive_float(text: str) -> float:
     return value
 
 
+class _Parser(argparse.ArgumentParser):
+    """Bad values are one line on stderr and exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _writable(folder: Path, what: str) -> str | None:
+    """None if ``folder`` can be created and written, else the one-line reason."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        return f"{what} {folder} is not writable ({exc.strerror or exc}); choose another folder"
+    return None
+
+
 def _variants(names: list[str] | None) -> list[str]:
     try:
-        return [variant(n).name for n in names] if names else list(VARIANTS)
+        out = [variant(n).name for n in names] if names else list(VARIANTS)
     except ValueError as exc:
-        raise SystemExit(f"error: {exc}") from None
+        print(f"python -m rl.experiments: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    if len(set(out)) != len(out):
+        twice = sorted({n for n in out if out.count(n) > 1})
+        print(f"python -m rl.experiments: error: --variants names {twice} twice", file=sys.stderr)
+        raise SystemExit(2)
+    return out
 
 
 def _one(cfg: RunConfig, stop: StopRule, paths: RunPaths, checkpoint_seconds: float) -> int:
@@ -82,16 +161,29 @@ def sweep(
     ray_address: str | None = None,
     checkpoint_seconds: float = 60.0,
     progress: bool = True,
-) -> None:
-    """Run every config under ``stop`` (finished ones are skipped, others resumed)."""
+) -> list[str]:
+    """Run every config under ``stop`` (finished ones are skipped, others resumed), each
+    in a fresh process (:mod:`rl.processes`) or a Ray task. Returns one line per run that
+    failed (empty when all finished); the other runs are not affected by a failure."""
     from tqdm import tqdm
 
     jobs = [(cfg, RunPaths.of(cfg, results, checkpoints)) for cfg in configs]
 
     def episodes(paths: RunPaths) -> list[float]:
-        return [r["reward"] for r in read_records(paths.records)[1]]
+        try:
+            return [r["reward"] for r in read_records(paths.records)[1]]
+        except RecordsError:  # damaged: its run reports it (and moves the file aside)
+            return []
 
-    todo = [(c, p) for c, p in jobs if not stop.done(episodes(p))]
+    def finished(cfg: RunConfig, paths: RunPaths) -> bool:
+        try:
+            header, records = read_records(paths.records)
+        except RecordsError:
+            return False
+        same = header is not None and header.get("config_hash") == cfg.config_hash()
+        return same and stop.done([r["reward"] for r in records])  # else its run says why
+
+    todo = [(c, p) for c, p in jobs if not finished(c, p)]
     target = stop.max_episodes if stop.until_threshold else stop.min_episodes
 
     def count() -> int:
@@ -114,29 +206,36 @@ def sweep(
     )
     if not todo:
         bar.close()
-        return
-    futures: list[Future | object]
-    if ray_address is not None:
-        futures = _submit_ray(todo, stop, ray_address, checkpoint_seconds)
-    else:
-        ctx = multiprocessing.get_context("spawn")  # each run gets a fresh interpreter
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
-        futures = [pool.submit(_one, c, stop, p, checkpoint_seconds) for c, p in todo]
+        return []
+    labels = [f"{c.variant} seed {c.seed}" for c, _ in todo]
+    failures: list[str] = []
     try:
-        while True:
-            finished = _finished(futures, ray_address is not None)
-            bar.n = count()
-            done_runs = len(jobs) - len(todo) + finished
-            bar.set_description(f"{done_runs}/{len(jobs)} runs done")
-            bar.refresh()
-            if finished == len(futures):
-                break
-            time.sleep(2.0)
-        _raise_failures(futures, ray_address is not None)
+        if ray_address is not None:
+            futures = _submit_ray(todo, stop, ray_address, checkpoint_seconds)
+            while True:
+                ready = _ray_finished(futures)
+                _progress(bar, count(), len(jobs) - len(todo) + ready, len(jobs))
+                if ready == len(futures):
+                    break
+                time.sleep(2.0)
+            failures = _ray_failures(futures, labels)
+        else:
+
+            def on_poll(finished: int) -> None:
+                _progress(bar, count(), len(jobs) - len(todo) + finished, len(jobs))
+
+            jobs_args = [(c, stop, p, checkpoint_seconds) for c, p in todo]
+            outcomes = run_all(_one, jobs_args, workers, on_poll=on_poll)
+            failures = [f"{labels[o.index]}: {o.error}" for o in outcomes if o.error is not None]
     finally:
         bar.close()
-        if ray_address is None:
-            pool.shutdown(cancel_futures=True)
+    return failures
+
+
+def _progress(bar, episodes: int, done_runs: int, total: int) -> None:  # type: ignore[no-untyped-def]
+    bar.n = episodes
+    bar.set_description(f"{done_runs}/{total} runs done")
+    bar.refresh()
 
 
 def _submit_ray(todo, stop, address, checkpoint_seconds):  # type: ignore[no-untyped-def]
@@ -155,23 +254,25 @@ def _submit_ray(todo, stop, address, checkpoint_seconds):  # type: ignore[no-unt
     return [remote.remote(c, stop, p, checkpoint_seconds) for c, p in todo]
 
 
-def _finished(futures, is_ray: bool) -> int:  # type: ignore[no-untyped-def]
-    if is_ray:
-        import ray
+def _ray_finished(futures) -> int:  # type: ignore[no-untyped-def]
+    import ray
 
-        ready, _ = ray.wait(futures, num_returns=len(futures), timeout=0)
-        return len(ready)
-    return sum(f.done() for f in futures)
+    ready, _ = ray.wait(futures, num_returns=len(futures), timeout=0)
+    return len(ready)
 
 
-def _raise_failures(futures, is_ray: bool) -> None:  # type: ignore[no-untyped-def]
-    if is_ray:
-        import ray
+def _ray_failures(futures, labels: list[str]) -> list[str]:  # type: ignore[no-untyped-def]
+    import ray
 
-        ray.get(futures)
-        return
-    for f in futures:
-        f.result()
+    failures = []
+    for future, label in zip(futures, labels, strict=True):
+        try:
+            ray.get(future)
+        except Exception as exc:  # a failed run fails itself, not the sweep
+            cause = getattr(exc, "cause", None) or exc
+            text = f"{type(cause).__name__}: {cause}".replace("\n", " ")
+            failures.append(f"{label}: {text[:500]}")
+    return failures
 
 
 def _configs(args: argparse.Namespace) -> list[RunConfig]:
@@ -189,7 +290,7 @@ def _configs(args: argparse.Namespace) -> list[RunConfig]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line (every option with its help)."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="python -m rl.experiments",
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -203,7 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    common = argparse.ArgumentParser(add_help=False)
+    common = _Parser(add_help=False)
     common.add_argument(
         "--out",
         type=Path,
@@ -211,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="results directory: records under OUT/records, tables and plots in OUT "
         "(default: results)",
     )
-    runs = argparse.ArgumentParser(add_help=False)
+    runs = _Parser(add_help=False)
     runs.add_argument(
         "--variants",
         nargs="+",
@@ -227,7 +328,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     runs.add_argument(
         "--workers",
-        type=int,
+        type=_positive_int,
         default=os.cpu_count() or 1,
         help="parallel local runs, one process each (default: one per core)",
     )
@@ -241,12 +342,13 @@ def build_parser() -> argparse.ArgumentParser:
     runs.add_argument(
         "--checkpoints",
         type=Path,
-        default=Path("checkpoints"),
-        help="checkpoint directory, not committed (default: checkpoints)",
+        default=None,
+        help="checkpoint directory, not committed (default: OUT/checkpoints, so that two "
+        "--out folders never share one; a checkpoint is bound to its records file)",
     )
     runs.add_argument(
         "--checkpoint-seconds",
-        type=float,
+        type=_nonnegative_float,
         default=60.0,
         help="checkpoint a run at most this often, at episode ends (default: 60)",
     )
@@ -266,7 +368,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     runs.add_argument(
         "--max-episode-steps",
-        type=int,
+        type=_positive_int,
         default=1000,
         help="the environment's time limit (default: the paper's 1000)",
     )
@@ -281,30 +383,40 @@ def build_parser() -> argparse.ArgumentParser:
         "safety", parents=[common, runs], help="Table I: train every run for 50 episodes"
     )
     p_safety.add_argument(
-        "--episodes", type=int, default=50, help="episodes per run (default: the paper's 50)"
+        "--episodes",
+        type=_positive_int,
+        default=50,
+        help="episodes per run (default: the paper's 50)",
     )
     p_eff = sub.add_parser(
         "efficiency",
         parents=[common, runs],
         help="Table II: train until the last-20 mean reward reaches 1900, at most --cap",
     )
-    p_eff.add_argument("--cap", type=int, default=1000, help="episode cap (default: 1000)")
+    p_eff.add_argument(
+        "--cap", type=_positive_int, default=1000, help="episode cap (default: 1000)"
+    )
     p_cmp = sub.add_parser(
         "compare",
         parents=[common, runs],
         help="Table III: CPO and the filter baselines (shield, linear CBF, CBF with phi) "
         "next to SSA+RL, 50 episodes each",
     )
-    p_cmp.add_argument("--episodes", type=int, default=50, help="episodes per run (default: 50)")
-    p_eff.add_argument("--threshold", type=float, default=1900.0, help="(default: 1900)")
+    p_cmp.add_argument(
+        "--episodes", type=_positive_int, default=50, help="episodes per run (default: 50)"
+    )
+    p_eff.add_argument("--threshold", type=_finite_float, default=1900.0, help="(default: 1900)")
     p_table = sub.add_parser(
         "table", parents=[common], help="Tables I, II (and III) from the records"
     )
     p_table.add_argument(
-        "--cap", type=int, default=1000, help="the efficiency cap the runs used (default: 1000)"
+        "--cap",
+        type=_positive_int,
+        default=1000,
+        help="the efficiency cap the runs used (default: 1000)",
     )
     p_table.add_argument(
-        "--safety-episodes", type=int, default=50, help="episodes per run in Table I"
+        "--safety-episodes", type=_positive_int, default=50, help="episodes per run in Table I"
     )
     p_table.add_argument(
         "--efficiency-seeds", type=parse_seeds, default=None, metavar="SEEDS",
@@ -318,7 +430,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        _main(parser, args)
+    except RecordsError as exc:  # a damaged records file met while writing the tables
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        raise SystemExit(1) from None
+
+
+def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
 
     if args.command == "compare" and not args.variants:
         args.variants = [*BASELINES, "SSA+RL"]
@@ -327,7 +448,14 @@ def main(argv: list[str] | None = None) -> None:
             args.variants = args.variants or list(QUICK_VARIANTS)
             args.seeds = [0, 1]
             args.out = args.out / "quick"
-            args.checkpoints = args.checkpoints / "quick"
+            if args.checkpoints is not None:
+                args.checkpoints = args.checkpoints / "quick"
+        if args.checkpoints is None:
+            args.checkpoints = args.out / "checkpoints"
+        for folder, what in ((args.out / "records", "--out"), (args.checkpoints, "--checkpoints")):
+            problem = _writable(folder, what)
+            if problem:
+                parser.error(problem)
         if args.command in ("safety", "compare"):
             stop = StopRule(min_episodes=3 if args.quick else args.episodes)
         else:
@@ -337,12 +465,12 @@ def main(argv: list[str] | None = None) -> None:
                 threshold=args.threshold,
                 max_episodes=5 if args.quick else args.cap,
             )
-        sweep(
+        failures = sweep(
             _configs(args),
             stop,
             args.out,
             args.checkpoints,
-            workers=max(1, args.workers),
+            workers=args.workers,
             ray_address=args.ray,
             checkpoint_seconds=args.checkpoint_seconds,
             progress=not args.no_progress,
@@ -356,6 +484,13 @@ def main(argv: list[str] | None = None) -> None:
                 safety_episodes=stop.min_episodes,
             )
         )
+        if failures:
+            print(
+                f"{len(failures)} run(s) failed (the tables hold what finished):", file=sys.stderr
+            )
+            for line in failures:
+                print(f"  {line}", file=sys.stderr)
+            raise SystemExit(1)
     elif args.command == "table":
         from .tables import write_tables
 

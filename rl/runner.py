@@ -1,20 +1,24 @@
 """One run: one variant, one seed, from scratch, written as it goes and resumable.
 
 A run appends one JSON line per finished episode to its records file (a header line
-first: the config, its hash, the code's commit) and checkpoints the whole training state
-(networks, optimisers, buffers, every RNG, the episode counter) at episode boundaries,
-at most every ``checkpoint_seconds`` and at the end. A run killed at any point (SIGKILL
-included) and started again resumes from its last checkpoint and first drops the records
-of episodes after it, which it then recomputes: every episode is recorded exactly once,
-with the numbers an uninterrupted run would have written (for a fixed seed on one
-machine; ``wall_time`` aside). Checkpoints load with ``torch.load(weights_only=True)``.
+first, written once: the config, its hash, the commit the run started on) and checkpoints
+the whole training state (networks, optimisers, buffers, every RNG, the episode counter)
+at episode boundaries, at most every ``checkpoint_seconds`` and at the end. A run killed
+at any point (SIGKILL included) and started again resumes from its last checkpoint and
+recomputes the episodes after it, each checked against the record already there: every
+episode is recorded exactly once, with the numbers an uninterrupted run would have
+written (for a fixed seed on one machine; ``wall_time`` aside).
+
+The invariant, kept by :mod:`rl.records` (the lock, the strict reading, checkpoints bound
+to their records by digest and checksum): *a records file holds episodes 0..n-1 exactly
+once, each written by one process of one run, or the runner refuses with a message that
+names the file and what to do.* Checkpoints load with ``torch.load(weights_only=True)``.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import os
 import subprocess
 import time
 from collections.abc import Callable
@@ -28,6 +32,20 @@ import torch
 from .buffers import ReplayBuffer, concat
 from .config import RunConfig, StopRule
 from .exploration import RND, perturbed_copy
+from .records import (
+    RecordsError,
+    episode_line,
+    load_checkpoint,
+    move_aside,
+    open_append,
+    read_lines,
+    read_records,  # noqa: F401  (re-exported: the runner's readers import it from here)
+    run_lock,
+    same_episode,
+    save_checkpoint,
+    truncate_torn,
+    write_atomic,
+)
 from .td3 import TD3
 from .variants import make_env, variant
 
@@ -204,30 +222,6 @@ def git_commit() -> str:
         return "unknown"
 
 
-def read_records(path: Path) -> tuple[dict[str, Any] | None, list[dict[str, Any]]]:
-    """(header, episode records) of a records file; a torn last line (a kill mid-write)
-    is ignored."""
-    if not path.exists():
-        return None, []
-    header, records = None, []
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if "header" in row:
-            header = row["header"]
-        else:
-            records.append(row)
-    return header, records
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 @dataclass(frozen=True)
 class RunPaths:
     """Where one run keeps its records (committed) and its checkpoint (not)."""
@@ -259,58 +253,104 @@ def run(
 ) -> list[dict[str, Any]]:
     """Train (or resume) the run until ``stop`` holds; returns its episode records.
 
-    ``threads`` sets torch's thread count (one per run; resume is bit-exact for a fixed
-    count). ``flush_denormal`` flushes subnormal floats to zero, which speeds the CPU
-    update by 5-10% but sets the process's floating-point mode for everything in it: the
-    sweep workers (processes of their own) use it, an in-process call does not by default.
-    A run must be resumed with the setting it started with.
+    The run holds its records' lock throughout and keeps the invariant of
+    :mod:`rl.records`. ``threads`` sets torch's thread count (one per run; resume is
+    bit-exact for a fixed count). ``flush_denormal`` flushes subnormal floats to zero,
+    which speeds the CPU update by 5-10% but sets the process's floating-point mode for
+    everything in it: the sweep workers (processes of their own) use it, an in-process
+    call does not by default. A run must be resumed with the setting it started with.
 
     Raises:
         ValueError: the records file belongs to a run with another configuration.
+        RecordsError: the records or the checkpoint break the invariant (see its message),
+            or another process is writing the run (:class:`~rl.records.RunLockedError`).
     """
     if threads is not None:
         torch.set_num_threads(threads)  # one core per run; also keeps resume bit-exact
     if flush_denormal:
         torch.set_flush_denormal(True)
-    header, records = read_records(paths.records)
+    with run_lock(paths.records):
+        return _run_locked(cfg, stop, paths, checkpoint_seconds, on_episode)
+
+
+def _read_or_move_aside(paths: RunPaths) -> tuple[Any, list[dict[str, Any]], list[str], bool]:
+    try:
+        return read_lines(paths.records)
+    except RecordsError as exc:
+        moved = move_aside(paths.records)
+        if paths.checkpoint.exists():  # its records are gone: it cannot be resumed from
+            moved += move_aside(paths.checkpoint)
+        raise RecordsError(
+            f"{exc}. The file breaks the records invariant (episodes 0..n-1, once each), so "
+            f"it was moved aside ({', '.join(map(str, moved))}); run again to start this run "
+            "afresh, or restore the file if it was damaged by hand."
+        ) from None
+
+
+def _run_locked(
+    cfg: RunConfig,
+    stop: StopRule,
+    paths: RunPaths,
+    checkpoint_seconds: float,
+    on_episode: Callable[[dict[str, Any]], None] | None,
+) -> list[dict[str, Any]]:
+    header, records, lines, torn = _read_or_move_aside(paths)
     want = cfg.config_hash()
     if header is not None and header.get("config_hash") != want:
         raise ValueError(
             f"{paths.records} holds a run with config hash {header.get('config_hash')}, not "
-            f"{want} ({cfg.variant}, seed {cfg.seed}); use another --out directory or remove it."
+            f"{want} ({cfg.variant}, seed {cfg.seed}); use another --out directory (with its "
+            "own --checkpoints) or remove it."
         )
     if stop.done([r["reward"] for r in records]):
         return records
     trainer = make_trainer(cfg)
-    if paths.checkpoint.exists():
-        state = torch.load(paths.checkpoint, weights_only=True)
+    if paths.checkpoint.exists() or paths.checkpoint.is_symlink():
+        state = load_checkpoint(paths.checkpoint, paths.records, lines)
         if state["config_hash"] != want:
-            raise ValueError(
+            raise RecordsError(
                 f"{paths.checkpoint} is a checkpoint of config {state['config_hash']}, not "
                 f"{want}; remove it to start this run afresh."
             )
         trainer.load(state)
     elif records:
-        log.warning("%s: no checkpoint; restarting the run from episode 0", paths.records)
-    records = records[: trainer.episode]  # episodes after the checkpoint are recomputed
-    paths.records.parent.mkdir(parents=True, exist_ok=True)
-    head = {"header": {"config": cfg.to_dict(), "config_hash": want, "commit": git_commit()}}
-    lines = [json.dumps(head)] + [json.dumps(r) for r in records]
-    _write_atomic(paths.records, "\n".join(lines) + "\n")
+        log.warning(
+            "%s: no checkpoint; the run restarts from episode 0 and checks every recomputed "
+            "episode against its record", paths.records,
+        )  # fmt: skip
+    done = trainer.episode
+    if header is None:
+        head = {"header": {"config": cfg.to_dict(), "config_hash": want, "commit": git_commit()}}
+        write_atomic(paths.records, (json.dumps(head) + "\n").encode())
+    elif torn:
+        truncate_torn(paths.records)  # a kill mid-line: that line was never a record
+    recorded, records = records, records[:done]
     last_save = time.monotonic()
-    with paths.records.open("a") as out:
+    with open_append(paths.records) as out:
         while not stop.done([r["reward"] for r in records]):
             rec = trainer.run_episode()
+            i = rec["episode"]
+            if i < len(recorded):  # recomputed after the checkpoint: must be what is there
+                if not same_episode(rec, recorded[i]):
+                    raise RecordsError(
+                        f"{paths.records}: episode {i} recomputed from the checkpoint differs "
+                        f"from its record ({recorded[i]} vs {rec}): the code or the machine "
+                        "changed since it was written. Resume it where it was written, or "
+                        "move the file aside to restart the run."
+                    )
+                rec = recorded[i]
+            else:
+                line = episode_line(rec)
+                out.write(line + "\n")
+                out.flush()
+                lines.append(line)
             records.append(rec)
-            out.write(json.dumps(rec) + "\n")
-            out.flush()
             if on_episode is not None:
                 on_episode(rec)
             finished = stop.done([r["reward"] for r in records])
             if finished or time.monotonic() - last_save >= checkpoint_seconds:
-                paths.checkpoint.parent.mkdir(parents=True, exist_ok=True)
-                tmp = paths.checkpoint.with_name(paths.checkpoint.name + ".tmp")
-                torch.save(trainer.state(), tmp)
-                os.replace(tmp, paths.checkpoint)
+                save_checkpoint(
+                    paths.checkpoint, trainer.state(), paths.records, lines[: len(records)]
+                )
                 last_save = time.monotonic()
     return records

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from .config import StopRule, threshold_episode
-from .runner import read_records
+from .records import RecordsError, read_records
 from .variants import BASELINES, VARIANTS
 
 PAPER_TABLE1 = {  # success %, failure %, collision %, reward
@@ -107,9 +107,11 @@ def load_runs(out: Path) -> dict[str, list[tuple[int, list[dict[str, Any]]]]]:
     """variant name -> [(seed, records)] for every records file under ``out/records``."""
     runs: dict[str, list[tuple[int, list[dict[str, Any]]]]] = {}
     for path in sorted((out / "records").glob("*/seed*.jsonl")):
-        header, records = read_records(path)
+        header, records = read_records(path)  # a damaged file is an error naming it
         if header is None:
-            continue
+            raise RecordsError(
+                f"{path} is empty (no header): remove it, or rerun its run to write it."
+            )
         cfg = header["config"]
         name = cfg["variant"] + ("" if cfg["robot_model"] == "one_step" else " (continuous)")
         if cfg.get("index_k", 1.0) != 1.0:

@@ -9,3 +9,28 @@ def tiny(variant: str, seed: int = 0, steps: int = 60) -> RunConfig:
     return RunConfig(
         variant=variant, seed=seed, td3=TINY_TD3, max_episode_steps=steps, rnd_hidden=16, rnd_out=8
     )
+
+
+def job_ok(value):
+    """A sweep job that succeeds (for tests of rl.processes)."""
+    return value * 2
+
+
+def job_raises(message):
+    raise ValueError(message)
+
+
+def job_killed(_):
+    import os
+    import signal
+
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def job_sleeps(pid_file):
+    import os
+    import time
+    from pathlib import Path
+
+    Path(pid_file).write_text(str(os.getpid()))
+    time.sleep(120)

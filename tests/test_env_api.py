@@ -179,3 +179,32 @@ def test_runner_records_are_what_they_were_before_the_api_change(variant, name, 
     assert strip == [{k: v for k, v in r.items() if k != "wall_time"} for r in want]
     if variant == "SSA+RL":  # past the warm-up: TD3 updates are in these records
         assert sum(r["steps"] for r in got) > 1024
+
+
+@pytest.mark.parametrize("bad", [1.0, True, "3"])
+def test_vector_env_sizes_must_be_integers(bad):
+    with pytest.raises(TypeError, match="num_envs must be a positive integer"):
+        ClusteredDynamicVectorEnv(bad)
+
+
+def test_environment_nits_are_clear_errors(ssa):
+    env = ClusteredDynamicEnv()
+    with pytest.raises(ValueError, match="reset takes no options"):
+        env.reset(options="x")
+    with pytest.raises(ValueError, match="reset takes no options"):
+        ClusteredDynamicVectorEnv(2).reset(options={"a": 1})
+    env.reset(seed=0, options={})
+    with pytest.raises(ValueError, match="not booleans"):
+        env.step(np.array([True, False]))
+    with pytest.raises(ValueError, match="masked array"):
+        env.step(np.ma.array([0.0, 0.001], mask=[True, False]))
+    wrapped = SafetyFilterWrapper(ClusteredDynamicEnv(), ssa)
+    wrapped.reset(seed=0)
+    from safefilter import InputTypeError
+
+    with pytest.raises(InputTypeError, match="u_ref is None"):
+        wrapped.step(None)
+    with pytest.raises(InputTypeError, match="u_ref is None"):
+        ssa(np.zeros(4), np.zeros((0, 4)), None)
+    with pytest.raises(InputTypeError, match="masked array"):
+        ssa(np.zeros(4), np.ma.array(np.zeros((1, 4)), mask=True), np.zeros(2))

@@ -107,9 +107,10 @@ def test_parse_seeds():
     assert parse_seeds("0-3") == [0, 1, 2, 3] and parse_seeds("1,4") == [1, 4]
 
 
-def test_unknown_variant_is_a_clear_error(tmp_path):
-    with pytest.raises(SystemExit, match="unknown variant 'XYZ'"):
+def test_unknown_variant_is_a_clear_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
         main(["safety", "--variants", "XYZ", "--out", str(tmp_path)])
+    assert exc.value.code == 2 and "unknown variant 'XYZ'" in capsys.readouterr().err
 
 
 def test_plot_writes_a_figure():

@@ -1,6 +1,7 @@
 """A run killed with SIGKILL and restarted records every episode once, with the records
 an uninterrupted run of the same seed writes."""
 
+import io
 import json
 import os
 import signal
@@ -13,6 +14,7 @@ import torch
 from rl_helpers import tiny
 
 from rl.config import StopRule
+from rl.records import digest, load_checkpoint
 from rl.runner import RunPaths, read_records, run
 
 HERE = Path(__file__).parent
@@ -74,7 +76,11 @@ def test_checkpoint_loads_with_weights_only(tmp_path):
     cfg = tiny("PSN+SSA+RL")
     paths = RunPaths.of(cfg, tmp_path, tmp_path / "ck")
     run(cfg, StopRule(min_episodes=2), paths)
-    state = torch.load(paths.checkpoint, weights_only=True)
+    lines = paths.records.read_text().splitlines()[1:]
+    state = load_checkpoint(paths.checkpoint, paths.records, lines)  # weights_only inside
+    assert state["records_episodes"] == 2 and state["records_digest"] == digest(lines)
+    payload = paths.checkpoint.read_bytes().partition(b"\n")[2]
+    assert torch.load(io.BytesIO(payload), weights_only=True)["episode"] == 2
     assert state["episode"] == 2 and state["buffer"]["size"] == sum(
         json.loads(line)["steps"] for line in paths.records.read_text().splitlines()[1:]
     )

@@ -39,6 +39,13 @@ def _finite(name: str, arr: NDArray[np.float64]) -> None:
 
 def as_real(name: str, value: ArrayLike) -> NDArray[np.float64]:
     """``value`` as a float64 array; complex, string and object input is refused."""
+    if value is None:
+        raise InputTypeError(f"{name} is None; pass an array of numbers.")
+    if isinstance(value, np.ma.MaskedArray):
+        raise InputTypeError(
+            f"{name} is a masked array, whose mask the filter cannot honour; pass "
+            f"{name}.filled(value), or only the rows that are there."
+        )
     try:
         arr = np.asarray(value)
     except ValueError as exc:  # ragged nested sequences
@@ -321,6 +328,8 @@ class SafetyFilter:
             u_ref: reference control, shape (m,).
         """
         start = time.perf_counter()
+        if u_ref is None:
+            raise InputTypeError("u_ref is None; pass the reference control, shape (m,).")
         xa, oa, ua = self.check_inputs(x, obstacles, u_ref)
         assert ua is not None
         c, phi, active = self._constraints(xa, oa)

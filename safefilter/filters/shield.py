@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..errors import ConfigurationError
+from ..errors import ConfigurationError, InputTypeError
 from ..qp import Constraints, project
 from ..result import FilterResult
 from .base import Indices, SafetyFilter
@@ -93,6 +93,8 @@ class ProbabilisticShield(SafetyFilter):
 
     def filter(self, x: ArrayLike, obstacles: ArrayLike | None, u_ref: ArrayLike) -> FilterResult:
         start = time.perf_counter()
+        if u_ref is None:
+            raise InputTypeError("u_ref is None; pass the reference control, shape (m,).")
         xa, oa, ua = self.check_inputs(x, obstacles, u_ref)
         assert ua is not None
         c, phi, active = self._constraints(xa, oa)

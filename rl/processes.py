@@ -1,0 +1,124 @@
+"""Local sweeps: one fresh process per run, none outliving the sweep, none failing it.
+
+Each run gets its own spawned interpreter (a fresh one, as the records' provenance
+promises) that dies with the sweep's process: on Linux the kernel kills it when its
+parent dies (``PR_SET_PDEATHSIG``), elsewhere a watchdog thread sees the parent gone. A
+run that raises, or whose process is killed (the OOM killer, say), fails that run only:
+the others go on, and the sweep reports every failure in one line each at the end.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import multiprocessing
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+PR_SET_PDEATHSIG = 1
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """How one job ended: ``error`` is None on success, else one line saying why."""
+
+    index: int
+    error: str | None
+    value: Any = None
+
+
+def die_with_parent(parent: int) -> None:
+    """Make this process end when ``parent`` does (called first thing in every child)."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # pragma: no cover - no prctl: the watchdog
+            pass
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="parent-watchdog").start()
+
+
+def _child(job: Callable[..., Any], args: tuple, parent: int, conn: Any) -> None:
+    die_with_parent(parent)
+    try:
+        value = job(*args)
+    except BaseException as exc:  # noqa: BLE001 - every failure is reported, one line
+        text = f"{type(exc).__name__}: {exc}".replace("\n", " ")
+        conn.send(("error", text))
+    else:
+        conn.send(("ok", value))
+    finally:
+        conn.close()
+
+
+def run_all(
+    job: Callable[..., Any],
+    jobs: Sequence[tuple],
+    workers: int,
+    on_poll: Callable[[int], None] | None = None,
+    poll: float = 0.5,
+) -> list[Outcome]:
+    """``job(*args)`` for every ``args`` in ``jobs``, at most ``workers`` at a time, each in
+    its own spawned process; ``on_poll(finished)`` is called as they go."""
+    ctx = multiprocessing.get_context("spawn")
+    pending = list(enumerate(jobs))
+    running: dict[int, tuple[Any, Any]] = {}
+    outcomes: list[Outcome] = []
+    me = os.getpid()
+    try:
+        while pending or running:
+            while pending and len(running) < workers:
+                i, args = pending.pop(0)
+                recv, send = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_child, args=(job, args, me, send), daemon=True)
+                proc.start()
+                send.close()
+                running[i] = (proc, recv)
+            for i, (proc, recv) in list(running.items()):
+                if proc.is_alive() and not recv.poll():
+                    continue
+                message = None
+                try:
+                    if recv.poll(5.0):
+                        message = recv.recv()
+                except (EOFError, OSError):
+                    message = None
+                proc.join(10.0)
+                recv.close()
+                del running[i]
+                if message is None:
+                    code = proc.exitcode
+                    why = (
+                        f"its process was killed by signal {-code}"
+                        + (" (SIGKILL: the OOM killer?)" if code == -signal.SIGKILL else "")
+                        if code is not None and code < 0
+                        else f"its process exited with code {code} without a result"
+                    )
+                    outcomes.append(Outcome(i, why))
+                elif message[0] == "ok":
+                    outcomes.append(Outcome(i, None, message[1]))
+                else:
+                    outcomes.append(Outcome(i, message[1]))
+            if on_poll is not None:
+                on_poll(len(outcomes))
+            if running:
+                time.sleep(poll)
+    finally:
+        for proc, _ in running.values():  # interrupted: no run outlives the sweep
+            proc.kill()
+            proc.join(5.0)
+    return sorted(outcomes, key=lambda o: o.index)

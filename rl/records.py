@@ -1,0 +1,300 @@
+"""A run's files, and the invariant the tables rest on.
+
+*A records file holds episodes 0..n-1 exactly once, each written by one process of one
+run, or the runner refuses with a message that names the file and what to do.*
+
+How it is kept:
+
+- **One writer.** A run holds an exclusive lock (``flock``) on ``<records>.lock`` for its
+  whole life; a second writer, in this process or another, is refused at once with the
+  holder's pid. The kernel drops the lock when its holder dies, SIGKILL included.
+- **Strict reading.** Line 1 is the header, line i + 2 is episode i; a line that is not
+  a JSON object, lacks a field or is out of order is an error naming the file and the
+  line. Only a torn last line (no newline: a kill mid-write) is tolerated, and it is cut
+  off before the run appends again.
+- **Checkpoints belong to their records.** A checkpoint file starts with a line giving its
+  format and the SHA-256 of the rest, and carries the records file it belongs to and the
+  digest of that file's first k episode lines. On resume all of it is checked: a
+  checkpoint of other records, of other episodes, or with a flipped byte is refused.
+- **Resume never renumbers.** Episodes recorded after the checkpoint are recomputed and
+  each must equal, field for field but ``wall_time``, the line already there (the run is
+  deterministic); the file is appended to, never rewritten.
+- **Temporary files** are created exclusively with unique names in the target folder
+  (``mkstemp``) and renamed over the target; nothing is written through a symbolic link.
+- **Damage is moved aside, not repaired.** A records file that breaks the invariant is
+  renamed to ``<name>.damaged-<UTC time>`` with its checkpoint and the run refuses,
+  saying so; running again starts the run afresh.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import hashlib
+import io
+import json
+import os
+import stat
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+FIELDS = (
+    "episode", "outcome", "reward", "learner_reward", "steps", "total_steps",
+    "interventions", "projections", "infeasible_steps", "min_distance", "wall_time",
+)  # fmt: skip
+"""What every episode record holds (CPO's records add ``cost``)."""
+MAGIC = b"SAFEFILTER-CHECKPOINT 2 "
+"""A checkpoint's first bytes: the format, then the SHA-256 of the payload, a newline."""
+
+
+class RecordsError(RuntimeError):
+    """A records file or checkpoint breaks the invariant; the message says what to do."""
+
+
+class RunLockedError(RecordsError):
+    """Another process (or this one) is writing the run."""
+
+
+def episode_line(record: dict[str, Any]) -> str:
+    """The exact text of one record's line (the digest is over these)."""
+    return json.dumps(record)
+
+
+def digest(lines: list[str]) -> str:
+    """SHA-256 of episode lines, as the checkpoint stores it."""
+    h = hashlib.sha256()
+    for line in lines:
+        h.update(line.encode())
+        h.update(b"\n")
+    return h.hexdigest()
+
+
+def _no_link(path: Path) -> None:
+    if path.is_symlink():
+        raise RecordsError(
+            f"{path} is a symbolic link; the runner writes only regular files it owns. "
+            "Remove the link (the run's files are created where --out and --checkpoints say)."
+        )
+
+
+def read_lines(path: Path) -> tuple[dict[str, Any] | None, list[dict[str, Any]], list[str], bool]:
+    """``(header, records, episode lines, torn)`` of a records file, read strictly.
+
+    Raises:
+        RecordsError: any line but a torn last one is not what the invariant says.
+    """
+    if not path.exists() and not path.is_symlink():
+        return None, [], [], False
+    _no_link(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise RecordsError(f"cannot read records file {path}: {exc}.") from None
+    if not raw:
+        return None, [], [], False
+    torn = not raw.endswith(b"\n")
+    text = raw.decode("utf-8", errors="replace").split("\n")
+    body = text[:-1]  # the part before the last newline; text[-1] is the torn tail or ""
+    header: dict[str, Any] | None = None
+    records: list[dict[str, Any]] = []
+    lines: list[str] = []
+    for number, line in enumerate(body, start=1):
+        where = f"{path}, line {number}"
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            raise RecordsError(f"{where} is not JSON ({line[:60]!r})") from None
+        if not isinstance(row, dict):
+            raise RecordsError(f"{where} is JSON but not an object ({line[:60]!r})")
+        if number == 1:
+            if not isinstance(row.get("header"), dict):
+                raise RecordsError(f"{where} should be the run's header, not {line[:60]!r}")
+            header = row["header"]
+            continue
+        missing = [f for f in FIELDS if f not in row]
+        if missing:
+            raise RecordsError(f"{where} lacks the field(s) {missing}")
+        if row["episode"] != len(records):
+            raise RecordsError(
+                f"{where} is episode {row['episode']}, but episode {len(records)} belongs there "
+                "(an episode missing, repeated or out of order)"
+            )
+        records.append(row)
+        lines.append(line)
+    if torn and header is None and not body:
+        raise RecordsError(f"{path} holds only a torn header line")
+    return header, records, lines, torn
+
+
+def read_records(path: Path) -> tuple[dict[str, Any] | None, list[dict[str, Any]]]:
+    """(header, episode records) of a records file, read strictly (a torn last line is
+    left out); :class:`RecordsError` names the file and the line otherwise."""
+    header, records, _, _ = read_lines(path)
+    return header, records
+
+
+def move_aside(*paths: Path) -> list[Path]:
+    """Rename each existing path to ``<name>.damaged-<UTC time>``; returns the new paths."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    moved = []
+    for p in paths:
+        if p.exists() or p.is_symlink():
+            target = p.with_name(f"{p.name}.damaged-{stamp}")
+            os.replace(p, target)
+            moved.append(target)
+    return moved
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to a fresh, exclusively created temporary file in ``path``'s folder
+    and rename it over ``path`` (a link at ``path`` is replaced, never followed).
+
+    Raises:
+        RecordsError: the disk is full or the folder is not writable (the temporary file
+            is removed; ``path`` is untouched).
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        why = "the disk is full" if exc.errno == errno.ENOSPC else str(exc)
+        raise RecordsError(
+            f"could not write {path}: {why}. Nothing was lost: the run resumes from its last "
+            "checkpoint once there is room."
+        ) from None
+
+
+def open_append(path: Path) -> io.TextIOWrapper:
+    """The records file, opened to append, refusing a symbolic link."""
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_NOFOLLOW)
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise RecordsError(f"{path} is not a regular file.")
+    return os.fdopen(fd, "a")
+
+
+def truncate_torn(path: Path) -> None:
+    """Cut a torn last line off (everything after the last newline)."""
+    raw = path.read_bytes()
+    keep = raw[: raw.rfind(b"\n") + 1]
+    write_atomic(path, keep)
+
+
+_held: dict[str, int] = {}  # records paths this process holds locks on
+
+
+@contextlib.contextmanager
+def run_lock(records: Path) -> Iterator[None]:
+    """Hold the run's exclusive lock for the block (see the module docstring)."""
+    lock = records.with_name(records.name + ".lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    key = str(lock.resolve())
+    if key in _held:
+        raise RunLockedError(
+            f"{records} is already being written by this process (pid {os.getpid()}): the "
+            "same run twice in one sweep? Give each (variant, seed) once."
+        )
+    _no_link(lock)
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise RunLockedError(
+            f"{records} is being written by process {holder}; wait for it to finish or stop "
+            "it (two sweeps, or two --out folders sharing one run, must not run one run)."
+        ) from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    _held[key] = fd
+    try:
+        yield
+    finally:
+        del _held[key]
+        os.close(fd)  # releases the lock
+
+
+def save_checkpoint(path: Path, state: dict[str, Any], records: Path, lines: list[str]) -> None:
+    """Write ``state`` bound to the first ``len(lines)`` episodes of ``records``."""
+    import torch
+
+    state = dict(
+        state,
+        records_file=str(records.resolve()),
+        records_episodes=len(lines),
+        records_digest=digest(lines),
+    )
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    payload = buf.getvalue()
+    write_atomic(path, MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
+
+
+def load_checkpoint(path: Path, records: Path, lines: list[str]) -> dict[str, Any]:
+    """The checkpoint's state, after checking its checksum and that it belongs to these
+    records (the same file, an episode count they hold, the same lines).
+
+    Raises:
+        RecordsError: naming the file and what to do.
+    """
+    import torch
+
+    _no_link(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise RecordsError(f"cannot read checkpoint {path}: {exc}.") from None
+    head, _, payload = raw.partition(b"\n")
+    fix = f"remove {path} to restart the run from episode 0 (its records say what it did)"
+    if not head.startswith(MAGIC):
+        raise RecordsError(
+            f"checkpoint {path} is not a checkpoint of this runner (empty, truncated, another "
+            f"format or another program's file); {fix}."
+        )
+    if hashlib.sha256(payload).hexdigest().encode() != head[len(MAGIC) :]:
+        raise RecordsError(f"checkpoint {path} fails its checksum (a damaged file); {fix}.")
+    try:
+        state = torch.load(io.BytesIO(payload), weights_only=True)
+    except Exception as exc:  # a well-formed checksum over an unreadable payload
+        raise RecordsError(f"checkpoint {path} does not load ({exc}); {fix}.") from None
+    if not isinstance(state, dict) or "records_digest" not in state:
+        raise RecordsError(f"checkpoint {path} carries no records binding; {fix}.")
+    owner = state["records_file"]
+    if owner != str(records.resolve()):
+        raise RecordsError(
+            f"checkpoint {path} belongs to the records {owner}, not {records}: two --out "
+            "folders share one --checkpoints folder. Give this --out its own --checkpoints."
+        )
+    k = state["records_episodes"]
+    if not isinstance(k, int) or k < 0 or state.get("episode") != k:
+        raise RecordsError(f"checkpoint {path} has an invalid episode count {k!r}; {fix}.")
+    if k > len(lines):
+        raise RecordsError(
+            f"checkpoint {path} is at episode {k}, but {records} holds {len(lines)} episodes: "
+            "the records were deleted, truncated or rolled back."
+        )
+    if digest(lines[:k]) != state["records_digest"]:
+        raise RecordsError(
+            f"checkpoint {path} was written after episodes 0..{k - 1} other than those in "
+            f"{records}: the records were edited or replaced."
+        )
+    return state  # type: ignore[no-any-return]
+
+
+def same_episode(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Two records of one episode agree (every field but the wall-clock time)."""
+    return {k: v for k, v in a.items() if k != "wall_time"} == {
+        k: v for k, v in b.items() if k != "wall_time"
+    }
