@@ -123,6 +123,9 @@ def test_random_trees_are_enclosed(tree, box):
     with np.errstate(all="ignore"):
         olo, ohi = ifn(lo[None, :], hi[None, :])
     low, high = float(olo[0, 0]), float(ohi[0, 0])
+    if np.isnan(low) or np.isnan(high):  # "unknown" (an inf - inf inside): sound, both NaN
+        assert np.isnan(low) and np.isnan(high), (tree, low, high)
+        return
     rng = np.random.default_rng(0)
     points = [lo, hi, np.array([lo[0], hi[1]]), np.array([hi[0], lo[1]]), 0.5 * (lo + hi)]
     points += list(rng.uniform(lo, hi, (20, 2)))

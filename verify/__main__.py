@@ -10,7 +10,8 @@ a counterexample is reported back in robot and obstacle velocities.
 
 Exit codes: 0 proved (falsify: no counterexample found; synthesize: an index proved),
 1 refuted (a counterexample; synthesize: every candidate refuted), 2 unknown (the budget
-ran out), 64 a usage error (a bad option value).
+ran out), 64 a usage error (a bad option value, or a --resume file that is not an unknown
+result of this claim written by certify on this account), 70 an internal error.
 
 Examples:
   python -m verify certify                      # the paper's parameters and bounds
@@ -32,10 +33,11 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from safefilter import SSA, ControlAffineSystem, ObstacleModel, SafetyIndex
+from safefilter import SSA, ControlAffineSystem, ObstacleModel, SafetyIndex, UndefinedIndexError
 
-from .certify import certify
+from .certify import Certificate, certify
 from .falsify import falsify
+from .resume import ResumeError
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -119,13 +121,40 @@ def _check(args: argparse.Namespace) -> str | None:
             f"the distance range is empty: --d-low {args.d_low} must be below --d-high "
             f"{args.d_high}."
         )
+    for name in ("k_values", "margins"):
+        listed: list[float] | None = getattr(args, name, None)
+        if listed is None:
+            continue
+        flag = f"--{name.replace('_', '-')}"
+        if not all(math.isfinite(v) for v in listed):
+            return f"{flag} must be finite numbers; got {listed}."
+        if name == "k_values" and min(listed) <= 0:
+            return f"{flag} must be positive; got {listed}."
+        if name == "margins" and min(listed) < 0:
+            return f"{flag} must be >= 0; got {listed}."
+    if getattr(args, "rounds", 0) < 0:
+        return f"--rounds must be >= 0; got {args.rounds}."
     resume = getattr(args, "resume", None)
     if resume is not None and not resume.is_file():
         return f"--resume {resume}: no such file (write one with --json)."
     return None
 
 
+INTERNAL = 70
+"""An unexpected error (EX_SOFTWARE): never 1, which means refuted."""
+
+
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except (SystemExit, KeyboardInterrupt):
+        raise
+    except Exception as exc:  # an error is not a verdict: exit 70, never 1 (refuted)
+        print(f"python -m verify: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return INTERNAL
+
+
+def _main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     problem = _check(args)
@@ -175,18 +204,35 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
 
-    start_boxes = None
+    saved_cert = None
     if args.resume is not None:
         try:
             saved = json.loads(args.resume.read_text())
-            start_boxes = [(np.array(lo), np.array(hi)) for lo, hi in saved["undecided"]]
+            saved_cert = Certificate(
+                status=str(saved["verdict"]),
+                counterexample=None,
+                violation=math.nan,
+                undecided=[
+                    (np.array(lo, float), np.array(hi, float)) for lo, hi in saved["undecided"]
+                ],
+                boxes=int(saved["boxes"]),
+                proved_fraction=float(saved["decided_fraction"]),
+                seconds=0.0,
+                claim=str(saved["claim_digest"]),
+                token=str(saved["token"]),
+            )
         except (ValueError, KeyError, TypeError) as exc:
             parser.error(f"--resume {args.resume}: not a --json result of certify ({exc}).")
     start = time.perf_counter()
-    cert = certify(
-        index, x_box, o_box, args.eta, where=where, max_boxes=args.max_boxes,
-        progress=None if args.json else progress, resume_from=start_boxes,
-    )  # fmt: skip
+    try:
+        cert = certify(
+            index, x_box, o_box, args.eta, where=where, max_boxes=args.max_boxes,
+            progress=None if args.json else progress, resume_from=saved_cert,
+        )  # fmt: skip
+    except ResumeError as exc:
+        parser.error(f"--resume {args.resume}: {exc}")
+    except UndefinedIndexError as exc:
+        parser.error(str(exc))
     code = {"proved": PROVED, "refuted": REFUTED}.get(cert.status, UNKNOWN)
     example = None
     if cert.counterexample is not None:
@@ -194,16 +240,21 @@ def main(argv: list[str] | None = None) -> int:
         example["margin"] = float(cert.violation)
     if args.json:
         claim = {k: v for k, v in vars(args).items() if k not in ("command", "json", "resume")}
+        if example is not None and not math.isfinite(example["margin"]):
+            example["margin"] = None  # JSON has no Infinity: U(x) is empty there
+            example["empty_control_set"] = True
         print(json.dumps({
             "verdict": cert.status,
             "exit_code": code,
             "claim": claim,
+            "claim_digest": cert.claim,
+            "token": cert.token,
             "boxes": cert.boxes,
             "seconds": cert.seconds,
             "decided_fraction": cert.proved_fraction,
             "counterexample": example,
             "undecided": [[lo.tolist(), hi.tolist()] for lo, hi in cert.undecided],
-        }, default=str))  # fmt: skip
+        }, default=str, allow_nan=False))  # fmt: skip
         return code
     print(f"{cert.status} after {cert.boxes:,} boxes in {time.perf_counter() - start:.1f} s")
     if example is not None:

@@ -16,7 +16,14 @@ is usually undecided because it straddles phi = 0, and this split separates the 
 sides fastest. Without gradients the widest side (relative to the region) is split.
 
 :class:`NumpyStep` is the reference; ``csrc/interval_driver.c`` does the same operation
-for operation, and the tests check that both give the same boxes.
+for operation. What is identical: every correctly rounded operation (+ - * / sqrt, the
+comparisons, fmin, fmax, fabs) and every widening, so functions built of those give the
+same bounds, bit for bit (the tests check it on every operation and on special values).
+What is not: exp, log, sin, cos and pow come from NumPy's own implementations in one and
+from the C library in the other, which may differ by an ulp or two; each is widened by
+:data:`~verify.interval.TRANSCENDENTAL_ULPS`, so both enclose the true value, but their
+bounds (``margin_lo``, a box's split) and so the boxes searched may differ. The verdicts
+agree where both decide; a budget may run out after different boxes.
 """
 
 from __future__ import annotations

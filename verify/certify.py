@@ -33,6 +33,7 @@ Boxes are evaluated in C when a compiler is there (:mod:`verify.interval_c`).
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -43,12 +44,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from safefilter import SSA, SafetyIndex, StateIndex
-from safefilter.errors import CodegenError, CompilerNotFoundError
+from safefilter.errors import CodegenError, CompilerNotFoundError, UndefinedIndexError
 from safefilter.qp import min_violation
 
 from .bounds import NumpyStep, gradient_function, obstacle_state
 from .frontier import Frontier
 from .interval_c import CompiledIntervalFunction
+from .resume import check as check_resume
+from .resume import claim_digest, token
 
 log = logging.getLogger("verify.certify")
 
@@ -74,6 +77,11 @@ class Certificate:
     boxes: int
     proved_fraction: float
     seconds: float
+    claim: str = field(default="", repr=False)
+    """SHA-256 of the claim (:func:`verify.resume.claim_digest`)."""
+    token: str = field(default="", repr=False)
+    """For an unknown result, the HMAC that lets :func:`certify` resume it
+    (:mod:`verify.resume`); empty otherwise."""
 
 
 class UnsupportedControlSet(ValueError):
@@ -112,11 +120,62 @@ def _box_control_set(index: SafetyIndex | StateIndex) -> tuple[ca.SX, ca.SX, ca.
                 empty += [ca.SX(lower[r]), -ca.SX(upper[r])]
                 continue
             j, c = values[0]
-            lo_r, hi_r = lower[r] / c, upper[r] / c
+            lo_r, hi_r = (
+                _inward_quotient(ca.SX(lower[r]), c, "lo"),
+                _inward_quotient(ca.SX(upper[r]), c, "hi"),
+            )
             if c < 0:
-                lo_r, hi_r = hi_r, lo_r
+                lo_r, hi_r = (
+                    _inward_quotient(ca.SX(upper[r]), c, "lo"),
+                    _inward_quotient(ca.SX(lower[r]), c, "hi"),
+                )
             ulo[j], uhi[j] = ca.fmax(ulo[j], lo_r), ca.fmin(uhi[j], hi_r)
     return ca.vertcat(*ulo), ca.vertcat(*uhi), ca.vertcat(*empty)
+
+
+def _constant(e: ca.SX) -> float | None:
+    """The value of a constant scalar expression, else None."""
+    e = ca.SX(e)
+    return float(ca.evalf(e)) if e.is_constant() else None
+
+
+def _inward_quotient(bound: ca.SX, c: float, side: str) -> ca.SX:
+    """``bound / c`` as a bound of the control set, rounded inward where CasADi would fold
+    it into one double: the set certify reasons about then lies inside the true one.
+
+    CasADi folds an operation on constants into its round-to-nearest double when the
+    expression is built, and the interval program would take that double as exact; a
+    rounded-up upper control bound admits controls that are not in U(x) (a false proof,
+    e.g. 0.3 u <= 5200). One ulp inward covers a correctly rounded division."""
+    value = _constant(bound)
+    if value is None or not math.isfinite(value):
+        return bound / c
+    q = value / c
+    return ca.SX(math.nextafter(q, -math.inf) if side == "hi" else math.nextafter(q, math.inf))
+
+
+def _upper_product(a: ca.SX, b: ca.SX) -> ca.SX:
+    """``a * b``, rounded up where both are constants (see :func:`_inward_quotient`)."""
+    x, y = _constant(a), _constant(b)
+    if x is None or y is None:
+        return a * b
+    p = x * y
+    return ca.SX(math.nextafter(p, math.inf) if math.isfinite(p) else p)
+
+
+def _upper_sum(terms: Sequence[ca.SX]) -> ca.SX:
+    """The sum of ``terms``, its constant ones added in floating point and rounded up one ulp
+    at every addition that was not exact (see :func:`_inward_quotient`)."""
+    total, const = ca.SX(0), 0.0
+    for t in terms:
+        v = _constant(t)
+        if v is None:
+            total = total + t
+            continue
+        s = const + v
+        exact = math.isfinite(s) and s - v == const and s - const == v
+        const = s if exact or not math.isfinite(s) else math.nextafter(s, math.inf)
+    return total + const if const != 0.0 else total
 
 
 def margin_function(
@@ -127,8 +186,13 @@ def margin_function(
     sys = index.system
     ulo, uhi, empty = _box_control_set(index)
     lg = index.lg.T
-    best = sum(ca.fmin(lg[i] * ulo[i], lg[i] * uhi[i]) for i in range(sys.n_u))
-    margin = index.lf + eta * index.phi + best
+    # every constant here is enclosed outward: certify builds the margin from the rows, so
+    # any folding of its constants is certify's own and is rounded to stay an upper bound
+    best = [
+        ca.fmin(_upper_product(lg[i], ulo[i]), _upper_product(lg[i], uhi[i]))
+        for i in range(sys.n_u)
+    ]
+    margin = _upper_sum([index.lf, eta * index.phi, *best])
     gap = ca.mmax(ca.vertcat(ulo - uhi, empty))
     outs = [index.phi, margin, gap, *[ca.SX(w) for w in where]]
     return ca.Function("certify_margin", [sys.state, obstacle_state(index)], [ca.vertcat(*outs)])
@@ -144,7 +208,7 @@ def certify(
     max_boxes: int = 2_000_000,
     batch: int = 8192,
     progress: Callable[[dict[str, float]], None] | None = None,
-    resume_from: Sequence[tuple[ArrayLike, ArrayLike]] | None = None,
+    resume_from: Certificate | None = None,
     compiled: bool | None = None,
     search: str = "best",
     tighten: bool = True,
@@ -167,10 +231,14 @@ def certify(
         max_boxes: budget of evaluated boxes; then the result is ``"unknown"``.
         batch: boxes evaluated per vectorised step.
         progress: called after every step with counts (boxes, frontier, decided share).
-        resume_from: boxes to search instead of the whole region (a previous run's
-            ``undecided``, to resume it); each must lie inside the region.
+        resume_from: the :class:`Certificate` of an unknown result of this same claim, to
+            search its undecided boxes instead of the whole region; it is refused unless
+            its claim and its token check (:mod:`verify.resume`), so a proof after a
+            resume covers the whole region.
         compiled: evaluate boxes in C (True), in NumPy (False), or in C when a compiler
-            is there (None, the default); the verdicts are the same, C is faster.
+            is there (None, the default); both are sound and C is faster; their bounds
+            are identical except through exp, log, sin, cos and pow (see
+            :mod:`verify.bounds`).
         search: ``"best"`` (half of each batch the largest open boxes, half a beam that
             dives toward likely violations; see :mod:`verify.frontier`) or ``"depth"``
             (depth-first only, likeliest violation first: the search as it was, whose
@@ -209,6 +277,17 @@ def certify(
             f"x_box and o_box must bound {n_x} and {ifn.n_in - n_x} states with lo <= hi; "
             f"got lo={lo.tolist()}, hi={hi.tolist()}."
         )
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ValueError(
+            f"the region's bounds must be finite numbers; got lo={lo.tolist()}, "
+            f"hi={hi.tolist()}. Interval bounds over an infinite box prove nothing about its "
+            "interior; bound the region (the states the claim is about)."
+        )
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"batch must be a positive integer; got {batch!r}.")
+    if isinstance(max_boxes, bool) or not isinstance(max_boxes, int) or max_boxes < 0:
+        raise ValueError(f"max_boxes must be an integer >= 0; got {max_boxes!r}.")
+    claim = claim_digest(fn, lo, hi)
     scale = np.where(hi > lo, hi - lo, 1.0)
     free = hi > lo
     total = float(np.prod(scale[free])) if free.any() else 1.0
@@ -224,16 +303,14 @@ def certify(
     if resume_from is None:
         frontier.push(lo[None, :], hi[None, :], np.array([np.inf]))
     else:
-        slo = np.array([np.asarray(b[0], float) for b in resume_from]).reshape(-1, len(lo))
-        shi = np.array([np.asarray(b[1], float) for b in resume_from]).reshape(-1, len(lo))
-        if np.any(slo < lo) or np.any(shi > hi) or np.any(slo > shi):
-            raise ValueError("start boxes must lie inside the region, with lo <= hi.")
+        check_resume(resume_from, claim, len(lo), lo, hi)
+        slo = np.array([np.asarray(b[0], float) for b in resume_from.undecided])  # type: ignore[attr-defined]
+        shi = np.array([np.asarray(b[1], float) for b in resume_from.undecided])  # type: ignore[attr-defined]
         if search == "depth":
             frontier.push_dive(slo, shi)
         else:
             frontier.push(slo, shi, np.full(len(slo), np.inf))
-        volume = np.prod(np.where(free, shi - slo, 1.0), axis=1).sum() if len(slo) else 0.0
-        decided = 1.0 - float(volume) / total
+        decided = float(resume_from.proved_fraction)  # type: ignore[attr-defined]
     boxes = 0
     while len(frontier) and boxes < max_boxes:
         blo, bhi, dived = frontier.pop(min(batch, max_boxes - boxes))
@@ -242,14 +319,32 @@ def certify(
         decided += volume / total
         if len(rest["index"]):
             centre, vals = rest["centre"], rest["values"]
-            counts = np.all(vals[:, 3:] >= 0, axis=1) & (vals[:, 0] >= 0)
+            inside = np.all(vals[:, 3:] >= 0, axis=1)
+            undefined = inside & ~np.all(np.isfinite(vals[:, :2]), axis=1)
+            if undefined.any():  # the filter would raise UndefinedIndexError there
+                j = int(np.argmax(undefined))
+                raise UndefinedIndexError(
+                    f"phi or its derivatives are not finite at x={centre[j, :n_x].tolist()}, "
+                    f"o={centre[j, n_x:].tolist()} (phi={vals[j, 0]}, margin={vals[j, 1]}), "
+                    "inside the region: the filter cannot evaluate the index there, so no "
+                    "claim about it holds or fails. Exclude those states (where=...) or "
+                    "shrink the region."
+                )
+            counts = inside & (vals[:, 0] >= 0)
             bad = counts & ((vals[:, 1] > 1e-12) | (vals[:, 2] > 0))
             for i in np.flatnonzero(bad):
                 x, o = centre[i, :n_x], centre[i, n_x:]
                 if _confirm(filt, x, o):
                     v = float(vals[i, 1]) if vals[i, 2] <= 0 else np.inf
                     return Certificate(
-                        "refuted", (x, o), v, [], boxes, decided, time.perf_counter() - start
+                        "refuted",
+                        (x, o),
+                        v,
+                        [],
+                        boxes,
+                        decided,
+                        time.perf_counter() - start,
+                        claim,
                     )
             # Best first: the largest open box first (measured: at a budget of 30,000 boxes
             # this decides 90% of the volume where depth-first decides 70% and ordering by
@@ -290,8 +385,11 @@ def certify(
             )
     seconds = time.perf_counter() - start
     if not len(frontier):
-        return Certificate("proved", None, -np.inf, [], boxes, 1.0, seconds)
-    return Certificate("unknown", None, np.nan, frontier.boxes(), boxes, decided, seconds)
+        return Certificate("proved", None, -np.inf, [], boxes, 1.0, seconds, claim)
+    left = frontier.boxes()
+    return Certificate(
+        "unknown", None, np.nan, left, boxes, decided, seconds, claim, token(claim, left, decided)
+    )
 
 
 def _certify_rows(
@@ -328,7 +426,8 @@ def interval_evaluator(
 ) -> NumpyStep | CompiledIntervalFunction:
     """The branch-and-bound step over ``fn`` (and the centred form with ``grad_fn``): in C
     when ``compiled`` is True, in NumPy when False; None compiles when a C compiler is
-    there and falls back to NumPy (logged) when not. Both give the same boxes."""
+    there and falls back to NumPy (logged) when not. Both are sound (see
+    :mod:`verify.bounds` for where their bounds may differ)."""
     if compiled is False:
         return NumpyStep(fn, grad_fn)
     try:

@@ -29,27 +29,60 @@ def _up(x: Array, ulps: int = 1) -> Array:
     return x
 
 
+def _nan_in(*bounds: Array) -> NDArray[np.bool_]:
+    """Where any operand bound is NaN: the operand is unknown (possibly undefined)."""
+    bad = np.isnan(bounds[0])
+    for x in bounds[1:]:
+        bad = bad | np.isnan(x)
+    return bad
+
+
+def _unknown(bad: NDArray[np.bool_], lo: Array, hi: Array) -> tuple[Array, Array]:
+    """NaN bounds where ``bad``: an unknown operand gives an unknown result, never a
+    number (a box holding it is never decided; see :data:`NAN_IS_UNKNOWN`)."""
+    return np.where(bad, np.nan, lo), np.where(bad, np.nan, hi)
+
+
 def _mul(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
     with np.errstate(invalid="ignore", over="ignore"):
         p = np.stack([a * c, a * d, b * c, b * d])
-    p = np.where(np.isnan(p), 0.0, p)  # 0 * inf: the factor 0 is exact
-    return _down(p.min(axis=0)), _up(p.max(axis=0))
+    p = np.where(np.isnan(p), 0.0, p)  # 0 * inf of finite operands: the factor 0 is exact
+    return _unknown(_nan_in(a, b, c, d), _down(p.min(axis=0)), _up(p.max(axis=0)))
 
 
 def _div(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
-    through_zero = (c <= 0.0) & (d >= 0.0)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # inf is sound
+    through_zero = (c <= 0.0) & (d >= 0.0)  # x / 0 is +-inf or NaN for the filter: anything
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         q = np.stack([a / c, a / d, b / c, b / d])
     q = np.where(np.isnan(q), 0.0, q)
     lo, hi = _down(q.min(axis=0)), _up(q.max(axis=0))
-    return np.where(through_zero, -_INF, lo), np.where(through_zero, _INF, hi)
+    lo, hi = np.where(through_zero, -_INF, lo), np.where(through_zero, _INF, hi)
+    return _unknown(_nan_in(a, b, c, d), lo, hi)
+
+
+def _anything(where: NDArray[np.bool_], lo: Array, hi: Array) -> tuple[Array, Array]:
+    """[-inf, inf] where an operation can leave its domain: the filter gets NaN there, which
+    fmin, fmax and comparisons turn into other numbers, so the result may be anything."""
+    return np.where(where, -_INF, lo), np.where(where, _INF, hi)
 
 
 def _sq(a: Array, b: Array) -> tuple[Array, Array]:
     aa, bb = a * a, b * b
     lo = np.where(a >= 0, aa, np.where(b <= 0, bb, 0.0))
     hi = np.where(a >= 0, bb, np.where(b <= 0, aa, np.maximum(aa, bb)))
-    return _down(lo), _up(hi)
+    return _unknown(_nan_in(a, b), np.maximum(_down(lo), 0.0), _up(hi))  # a square is >= 0
+
+
+NAN_IS_UNKNOWN = True
+"""NaN never becomes a number: an operation with a NaN operand bound gives NaN bounds
+(NaN is "unknown"; a box with one is never decided), and an operation that can leave its
+domain on its operand's interval (sqrt or a fractional power below 0, log at or below 0,
+a division through 0) gives [-inf, inf]: the filter gets inf or NaN there, and fmin,
+fmax and comparisons turn NaN into other numbers (C's fmin(NaN, 1) is 1), so the result
+may be anything. The box's centre is then tested at a point, as the filter evaluates it."""
+TRIG_EXACT_BELOW = 2.0**20
+"""|x| up to which sin and cos bounds locate their extrema from x / pi (its rounding
+error stays far below the 1e-9 margin); beyond it the bounds are [-1, 1]."""
 
 
 TRANSCENDENTAL_ULPS = 4
@@ -67,10 +100,11 @@ def _trig(a: Array, b: Array, fn, phase: float) -> tuple[Array, Array]:  # type:
     has = k_hi >= k_lo
     maxima = has & ((np.mod(k_lo, 2) == 0) | (k_hi > k_lo))  # fn = +1 at even k
     minima = has & ((np.mod(k_lo, 2) == 1) | (k_hi > k_lo))
-    wide = (b - a) >= 2 * np.pi
+    far = np.maximum(np.abs(a), np.abs(b)) > TRIG_EXACT_BELOW  # x / pi too coarse there
+    wide = ((b - a) >= 2 * np.pi) | far
     hi = np.where(maxima | wide, 1.0, np.minimum(hi, 1.0))
     lo = np.where(minima | wide, -1.0, np.maximum(lo, -1.0))
-    return lo, hi
+    return _unknown(_nan_in(a, b), lo, hi)
 
 
 class IntervalFunction:
@@ -88,6 +122,7 @@ class IntervalFunction:
         self._out_offsets = np.cumsum([0] + [fn.nnz_out(i) for i in range(fn.n_out())])
         names = {getattr(ca, n): n for n in dir(ca) if n.startswith("OP_")}
         self._program = []
+        consts: dict[int, float] = {}  # registers holding a constant, for OP_CONSTPOW
         for k in range(fn.n_instructions()):
             op = fn.instruction_id(k)
             name = names.get(op, str(op))
@@ -98,7 +133,15 @@ class IntervalFunction:
                     "sign, comparisons (< <=), if_else or constant powers."
                 )
             const = fn.instruction_constant(k) if op == ca.OP_CONST else None
-            self._program.append((name, fn.instruction_input(k), fn.instruction_output(k), const))
+            ins, outs = fn.instruction_input(k), fn.instruction_output(k)
+            if name == "OP_CONST" and const is not None:
+                consts[outs[0]] = float(const)
+            elif name == "OP_CONSTPOW":  # its exponent: the exact constant in that register
+                const = consts[ins[1]]
+            if name != "OP_CONST":
+                for o in outs:
+                    consts.pop(o, None)
+            self._program.append((name, ins, outs, const))
         self.n_in = int(self._in_offsets[-1])
         self.n_out = int(self._out_offsets[-1])
 
@@ -146,19 +189,23 @@ def _apply(
         return 2 * a, 2 * b  # exact
     if name == "OP_SQ":
         return _sq(a, b)
-    if name == "OP_SQRT":
-        return _down(np.sqrt(np.maximum(a, 0.0)), 2), _up(np.sqrt(np.maximum(b, 0.0)), 2)
+    if name == "OP_SQRT":  # undefined below 0
+        with np.errstate(invalid="ignore"):
+            lo = np.maximum(_down(np.sqrt(np.maximum(a, 0.0)), 2), 0.0)
+            lo, hi = _anything(a < 0, lo, _up(np.sqrt(np.maximum(b, 0.0)), 2))
+            return _unknown(_nan_in(a, b), lo, hi)
     if name == "OP_FABS":
         lo = np.where(a >= 0, a, np.where(b <= 0, -b, 0.0))
-        return lo, np.maximum(np.abs(a), np.abs(b))
+        return _unknown(_nan_in(a, b), lo, np.maximum(np.abs(a), np.abs(b)))
     if name == "OP_SIGN":
         return np.sign(a), np.sign(b)
     if name == "OP_EXP":
         return _down(np.exp(a), TRANSCENDENTAL_ULPS), _up(np.exp(b), TRANSCENDENTAL_ULPS)
-    if name == "OP_LOG":
+    if name == "OP_LOG":  # undefined (or -inf) at and below 0
         with np.errstate(divide="ignore", invalid="ignore"):
             lo = _down(np.log(np.maximum(a, 0.0)), TRANSCENDENTAL_ULPS)
-            return lo, _up(np.log(b), TRANSCENDENTAL_ULPS)
+            lo, hi = _anything(a <= 0, lo, _up(np.log(np.maximum(b, 0.0)), TRANSCENDENTAL_ULPS))
+            return _unknown(_nan_in(a, b), lo, hi)
     if name == "OP_SIN":
         return _trig(a, b, np.sin, np.pi / 2)
     if name == "OP_COS":
@@ -167,8 +214,9 @@ def _apply(
         return _div(np.ones_like(a), np.ones_like(b), a, b)
     assert y is not None, name
     c, d = y
-    if name == "OP_ADD":
-        return _down(a + c), _up(b + d)
+    if name == "OP_ADD":  # a sum of nonnegatives stays >= 0 (a square's norm under sqrt)
+        lo = _down(a + c)
+        return np.where((a >= 0) & (c >= 0), np.maximum(lo, 0.0), lo), _up(b + d)
     if name == "OP_SUB":
         return _down(a - d), _up(b - c)
     if name == "OP_MUL":
@@ -183,28 +231,33 @@ def _apply(
         strict = name == "OP_LT"
         sure = (b < c) if strict else (b <= c)
         never = (a >= d) if strict else (a > d)
-        return np.where(sure, 1.0, 0.0), np.where(never, 0.0, 1.0)
+        lo, hi = np.where(sure, 1.0, 0.0), np.where(never, 0.0, 1.0)
+        return _unknown(_nan_in(a, b, c, d), lo, hi)
     if name == "OP_IF_ELSE_ZERO":  # c != 0 ? y : 0, with x the condition
         cond_sure = (a > 0) | (b < 0)
         cond_never = (a == 0) & (b == 0)
         lo = np.where(cond_never, 0.0, np.where(cond_sure, c, np.minimum(c, 0.0)))
         hi = np.where(cond_never, 0.0, np.where(cond_sure, d, np.maximum(d, 0.0)))
-        return lo, hi
+        return _unknown(_nan_in(a, b, c, d), lo, hi)
     if name == "OP_CONSTPOW":
-        n = float(c[0])  # the exponent is a constant: c == d
+        assert const is not None  # the exponent: the exact constant (see IntervalFunction)
+        n = float(const)
         if n == 0:
             return np.ones_like(a), np.ones_like(a)
         if n < 0:  # x^n = 1 / x^|n|, sound through the division (unbounded across 0)
-            p_lo, p_hi = _apply(name, x, (np.full_like(c, -n), np.full_like(d, -n)), const)
+            p_lo, p_hi = _apply(name, x, (np.full_like(c, -n), np.full_like(d, -n)), -n)
             return _div(np.ones_like(a), np.ones_like(a), p_lo, p_hi)
-        with np.errstate(invalid="ignore"):
+        bad = _nan_in(a, b)
+        with np.errstate(invalid="ignore", over="ignore"):
             if n == round(n) and int(n) % 2 == 0:  # even: a function of |x|
                 m_lo = np.where((a <= 0) & (b >= 0), 0.0, np.minimum(np.abs(a), np.abs(b)))
                 m_hi = np.maximum(np.abs(a), np.abs(b))
-                return _down(m_lo**n, 4), _up(m_hi**n, 4)
+                return _unknown(bad, np.maximum(_down(m_lo**n, 4), 0.0), _up(m_hi**n, 4))
             if n == round(n):  # odd: increasing
-                return _down(a**n, 4), _up(b**n, 4)
-            return _down(np.maximum(a, 0.0) ** n, 4), _up(b**n, 4)  # defined for x >= 0
+                return _unknown(bad, _down(a**n, 4), _up(b**n, 4))
+            lo = _down(np.maximum(a, 0.0) ** n, 4)  # defined for x >= 0 only
+            lo, hi = _anything(a < 0, lo, _up(np.maximum(b, 0.0) ** n, 4))
+            return _unknown(bad, lo, hi)
     raise AssertionError(name)
 
 

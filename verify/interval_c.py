@@ -29,7 +29,17 @@ CFLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math", "-shared", "-fPIC", "-st
 _P = ctypes.POINTER(ctypes.c_double)
 
 
-def _interval_line(name: str, ins: list[int], o: int) -> str:
+def c_double(value: float | None) -> str:
+    """A double as a C literal: repr, or INFINITY, -INFINITY, NAN (repr's inf is not C)."""
+    v = float(value)  # type: ignore[arg-type]
+    if v != v:
+        return "NAN"
+    if v in (float("inf"), float("-inf")):
+        return "INFINITY" if v > 0 else "(-INFINITY)"
+    return repr(v)
+
+
+def _interval_line(name: str, ins: list[int], o: int, exponent: float | None = None) -> str:
     """C for one instruction on the bound registers ``wl``/``wh`` (output computed into
     temporaries first: CasADi reuses registers, an output may be an input)."""
     a = f"wl[{ins[0]}], wh[{ins[0]}]" if ins and ins[0] >= 0 else ""
@@ -37,24 +47,24 @@ def _interval_line(name: str, ins: list[int], o: int) -> str:
     if len(ins) > 1 and ins[1] >= 0:
         c, d = f"wl[{ins[1]}]", f"wh[{ins[1]}]"
     l0, h0 = (f"wl[{ins[0]}]", f"wh[{ins[0]}]") if ins and ins[0] >= 0 else ("", "")
+    power = c_double(exponent) if exponent is not None else "NAN"
     body = {
         "OP_ASSIGN": f"l = {l0}; h = {h0};",
         "OP_NEG": f"l = -{h0}; h = -{l0};",
         "OP_TWICE": f"l = 2 * {l0}; h = 2 * {h0};",
         "OP_SQ": f"iv_sq({a}, &l, &h);",
-        "OP_SQRT": f"l = dnk(sqrt(mx({l0}, 0.0)), 2); h = upk(sqrt(mx({h0}, 0.0)), 2);",
-        "OP_FABS": f"l = {l0} >= 0 ? {l0} : ({h0} <= 0 ? -{h0} : 0.0); "
-        f"h = mx(fabs({l0}), fabs({h0}));",
+        "OP_SQRT": f"iv_sqrt({a}, &l, &h);",
+        "OP_FABS": f"iv_fabs({a}, &l, &h);",
         "OP_SIGN": f"l = sgn({l0}); h = sgn({h0});",
         "OP_EXP": f"l = dnk(exp({l0}), IV_TULPS); h = upk(exp({h0}), IV_TULPS);",
-        "OP_LOG": f"l = dnk(log(mx({l0}, 0.0)), IV_TULPS); h = upk(log({h0}), IV_TULPS);",
+        "OP_LOG": f"iv_log({a}, &l, &h);",
         "OP_SIN": f"iv_trig({a}, 1, &l, &h);",
         "OP_COS": f"iv_trig({a}, 0, &l, &h);",
         "OP_INV": f"iv_div(1.0, 1.0, {a}, &l, &h);",
     }
     if y:
         body |= {
-            "OP_ADD": f"l = dn({l0} + {c}); h = up({h0} + {d});",
+            "OP_ADD": f"iv_add({a}, {y}, &l, &h);",
             "OP_SUB": f"l = dn({l0} - {d}); h = up({h0} - {c});",
             "OP_MUL": f"iv_mul({a}, {y}, &l, &h);",
             "OP_DIV": f"iv_div({a}, {y}, &l, &h);",
@@ -63,7 +73,7 @@ def _interval_line(name: str, ins: list[int], o: int) -> str:
             "OP_LT": f"iv_cmp({a}, {y}, 1, &l, &h);",
             "OP_LE": f"iv_cmp({a}, {y}, 0, &l, &h);",
             "OP_IF_ELSE_ZERO": f"iv_if_else_zero({a}, {y}, &l, &h);",
-            "OP_CONSTPOW": f"iv_pow({a}, {c}, &l, &h);",  # the exponent is a constant
+            "OP_CONSTPOW": f"iv_pow({a}, {power}, &l, &h);",  # the exact exponent
         }
     return f"{{ double l, h; {body[name]} wl[{o}] = l; wh[{o}] = h; }}"
 
@@ -113,10 +123,11 @@ def _lines(ifn: IntervalFunction) -> tuple[list[str], list[str]]:
             points.append(f"out[{col}] = w[{ins[0]}];")
         elif name == "OP_CONST":
             assert const is not None
-            bounds.append(f"wl[{outs[0]}] = wh[{outs[0]}] = {float(const)!r};")
-            points.append(f"w[{outs[0]}] = {float(const)!r};")
+            bounds.append(f"wl[{outs[0]}] = wh[{outs[0]}] = {c_double(const)};")
+            points.append(f"w[{outs[0]}] = {c_double(const)};")
         else:
-            bounds.append(_interval_line(name, list(ins), outs[0]))
+            exponent = float(const) if name == "OP_CONSTPOW" and const is not None else None
+            bounds.append(_interval_line(name, list(ins), outs[0], exponent))
             points.append(_point_line(name, list(ins), outs[0]))
     return bounds, points
 
@@ -156,7 +167,7 @@ static inline void iv_pt(const double *x, double *out) {{
 {csrc.joinpath("interval_driver.c").read_text()}"""
     n_in, n_out = ifn.n_in, ifn.n_out
     fp = fingerprint(
-        "verify-interval/1", {"n_in": n_in, "n_out": n_out, "centred": int(gfn is not None)}, body
+        "verify-interval/2", {"n_in": n_in, "n_out": n_out, "centred": int(gfn is not None)}, body
     )
     return f'{body}\nconst char *iv_fingerprint(void) {{ return "{fp}"; }}\n', fp
 

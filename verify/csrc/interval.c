@@ -31,32 +31,45 @@ static inline double dnk(double x, int k) { while (k-- > 0) x = dn(x); return x;
 static inline double upk(double x, int k) { while (k-- > 0) x = up(x); return x; }
 
 static inline double nz(double x) { return x != x ? 0.0 : x; } /* 0 * inf: the 0 is exact */
+/* verify.interval.NAN_IS_UNKNOWN: a NaN operand bound gives NaN bounds (never a number);
+ * an operation that can leave its domain on its operand's interval gives [-inf, inf]. */
+static inline int nan4(double a, double b, double c, double d) {
+    return a != a || b != b || c != c || d != d;
+}
+#define IV_UNKNOWN(lo, hi) do { *(lo) = NAN; *(hi) = NAN; return; } while (0)
+#define IV_ANYTHING(lo, hi) do { *(lo) = -INFINITY; *(hi) = INFINITY; return; } while (0)
 /* NumPy's minimum and maximum: NaN in, NaN out (an unknown bound stays unknown) */
 static inline double mn(double a, double b) { return (a != a || b != b) ? a + b : (a < b ? a : b); }
 static inline double mx(double a, double b) { return (a != a || b != b) ? a + b : (a > b ? a : b); }
 
 static inline void iv_mul(double a, double b, double c, double d, double *lo, double *hi) {
+    if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
     double p0 = nz(a * c), p1 = nz(a * d), p2 = nz(b * c), p3 = nz(b * d);
     *lo = dn(mn(mn(p0, p1), mn(p2, p3)));
     *hi = up(mx(mx(p0, p1), mx(p2, p3)));
 }
 
 static inline void iv_div(double a, double b, double c, double d, double *lo, double *hi) {
-    if (c <= 0.0 && d >= 0.0) { *lo = -INFINITY; *hi = INFINITY; return; }
+    if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
+    if (c <= 0.0 && d >= 0.0) IV_ANYTHING(lo, hi); /* x / 0: +-inf or NaN for the filter */
     double q0 = nz(a / c), q1 = nz(a / d), q2 = nz(b / c), q3 = nz(b / d);
     *lo = dn(mn(mn(q0, q1), mn(q2, q3)));
     *hi = up(mx(mx(q0, q1), mx(q2, q3)));
 }
 
 static inline void iv_sq(double a, double b, double *lo, double *hi) {
+    if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
     double aa = a * a, bb = b * b;
-    *lo = dn(a >= 0 ? aa : (b <= 0 ? bb : 0.0));
+    *lo = mx(dn(a >= 0 ? aa : (b <= 0 ? bb : 0.0)), 0.0); /* a square is >= 0 */
     *hi = up(a >= 0 ? bb : (b <= 0 ? aa : mx(aa, bb)));
 }
 
 #define IV_TULPS 4 /* sin, cos, exp, log, pow: accurate to a few ulps, not correctly rounded */
 
+#define IV_TRIG_EXACT_BELOW 1048576.0 /* = verify.interval.TRIG_EXACT_BELOW, 2^20 */
+
 static inline void iv_trig(double a, double b, int is_sin, double *lo, double *hi) {
+    if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
     double fa = is_sin ? sin(a) : cos(a), fb = is_sin ? sin(b) : cos(b);
     double phase = is_sin ? IV_PI / 2 : 0.0;
     double l = dnk(mn(fa, fb), IV_TULPS), h = upk(mx(fa, fb), IV_TULPS);
@@ -64,12 +77,13 @@ static inline void iv_trig(double a, double b, int is_sin, double *lo, double *h
     int has = k_hi >= k_lo;
     int even = fmod(k_lo, 2.0) == 0.0, odd = fabs(fmod(k_lo, 2.0)) == 1.0;
     int maxima = has && (even || k_hi > k_lo), minima = has && (odd || k_hi > k_lo);
-    int wide = (b - a) >= 2 * IV_PI;
+    int wide = (b - a) >= 2 * IV_PI || mx(fabs(a), fabs(b)) > IV_TRIG_EXACT_BELOW;
     *hi = (maxima || wide) ? 1.0 : mn(h, 1.0);
     *lo = (minima || wide) ? -1.0 : mx(l, -1.0);
 }
 
 static inline void iv_pow(double a, double b, double n, double *lo, double *hi) {
+    if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
     if (n == 0) { *lo = 1.0; *hi = 1.0; return; }
     if (n < 0) {
         double pl, ph;
@@ -80,17 +94,19 @@ static inline void iv_pow(double a, double b, double n, double *lo, double *hi) 
     if (n == round(n) && fmod(n, 2.0) == 0.0) { /* even: a function of |x| */
         double m_lo = (a <= 0 && b >= 0) ? 0.0 : mn(fabs(a), fabs(b));
         double m_hi = mx(fabs(a), fabs(b));
-        *lo = dnk(pow(m_lo, n), IV_TULPS);
+        *lo = mx(dnk(pow(m_lo, n), IV_TULPS), 0.0);
         *hi = upk(pow(m_hi, n), IV_TULPS);
         return;
     }
     if (n == round(n)) { *lo = dnk(pow(a, n), IV_TULPS); *hi = upk(pow(b, n), IV_TULPS); return; }
-    *lo = dnk(pow(mx(a, 0.0), n), IV_TULPS); /* defined for x >= 0 */
-    *hi = upk(pow(b, n), IV_TULPS);
+    if (a < 0) IV_ANYTHING(lo, hi); /* a fractional power: defined for x >= 0 only */
+    *lo = dnk(pow(a, n), IV_TULPS);
+    *hi = upk(pow(mx(b, 0.0), n), IV_TULPS);
 }
 
 static inline void iv_cmp(double a, double b, double c, double d, int strict, double *lo,
                           double *hi) {
+    if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
     int sure = strict ? (b < c) : (b <= c), never = strict ? (a >= d) : (a > d);
     *lo = sure ? 1.0 : 0.0;
     *hi = never ? 0.0 : 1.0;
@@ -98,9 +114,36 @@ static inline void iv_cmp(double a, double b, double c, double d, int strict, do
 
 static inline void iv_if_else_zero(double a, double b, double c, double d, double *lo,
                                    double *hi) {
+    if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
     int sure = (a > 0) || (b < 0), never = (a == 0) && (b == 0);
     *lo = never ? 0.0 : (sure ? c : mn(c, 0.0));
     *hi = never ? 0.0 : (sure ? d : mx(d, 0.0));
+}
+
+static inline void iv_sqrt(double a, double b, double *lo, double *hi) {
+    if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
+    if (a < 0) IV_ANYTHING(lo, hi); /* NaN below 0 */
+    *lo = mx(dnk(sqrt(a), 2), 0.0);
+    *hi = upk(sqrt(mx(b, 0.0)), 2);
+}
+
+static inline void iv_log(double a, double b, double *lo, double *hi) {
+    if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
+    if (a <= 0) IV_ANYTHING(lo, hi); /* -inf at 0, NaN below */
+    *lo = dnk(log(a), IV_TULPS);
+    *hi = upk(log(mx(b, 0.0)), IV_TULPS);
+}
+
+static inline void iv_fabs(double a, double b, double *lo, double *hi) {
+    if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
+    *lo = a >= 0 ? a : (b <= 0 ? -b : 0.0);
+    *hi = mx(fabs(a), fabs(b));
+}
+
+static inline void iv_add(double a, double b, double c, double d, double *lo, double *hi) {
+    double l = dn(a + c); /* a sum of nonnegatives stays >= 0 */
+    *lo = (a >= 0 && c >= 0) ? mx(l, 0.0) : l;
+    *hi = up(b + d);
 }
 
 static inline double sgn(double x) { return x > 0 ? 1.0 : (x < 0 ? -1.0 : x); }

@@ -1,0 +1,129 @@
+"""Resuming an unknown certificate without trusting its file.
+
+A search that runs out of budget leaves undecided boxes; everything else in the region
+it decided itself. To resume it, certify must know that the boxes it is handed are the
+whole remainder of *this* claim's search, and not a smaller set that a hand-written or
+edited file, or another claim's result, claims. So every unknown
+:class:`~verify.certify.Certificate` carries:
+
+- ``claim``: the SHA-256 of what the claim is (the margin program as CasADi serialises
+  it, which holds the index, the system, the control set, eta and the side conditions;
+  the region's bounds; the code of ``verify``);
+- ``token``: an HMAC-SHA256 over the claim, the exact undecided boxes and the decided
+  fraction, keyed by a secret created once per user (``<cache>/certify.key``, mode 0600).
+
+certify issues a token only for the remainder of a search it ran, and resumes only from
+a certificate whose claim equals the current one and whose token checks: then "proved"
+after a resume covers the whole region. A file written by hand, edited, of another
+claim, of another version of the code, or of a finished search is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import os
+import secrets
+from importlib import resources
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+KEY_FILE = "certify.key"
+
+
+class ResumeError(ValueError):
+    """A resume certificate that cannot be trusted for this claim; the message says why."""
+
+
+def code_digest() -> str:
+    """SHA-256 of the sources of ``verify`` (Python and C) that decide a claim."""
+    h = hashlib.sha256()
+    root = resources.files("verify")
+    for name in sorted(p.name for p in root.iterdir() if p.name.endswith(".py")):
+        h.update(name.encode())
+        h.update(root.joinpath(name).read_bytes())
+    csrc = root.joinpath("csrc")
+    for name in sorted(p.name for p in csrc.iterdir() if p.name.endswith(".c")):
+        h.update(name.encode())
+        h.update(csrc.joinpath(name).read_bytes())
+    return h.hexdigest()
+
+
+def claim_digest(fn: ca.Function, lo: NDArray[np.float64], hi: NDArray[np.float64]) -> str:
+    """What the claim is, as one digest (see the module docstring)."""
+    h = hashlib.sha256()
+    h.update(fn.serialize().encode())
+    h.update(np.ascontiguousarray(lo, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(hi, dtype=np.float64).tobytes())
+    h.update(code_digest().encode())
+    return h.hexdigest()
+
+
+def _key() -> bytes:
+    from safefilter.cache import default_cache_dir
+
+    folder = Path(default_cache_dir())
+    folder.mkdir(parents=True, exist_ok=True, mode=0o700)
+    path = folder / KEY_FILE
+    if not path.exists():
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+        with os.fdopen(fd, "wb") as f:
+            f.write(secrets.token_bytes(32))
+    key = path.read_bytes()
+    if len(key) != 32:
+        raise ResumeError(f"{path} is not a certify key (32 bytes); remove it to make a new one.")
+    return key
+
+
+def token(
+    claim: str,
+    boxes: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+    decided: float,
+) -> str:
+    """The HMAC that vouches for ``boxes`` being the whole remainder of ``claim``."""
+    mac = hmac.new(_key(), claim.encode(), hashlib.sha256)
+    mac.update(np.float64(decided).tobytes())
+    for lo, hi in boxes:
+        mac.update(np.ascontiguousarray(lo, dtype=np.float64).tobytes())
+        mac.update(np.ascontiguousarray(hi, dtype=np.float64).tobytes())
+    return mac.hexdigest()
+
+
+def check(certificate: object, claim: str, n_dims: int, lo: NDArray, hi: NDArray) -> None:
+    """Raise :class:`ResumeError` unless ``certificate`` may be resumed for ``claim``."""
+    status = getattr(certificate, "status", None)
+    if status is None or not hasattr(certificate, "undecided"):
+        raise ResumeError(
+            f"resume_from must be the Certificate of an unknown result of this claim (or "
+            f"python -m verify certify --json output); got {type(certificate).__name__}."
+        )
+    if status != "unknown":
+        raise ResumeError(
+            f"the result to resume is {status!r}: only an unknown result has boxes left; "
+            "a finished one is its own answer."
+        )
+    if getattr(certificate, "claim", None) != claim:
+        raise ResumeError(
+            "the result to resume is of another claim (index, system, control set, eta, "
+            "side conditions, region or code version differ): certify this claim afresh."
+        )
+    boxes = certificate.undecided  # type: ignore[attr-defined]
+    if not boxes:
+        raise ResumeError("the result to resume has no undecided boxes; it is not unknown.")
+    for i, (blo, bhi) in enumerate(boxes):
+        blo, bhi = np.asarray(blo, dtype=float), np.asarray(bhi, dtype=float)
+        if blo.shape != (n_dims,) or bhi.shape != (n_dims,):
+            raise ResumeError(f"undecided box {i} has shape {blo.shape}, not ({n_dims},).")
+        if not (np.all(np.isfinite(blo)) and np.all(np.isfinite(bhi))):
+            raise ResumeError(f"undecided box {i} has non-finite bounds.")
+        if np.any(blo < lo) or np.any(bhi > hi) or np.any(blo > bhi):
+            raise ResumeError(f"undecided box {i} lies outside the region (or has lo > hi).")
+    want = token(claim, boxes, float(certificate.proved_fraction))  # type: ignore[attr-defined]
+    if not hmac.compare_digest(want, str(getattr(certificate, "token", ""))):
+        raise ResumeError(
+            "the result to resume does not carry a valid token: it was not written by "
+            "certify for this claim on this account, or it was edited since. Certify afresh."
+        )
