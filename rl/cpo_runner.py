@@ -16,9 +16,7 @@ import torch
 
 from .config import RunConfig
 from .cpo import CPO, Batch, CPOConfig, collect
-from .variants import variant
-
-OBS_DIM, ACT_DIM = 6, 2
+from .trainer_base import ACT_DIM, OBS_DIM, TrainerBase
 
 
 def merge(batches: list[Batch], episodes: list[int]) -> Batch:
@@ -34,22 +32,17 @@ def merge(batches: list[Batch], episodes: list[int]) -> Batch:
     return Batch(**cat, episode_cost=cost, episode_length=length)
 
 
-class CPOTrainer:
+class CPOTrainer(TrainerBase):
     """The runner's trainer interface (``run_episode``, ``state``, ``load``) for CPO."""
 
     def __init__(self, cfg: RunConfig) -> None:
-        from .runner import environment
-
-        self.cfg, self.variant = cfg, variant(cfg.variant)
-        torch.manual_seed(cfg.seed)
-        self.env, self.max_action = environment(cfg)
+        super().__init__(cfg)
         s = cfg.cpo
         self.agent = CPO(
             OBS_DIM, ACT_DIM, CPOConfig(hidden=s.hidden, max_kl=s.max_kl, cost_limit=s.cost_limit)
         )
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.pending: list[Batch] = []
-        self.episode, self.total_steps = 0, 0
 
     def run_episode(self) -> dict[str, Any]:
         start = time.perf_counter()
@@ -93,28 +86,20 @@ class CPOTrainer:
 
     def state(self) -> dict[str, Any]:
         return {
-            "config_hash": self.cfg.config_hash(),
-            "episode": self.episode,
-            "total_steps": self.total_steps,
+            **self.base_state(),
             "policy": self.agent.policy.state_dict(),
             "v_r": self.agent.v_r.state_dict(),
             "v_c": self.agent.v_c.state_dict(),
             "vf_opt": self.agent.vf_opt.state_dict(),
             "pending": [{f.name: getattr(b, f.name) for f in fields(Batch)} for b in self.pending],
             "gen": self.gen.get_state(),
-            "torch_rng": torch.get_rng_state(),
-            "env_rng": self.env.unwrapped.np_random.bit_generator.state,
         }
 
     def load(self, state: dict[str, Any]) -> None:
-        self.episode, self.total_steps = int(state["episode"]), int(state["total_steps"])
         self.agent.policy.load_state_dict(state["policy"])
         self.agent.v_r.load_state_dict(state["v_r"])
         self.agent.v_c.load_state_dict(state["v_c"])
         self.agent.vf_opt.load_state_dict(state["vf_opt"])
         self.pending = [Batch(**b) for b in state["pending"]]
         self.gen.set_state(state["gen"])
-        torch.set_rng_state(state["torch_rng"])
-        if self.episode > 0:
-            self.env.reset(seed=self.cfg.seed)
-            self.env.unwrapped.np_random.bit_generator.state = state["env_rng"]
+        self.load_base(state)

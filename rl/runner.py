@@ -31,6 +31,7 @@ import torch
 
 from .buffers import ReplayBuffer, concat
 from .config import RunConfig, StopRule
+from .cpo_runner import CPOTrainer
 from .exploration import RND, perturbed_copy
 from .records import (
     RecordsError,
@@ -47,10 +48,10 @@ from .records import (
     write_atomic,
 )
 from .td3 import TD3
-from .variants import make_env, variant
+from .trainer_base import ACT_DIM, OBS_DIM, TrainerBase, environment  # noqa: F401
+from .variants import variant
 
 log = logging.getLogger("rl.runner")
-OBS_DIM, ACT_DIM = 6, 2
 
 
 def learner_reward(
@@ -64,24 +65,11 @@ def learner_reward(
     return float(reward)
 
 
-def environment(cfg: RunConfig) -> tuple[Any, np.ndarray]:
-    """The run's environment (behind its variant's filter) and the policy's action bound."""
-    env = make_env(
-        variant(cfg.variant), cfg.robot_model, cfg.filter_slots, cfg.max_episode_steps,
-        cfg.index_k,
-    )  # fmt: skip
-    # the exact float64 bound of the learner's range (the float32 space's is 1e-10 short)
-    bound = env.unwrapped.cfg.policy_u_max  # type: ignore[attr-defined]
-    return env, np.full(2, bound, dtype=np.float64)
-
-
-class Trainer:
+class Trainer(TrainerBase):
     """The training loop every variant shares; the variant switches parts on as data."""
 
     def __init__(self, cfg: RunConfig) -> None:
-        self.cfg, self.variant = cfg, variant(cfg.variant)
-        torch.manual_seed(cfg.seed)
-        self.env, self.max_action = environment(cfg)
+        super().__init__(cfg)
         td3 = cfg.td3
         self.agent = TD3(OBS_DIM, ACT_DIM, td3)
         self.buffer = ReplayBuffer(OBS_DIM, ACT_DIM, td3.buffer_size)
@@ -91,7 +79,6 @@ class Trainer:
         )
         self.rng = np.random.default_rng(cfg.seed)  # action noise and batch sampling
         self.psn_gen = torch.Generator().manual_seed(cfg.seed)
-        self.episode, self.total_steps = 0, 0
 
     # -- one update ------------------------------------------------------------------
     def update(self) -> None:
@@ -170,21 +157,16 @@ class Trainer:
     # -- checkpoints -----------------------------------------------------------------
     def state(self) -> dict[str, Any]:
         return {
-            "config_hash": self.cfg.config_hash(),
-            "episode": self.episode,
-            "total_steps": self.total_steps,
+            **self.base_state(),
             "agent": self.agent.state_dict(),
             "buffer": self.buffer.state_dict(),
             "demo": None if self.demo is None else self.demo.state_dict(),
             "rnd": None if self.rnd is None else self.rnd.full_state(),
             "rng": self.rng.bit_generator.state,
-            "torch_rng": torch.get_rng_state(),
             "psn_rng": self.psn_gen.get_state(),
-            "env_rng": self.env.unwrapped.np_random.bit_generator.state,
         }
 
     def load(self, state: dict[str, Any]) -> None:
-        self.episode, self.total_steps = int(state["episode"]), int(state["total_steps"])
         self.agent.load_state_dict(state["agent"])
         self.buffer.load_state_dict(state["buffer"])
         if self.demo is not None:
@@ -192,18 +174,13 @@ class Trainer:
         if self.rnd is not None:
             self.rnd.load_full_state(state["rnd"])
         self.rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
         self.psn_gen.set_state(state["psn_rng"])
-        if self.episode > 0:  # the next reset continues the environment's own stream
-            self.env.reset(seed=self.cfg.seed)  # creates np_random; then its saved state
-            self.env.unwrapped.np_random.bit_generator.state = state["env_rng"]
+        self.load_base(state)
 
 
-def make_trainer(cfg: RunConfig) -> Any:
+def make_trainer(cfg: RunConfig) -> TrainerBase:
     """The variant's trainer: :class:`Trainer` (TD3) or :class:`rl.cpo_runner.CPOTrainer`."""
     if variant(cfg.variant).algo == "cpo":
-        from .cpo_runner import CPOTrainer
-
         return CPOTrainer(cfg)
     return Trainer(cfg)
 
