@@ -22,6 +22,8 @@ from numpy.typing import NDArray
 from safefilter import CBF, ControlAffineSystem, StateIndex
 from verify import Simulation, simulate
 
+from ._figure import finish
+
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
@@ -100,11 +102,9 @@ def plot(sim: Simulation, path: str | Path | None = None) -> Figure:
     axs[2].legend(fontsize=7)
     for ax in axs:
         ax.set_xlabel("t [s]")
-    fig.suptitle("adaptive cruise control: a CBF on the headway (state index, no obstacle)")
-    fig.tight_layout()
-    if path is not None:
-        fig.savefig(Path(path), dpi=90)
-    return fig
+    return finish(
+        fig, "adaptive cruise control: a CBF on the headway (state index, no obstacle)", path
+    )
 
 
 if __name__ == "__main__":

@@ -17,6 +17,8 @@ from numpy.typing import NDArray
 from safefilter import CBF, ControlAffineSystem, StateIndex
 from verify import Simulation, simulate
 
+from ._figure import finish
+
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
@@ -88,11 +90,7 @@ def plot(sim: Simulation, path: str | Path | None = None) -> Figure:
     axs[1, 0].set_ylabel("velocity [rad/s]")
     axs[0, 0].legend(loc="lower left", fontsize=7)
     axs[1, 0].legend(loc="lower left", fontsize=7)
-    fig.suptitle("joint limits (red) padded by 0.3 (blue): CBF, no obstacle")
-    fig.tight_layout()
-    if path is not None:
-        fig.savefig(Path(path), dpi=90)
-    return fig
+    return finish(fig, "joint limits (red) padded by 0.3 (blue): CBF, no obstacle", path)
 
 
 if __name__ == "__main__":

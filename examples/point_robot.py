@@ -23,6 +23,8 @@ from numpy.typing import NDArray
 from safefilter import CBF, ControlAffineSystem, ObstacleModel, SafetyIndex, StateIndex
 from verify import Simulation, simulate
 
+from ._figure import finish
+
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
@@ -110,11 +112,7 @@ def plot(sim: Simulation, path: str | Path | None = None) -> Figure:
     axs[3].axhline(0, color="k", lw=0.6)
     axs[3].set_xlabel("t [s]")
     axs[3].legend(fontsize=7)
-    fig.suptitle("3-D point robot: a moving obstacle and a box in one CBF (gain 3)")
-    fig.tight_layout()
-    if path is not None:
-        fig.savefig(Path(path), dpi=90)
-    return fig
+    return finish(fig, "3-D point robot: a moving obstacle and a box in one CBF (gain 3)", path)
 
 
 if __name__ == "__main__":
