@@ -235,3 +235,42 @@ def test_a_full_disk_while_checkpointing_is_a_clear_error_and_leaves_no_temp(
     assert not [p for p in mine.checkpoint.parent.iterdir() if p.name.endswith(".tmp")]
     monkeypatch.undo()
     assert strip(run(cfg, StopRule(min_episodes=5), mine))[:4] == reference[3]
+
+
+SCRIPT = """
+import sys
+sys.path.insert(0, {here!r})
+from pathlib import Path
+from rl_helpers import tiny
+from rl.config import StopRule
+from rl.runner import RunPaths, run
+cfg = tiny("SSA+RL", seed=1)
+run(cfg, StopRule(min_episodes=6), RunPaths.of(cfg, Path({res!r}), Path({ck!r})),
+    checkpoint_seconds=0.0)
+"""
+
+
+def test_kills_at_random_moments_never_break_the_invariant(reference, tmp_path):
+    """SIGKILL at random moments (mid-episode, mid-line, mid-checkpoint), then resume:
+    the records are always episodes 0..n-1 once each, and the finished run's are the
+    undisturbed run's."""
+    import random
+    import signal
+
+    cfg, _, _, want = reference
+    res, ck = tmp_path / "r", tmp_path / "ck"
+    paths = RunPaths.of(cfg, res, ck)
+    rng = random.Random(11)
+    code = SCRIPT.format(here=str(HERE), res=str(res), ck=str(ck))
+    for _ in range(4):
+        proc = subprocess.Popen(
+            [sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": str(HERE.parent)}
+        )
+        time.sleep(rng.uniform(1.0, 4.0))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        _, records = read_records(paths.records)
+        assert [r["episode"] for r in records] == list(range(len(records)))
+    done = run(cfg, StopRule(min_episodes=6), paths)
+    assert strip(done)[:4] == want and len(done) == 6
+    assert [r["episode"] for r in read_records(paths.records)[1]] == list(range(6))
