@@ -41,6 +41,18 @@ class TD3Config:
     per environment step after that. Before, the (untrained) actor acts, with noise."""
     buffer_size: int = 1_000_000
     """Replay buffer capacity (transitions)."""
+    bootstrap_terminal: bool = False
+    """Bootstrap the TD target through terminal transitions too (``r + gamma min Q'``
+    whatever ``terminated`` says), as the authors' code does; False is standard TD3 (the
+    target stops at a collision or the goal). An ablation option (see results/README.md)."""
+    absolute_target_noise: bool = False
+    """Target policy smoothing noise (and its clip) in the environment's units, as the
+    authors' code has it (std 0.2 against actions of +-0.005, so nearly every target
+    action is clipped to a corner); False: fractions of the action range, as TD3's paper
+    states them. An ablation option."""
+
+    ABLATIONS = ("bootstrap_terminal", "absolute_target_noise")
+    """Fields hashed only when set, so the runs before them keep their config hashes."""
 
 
 @dataclass(frozen=True)
@@ -106,6 +118,9 @@ class RunConfig:
             del out["cpo"]  # what a TD3 run computes does not depend on it
         if self.index_k == 1.0:
             del out["index_k"]  # the paper's index: the hash it always had
+        for name in TD3Config.ABLATIONS:
+            if not getattr(self.td3, name):
+                del out["td3"][name]  # the standard learner: the hash it always had
         return out
 
     @classmethod

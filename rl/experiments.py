@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .config import RunConfig, StopRule
+from .config import RunConfig, StopRule, TD3Config
 from .processes import run_all
 from .records import RecordsError, read_records
 from .runner import RunPaths, run
@@ -260,9 +260,13 @@ def _ray_failures(futures, labels: list[str]) -> list[str]:  # type: ignore[no-u
 def _configs(args: argparse.Namespace) -> list[RunConfig]:
     names = _variants(args.variants)
     seeds = args.seeds
+    td3 = TD3Config(
+        bootstrap_terminal=args.bootstrap_terminal,
+        absolute_target_noise=args.absolute_target_noise,
+    )
     base = RunConfig(
         robot_model=args.robot_model, max_episode_steps=args.max_episode_steps,
-        index_k=args.index_k,
+        index_k=args.index_k, td3=td3,
     )  # fmt: skip
     from dataclasses import replace
 
@@ -359,6 +363,18 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help=f"a smoke test: variants {', '.join(QUICK_VARIANTS)}, seeds 0-1, 3 episodes, "
         "into OUT/quick; a few minutes on 2 cores",
+    )
+    runs.add_argument(
+        "--bootstrap-terminal",
+        action="store_true",
+        help="ablation: the TD target bootstraps through collisions and the goal, as the "
+        "authors' code does (own records folder and table row)",
+    )
+    runs.add_argument(
+        "--absolute-target-noise",
+        action="store_true",
+        help="ablation: target smoothing noise 0.2 in the environment's units, as the "
+        "authors' code has it (own records folder and table row)",
     )
     runs.add_argument("--no-progress", action="store_true", help="no progress bar")
     p_safety = sub.add_parser(

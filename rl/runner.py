@@ -52,6 +52,8 @@ from .trainer_base import ACT_DIM, OBS_DIM, TrainerBase, environment  # noqa: F4
 from .variants import variant
 
 log = logging.getLogger("rl.runner")
+ABLATION_TAGS = {"bootstrap_terminal": "bootstrap-terminal", "absolute_target_noise": "abs-noise"}
+"""Folder and table suffixes of the TD3 ablations (:class:`rl.config.TD3Config`)."""
 
 
 def learner_reward(
@@ -71,7 +73,7 @@ class Trainer(TrainerBase):
     def __init__(self, cfg: RunConfig) -> None:
         super().__init__(cfg)
         td3 = cfg.td3
-        self.agent = TD3(OBS_DIM, ACT_DIM, td3)
+        self.agent = TD3(OBS_DIM, ACT_DIM, td3, action_scale=float(self.max_action[0]))
         self.buffer = ReplayBuffer(OBS_DIM, ACT_DIM, td3.buffer_size)
         self.demo = ReplayBuffer(OBS_DIM, ACT_DIM, td3.buffer_size) if self.variant.lfd else None
         self.rnd = (
@@ -215,6 +217,9 @@ class RunPaths:
             folder += f"-{cfg.robot_model}"
         if cfg.index_k != 1.0:
             folder += f"-k{cfg.index_k:g}"
+        for name, tag in ABLATION_TAGS.items():  # an ablation's runs never share a folder
+            if getattr(cfg.td3, name):
+                folder += f"-{tag}"
         name = f"{folder}/seed{cfg.seed}"
         return cls(results / "records" / f"{name}.jsonl", checkpoints / f"{name}.pt")
 

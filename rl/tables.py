@@ -29,6 +29,7 @@ import numpy as np
 
 from .config import StopRule, threshold_episode
 from .records import RecordsError, read_records
+from .runner import ABLATION_TAGS
 from .variants import BASELINES, VARIANTS
 
 PAPER_TABLE1 = {  # success %, failure %, collision %, reward
@@ -116,6 +117,9 @@ def load_runs(out: Path) -> dict[str, list[tuple[int, list[dict[str, Any]]]]]:
         name = cfg["variant"] + ("" if cfg["robot_model"] == "one_step" else " (continuous)")
         if cfg.get("index_k", 1.0) != 1.0:
             name += f" (k={cfg['index_k']:g})"
+        for field_name, tag in ABLATION_TAGS.items():
+            if cfg.get("td3", {}).get(field_name):
+                name += f" ({tag})"
         runs.setdefault(name, []).append((int(cfg["seed"]), records))
     for name in runs:
         runs[name].sort(key=lambda t: t[0])

@@ -3,7 +3,11 @@
 Actions are in normalised units, ``[-1, 1]`` per axis (the actor ends in tanh); the
 environment's action is ``max_action`` times that. The critics see normalised actions
 too, so the learner is the same whatever the environment's units (the paper's policy
-range is +-0.005); noise fractions are of the action range, as in the reference.
+range is +-0.005). The target smoothing noise is a fraction of the action range, as
+TD3's paper states it; the authors' code adds it in the environment's units (std 0.2
+against actions of +-0.005), which ``TD3Config.absolute_target_noise`` reproduces, and
+bootstraps through terminal transitions (``TD3Config.bootstrap_terminal``); their
+critics also see raw, not normalised, actions (results/README.md lists the differences).
 """
 
 from __future__ import annotations
@@ -69,8 +73,17 @@ class Batch:
 class TD3:
     """The learner. ``update`` is one TD3 step on a batch; ``act`` the deterministic policy."""
 
-    def __init__(self, obs_dim: int, act_dim: int, cfg: TD3Config, device: str = "cpu") -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        cfg: TD3Config,
+        device: str = "cpu",
+        action_scale: float = 1.0,
+    ) -> None:
         self.cfg, self.device = cfg, torch.device(device)
+        self.action_scale = float(action_scale)
+        """The environment's action per normalised unit (for absolute target noise)."""
         self.actor = Actor(obs_dim, act_dim, cfg.hidden).to(self.device)
         self.actor_target = copy.deepcopy(self.actor)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, fused=True)
@@ -102,11 +115,15 @@ class TD3:
         """
         cfg = self.cfg
         # Target policy smoothing: clipped noise on the target actor's action
-        noise = (torch.randn_like(b.act) * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
+        std, clip = cfg.policy_noise, cfg.noise_clip
+        if cfg.absolute_target_noise:  # the authors': in the environment's units
+            std, clip = std / self.action_scale, clip / self.action_scale
+        noise = (torch.randn_like(b.act) * std).clamp(-clip, clip)
         next_act = (self.actor_target(b.next_obs) + noise).clamp(-1.0, 1.0)
         # Clipped double Q: the smaller of the two target critics
         q1_t, q2_t = self.critic_target(b.next_obs, next_act)
-        return b.reward + cfg.discount * (1.0 - b.terminated) * torch.min(q1_t, q2_t)
+        go_on = 1.0 if cfg.bootstrap_terminal else (1.0 - b.terminated)
+        return b.reward + cfg.discount * go_on * torch.min(q1_t, q2_t)
 
     def update(self, b: Batch) -> dict[str, float]:
         cfg = self.cfg
