@@ -103,3 +103,12 @@ def test_synthesize_command(capsys):
     out = capsys.readouterr().out
     assert "k=0.02, margin=0: falsified" in out and "proved: k=1" in out
     assert main([*args, "--k-values", "0.02", "--margins", "0", "--rounds", "0"]) == REFUTED
+
+
+def test_the_robot_model_defaults_to_the_experiments_one_step_model(capsys):
+    assert main(["certify"]) == REFUTED
+    out = capsys.readouterr().out
+    assert "one_step model" in out and "31,247 boxes" in out
+    assert main(["certify", "--robot-model", "continuous"]) == REFUTED
+    out = capsys.readouterr().out
+    assert "continuous model" in out and "31,183 boxes" in out

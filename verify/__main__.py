@@ -57,6 +57,12 @@ def _parser() -> argparse.ArgumentParser:
         "--v-max", type=float, default=0.02,
         help="velocity bound |v + u| <= v_max, 0 for none (0.02)",
     )  # fmt: skip
+    shared.add_argument(
+        "--robot-model", choices=("one_step", "continuous"), default="one_step",
+        help="the robot model the filter uses: the experiments' one-step model x_dot = "
+        "(v + u, u) (default; what SSA+RL trains with, rl --robot-model) or the continuous "
+        "double integrator x_dot = (v, u)",
+    )  # fmt: skip
     shared.add_argument("--robot-speed", type=float, default=0.02, help="|v_robot| per axis")
     shared.add_argument("--obstacle-speed", type=float, default=0.02, help="|v_obst| per axis")
     shared.add_argument("--d-low", type=float, default=0.03, help="closest distance (0.03)")
@@ -161,7 +167,9 @@ def _main(argv: list[str] | None = None) -> int:
     if problem is not None:
         parser.error(problem)
     v_max = args.v_max if args.v_max > 0 else None
-    system = ControlAffineSystem.double_integrator(2, u_max=args.u_max, v_max=v_max)
+    system = ControlAffineSystem.double_integrator(
+        2, u_max=args.u_max, v_max=v_max, one_step=args.robot_model == "one_step"
+    )
     obstacle = ObstacleModel.constant_velocity(2)
     index = SafetyIndex.distance(system, obstacle, d_min=args.d_min, k=args.k)
     x, o = system.state, obstacle.state
@@ -177,7 +185,8 @@ def _main(argv: list[str] | None = None) -> int:
         x_box = ([0, 0, -vr, -vr], [0, 0, vr, vr])
         o_box = ([-r, -r, -vo, -vo], [r, r, vo, vo])
     print(
-        f"claim: d_min={args.d_min}, k={args.k}, eta={args.eta}, |u| <= {args.u_max}, "
+        f"claim: {args.robot_model} model, d_min={args.d_min}, k={args.k}, eta={args.eta}, "
+        f"|u| <= {args.u_max}, "
         f"velocity bound {v_max}, |v_robot| <= {vr}, |v_obstacle| <= {vo}, "
         f"{args.d_low} <= d <= {args.d_high}",
         file=sys.stderr if getattr(args, "json", False) else sys.stdout,
