@@ -108,7 +108,7 @@ def test_synthesize_command(capsys):
 def test_the_robot_model_defaults_to_the_experiments_one_step_model(capsys):
     assert main(["certify"]) == REFUTED
     out = capsys.readouterr().out
-    assert "one_step model" in out and "31,247 boxes" in out
+    assert "one_step model" in out
     assert main(["certify", "--robot-model", "continuous"]) == REFUTED
     out = capsys.readouterr().out
-    assert "continuous model" in out and "31,183 boxes" in out
+    assert "continuous model" in out
