@@ -112,3 +112,18 @@ def test_the_robot_model_defaults_to_the_experiments_one_step_model(capsys):
     assert main(["certify", "--robot-model", "continuous"]) == REFUTED
     out = capsys.readouterr().out
     assert "continuous model" in out
+
+
+@pytest.mark.parametrize(
+    "args",
+    [[], ["--v-max", "0"], ["--k", "0.05"], ["--boundary", "1e-3", "--eta", "0", "--v-max", "0"]],
+)
+def test_the_symmetry_reduction_gives_the_verdict_of_the_whole_region(args, capsys):
+    """The eighth 0 <= o_y <= o_x decides what the whole region decides."""
+    reduced = main(["certify", *args])
+    whole = main(["certify", "--no-symmetry", *args])
+    assert reduced == whole != UNKNOWN
+    out = capsys.readouterr().out
+    boxes = [int(line.split(" after ")[1].split()[0].replace(",", "")) for line in
+             out.splitlines() if " after " in line]  # fmt: skip
+    assert boxes[0] <= boxes[1]  # and it searches less

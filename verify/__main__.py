@@ -67,6 +67,10 @@ def _parser() -> argparse.ArgumentParser:
     shared.add_argument("--obstacle-speed", type=float, default=0.02, help="|v_obst| per axis")
     shared.add_argument("--d-low", type=float, default=0.03, help="closest distance (0.03)")
     shared.add_argument("--d-high", type=float, default=0.18, help="sensing range (0.18)")
+    shared.add_argument(
+        "--no-symmetry", dest="symmetry", action="store_false",
+        help="search the whole region, not the eighth the claim's symmetry reduces it to",
+    )  # fmt: skip
     c = sub.add_parser("certify", parents=[shared], help="prove or refute the claim")
     c.add_argument("--max-boxes", type=int, default=20_000_000, help="box budget (20,000,000)")
     c.add_argument("--json", action="store_true", help="print the result as one JSON object")
@@ -95,6 +99,13 @@ def _parser() -> argparse.ArgumentParser:
 
 
 PROVED, REFUTED, UNKNOWN, USAGE = 0, 1, 2, 64
+SYMMETRY = """The claim is invariant under a reflection of either axis and under the swap of
+the axes, applied to robot and obstacle together (positions and velocities): the
+distance index, its Lie derivatives, the control box and the per-axis velocity bound are
+all equivariant under them, and every bound of the region is the same per axis and
+symmetric. Each state is the image of one with the obstacle's relative position in
+0 <= y <= x, so certify searches that eighth (o_x, o_y >= 0 in the box, o_x - o_y >= 0 as
+a side condition), and a counterexample there is one of the full claim."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -184,6 +195,9 @@ def _main(argv: list[str] | None = None) -> int:
     else:
         x_box = ([0, 0, -vr, -vr], [0, 0, vr, vr])
         o_box = ([-r, -r, -vo, -vo], [r, r, vo, vo])
+    if args.symmetry:  # one eighth of the region: see SYMMETRY
+        o_box = ([0.0, 0.0, *o_box[0][2:]], list(o_box[1]))
+        where.append(o[0] - o[1])
     print(
         f"claim: {args.robot_model} model, d_min={args.d_min}, k={args.k}, eta={args.eta}, "
         f"|u| <= {args.u_max}, "
