@@ -1,0 +1,121 @@
+"""Paired comparisons of two table rows over the seeds they share.
+
+Runs of two variants with the same seed share the seed's initial actor and environment
+stream, so their difference per seed is the comparison to make (not two overlapping
+intervals). For each metric of Table I (success, collision and failure rates and the mean
+reward over a run's first N episodes): the mean paired difference, a percentile bootstrap
+interval over seeds, and Wilcoxon's signed-rank test (scipy; exact for small samples);
+:func:`holm` corrects a family of p-values.
+
+    python -m rl.stats OUT "SSA+RL" "SSA+RL (bootstrap-terminal)" [--episodes 50]
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+METRICS = ("success", "collision", "failure", "reward")
+
+
+@dataclass(frozen=True)
+class Paired:
+    """One metric's paired comparison (b minus a) over ``n`` shared seeds."""
+
+    metric: str
+    n: int
+    mean_a: float
+    mean_b: float
+    diff: float
+    ci: tuple[float, float]
+    p_value: float
+    higher: int
+    lower: int
+
+
+def per_run(records: list[dict[str, Any]], episodes: int) -> dict[str, float]:
+    """A run's Table I numbers over its first ``episodes`` episodes (rates in %)."""
+    first = records[:episodes]
+    n = len(first)
+    rate = {k: 100.0 * sum(r["outcome"] == k for r in first) / n for k in METRICS[:3]}
+    return {**rate, "reward": float(np.mean([r["reward"] for r in first]))}
+
+
+def paired(
+    a: dict[int, dict[str, float]],
+    b: dict[int, dict[str, float]],
+    metric: str,
+    resamples: int = 10_000,
+    seed: int = 0,
+) -> Paired:
+    """b - a over the seeds both have, with a bootstrap CI and a signed-rank test."""
+    from scipy.stats import wilcoxon
+
+    seeds = sorted(set(a) & set(b))
+    if not seeds:
+        raise ValueError("the two rows share no seed: a paired comparison needs the same seeds")
+    x = np.array([a[s][metric] for s in seeds])
+    y = np.array([b[s][metric] for s in seeds])
+    d = y - x
+    rng = np.random.default_rng(seed)
+    boots = rng.choice(d, size=(resamples, len(d)), replace=True).mean(axis=1)
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    p = 1.0 if np.all(d == 0) else float(wilcoxon(d, zero_method="wilcox").pvalue)
+    return Paired(metric, len(seeds), float(x.mean()), float(y.mean()), float(d.mean()),
+                  (float(lo), float(hi)), p, int((d > 0).sum()), int((d < 0).sum()))  # fmt: skip
+
+
+def holm(p_values: list[float]) -> list[float]:
+    """Holm's step-down adjustment of a family of p-values (same order as given)."""
+    order = np.argsort(p_values)
+    m = len(p_values)
+    adjusted = np.empty(m)
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * p_values[i]))
+        adjusted[i] = running
+    return adjusted.tolist()
+
+
+def compare_rows(out: Path, row_a: str, row_b: str, episodes: int = 50) -> list[Paired]:
+    """Every Table I metric of two rows of the tables under ``out``, paired by seed."""
+    from .tables import load_runs
+
+    runs = load_runs(out)
+    for row in (row_a, row_b):
+        if row not in runs:
+            raise SystemExit(f"no runs of {row!r} under {out}/records; rows: {sorted(runs)}")
+    a = {s: per_run(r, episodes) for s, r in runs[row_a] if len(r) >= episodes}
+    b = {s: per_run(r, episodes) for s, r in runs[row_b] if len(r) >= episodes}
+    return [paired(a, b, m) for m in METRICS]
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m rl.stats", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument("out", type=Path, help="results directory (records under OUT/records)")
+    parser.add_argument("row_a", help='a table row, e.g. "SSA+RL"')
+    parser.add_argument("row_b", help='another, e.g. "SSA+RL (bootstrap-terminal)"')
+    parser.add_argument("--episodes", type=int, default=50, help="first episodes per run (50)")
+    args = parser.parse_args(argv)
+    rows = compare_rows(args.out, args.row_a, args.row_b, args.episodes)
+    holm_p = holm([r.p_value for r in rows])
+    print(f"{args.row_b} minus {args.row_a}, paired by seed ({rows[0].n} seeds, first "
+          f"{args.episodes} episodes)\n")  # fmt: skip
+    print(
+        "| metric | a | b | b - a [95% bootstrap CI] | seeds b > a / b < a | Wilcoxon p | Holm p |"
+    )
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for r, hp in zip(rows, holm_p, strict=True):
+        print(f"| {r.metric} | {r.mean_a:.1f} | {r.mean_b:.1f} | {r.diff:+.1f} "
+              f"[{r.ci[0]:+.1f}, {r.ci[1]:+.1f}] | {r.higher} / {r.lower} | {r.p_value:.3f} | "
+              f"{hp:.3f} |")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
