@@ -233,3 +233,55 @@ def test_soundness_fuzz_every_proof_holds_at_sampled_states():
             proofs += 1
             assert sampled_ok(index, 1.0, box, n=50, seed=trial), (bound, coeff, gain, top)
     assert proofs > 5
+
+
+def test_fuzz_regions_with_infinite_nan_or_zero_width_bounds():
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    system = ControlAffineSystem.from_dynamics(x, u, x_dot=ca.vertcat(x[1], u), u_min=-1, u_max=1)
+    index = StateIndex(system, [x[1] + 0.1 * x[0] ** 2])
+    rng = np.random.default_rng(3)
+    specials = [np.inf, -np.inf, np.nan]
+    for _ in range(30):
+        lo = rng.uniform(-2, 0, 2)
+        hi = lo + rng.choice([0.0, 0.5, 2.0], 2)  # zero-width sides included
+        bad = rng.random() < 0.5
+        if bad:
+            (lo if rng.random() < 0.5 else hi)[rng.integers(2)] = rng.choice(specials)
+        if bad:  # refused: not finite (or, for a bound of inf below, lo > hi)
+            with pytest.raises(ValueError, match="finite|lo <= hi"):
+                certify(index, (lo, hi), None, eta=1.0, max_boxes=2_000)
+            continue
+        cert = certify(index, (lo, hi), None, eta=1.0, max_boxes=2_000)
+        if cert.status == "proved":
+            assert sampled_ok(index, 1.0, (lo, hi), n=40)
+
+
+def test_fuzz_mutated_resume_files_are_refused(tmp_path, capsys):
+    args = ["certify", "--v-max", "0", "--max-boxes", "2000", "--json"]
+    assert main(args) == UNKNOWN
+    saved = json.loads(capsys.readouterr().out)
+    rng = np.random.default_rng(5)
+    for trial in range(12):
+        content = json.loads(json.dumps(saved))
+        kind = trial % 4
+        if kind == 0:  # nudge one bound of one box
+            box = content["undecided"][int(rng.integers(len(content["undecided"])))]
+            side = box[int(rng.integers(2))]
+            side[int(rng.integers(len(side)))] += float(rng.choice([-1e-9, 1e-9]))
+        elif kind == 1:
+            content["decided_fraction"] = min(1.0, content["decided_fraction"] + 1e-6)
+        elif kind == 2:
+            del content["undecided"][int(rng.integers(len(content["undecided"])))]
+        else:
+            content["claim_digest"] = content["claim_digest"][::-1]
+        path = tmp_path / f"m{trial}.json"
+        path.write_text(json.dumps(content))
+        with pytest.raises(SystemExit) as exc:
+            main(["certify", "--v-max", "0", "--max-boxes", "10", "--resume", str(path)])
+        assert exc.value.code == USAGE, (trial, kind)
+        capsys.readouterr()
+    intact = tmp_path / "intact.json"
+    intact.write_text(json.dumps(saved))
+    assert main(["certify", "--v-max", "0", "--max-boxes", "10", "--resume", str(intact)]) in (
+        UNKNOWN, REFUTED, 0,
+    )  # fmt: skip
