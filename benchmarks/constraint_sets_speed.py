@@ -72,19 +72,15 @@ def _single(fast, probs) -> float:  # type: ignore[no-untyped-def]
 
 
 def _batch(fast, probs, slots: int, repeats: int = 20) -> float:  # type: ignore[no-untyped-def]
-    n = len(probs)
-    xs = np.array([p[0] for p in probs])
-    obs = np.zeros((n, slots, 4))
-    obs[:, :3] = np.array([p[1] for p in probs])
-    mask = np.zeros((n, slots))
-    mask[:, :3] = 1.0
-    us = np.array([p[2] for p in probs])
+    from filter_speed import batch_arrays
+
+    xs, obs, mask, us = batch_arrays(probs, slots)
     fast.batch(xs, obs, mask, us)
     per = []
     for _ in range(repeats):
         t = time.perf_counter_ns()
         fast.batch(xs, obs, mask, us)
-        per.append((time.perf_counter_ns() - t) / 1e3 / n)
+        per.append((time.perf_counter_ns() - t) / 1e3 / len(probs))
     return float(np.median(per))
 
 

@@ -96,6 +96,15 @@ def casadi_qpsol_filter(index: SafetyIndex):
     return filt
 
 
+def batch_arrays(problems, slots: int):  # type: ignore[no-untyped-def]
+    """The problems as ``batch`` arrays: states, obstacle slots, mask, references."""
+    n, k = len(problems), problems[0][1].shape[0]
+    obs, mask = np.zeros((n, slots, 4)), np.zeros((n, slots))
+    obs[:, :k] = np.array([p[1] for p in problems])
+    mask[:, :k] = 1.0
+    return np.array([p[0] for p in problems]), obs, mask, np.array([p[2] for p in problems])
+
+
 def time_each(fn, problems):
     times = np.empty(len(problems))
     outs = []
@@ -124,12 +133,7 @@ def main(n_problems: int = 2000, n_batch: int = 4096, repeats: int = 30) -> list
 
     _, batch_problems = make_problems(n_batch, seed=1) if n_batch != n_problems else (0, problems)
     nb = len(batch_problems)
-    xs = np.array([p[0] for p in batch_problems])
-    obs = np.zeros((nb, SLOTS, 4))
-    obs[:, :3] = np.array([p[1] for p in batch_problems])
-    mask = np.zeros((nb, SLOTS))
-    mask[:, :3] = 1.0
-    urefs = np.array([p[2] for p in batch_problems])
+    xs, obs, mask, urefs = batch_arrays(batch_problems, SLOTS)
     fast.batch(xs, obs, mask, urefs)
     per = []
     for _ in range(repeats):

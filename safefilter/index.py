@@ -17,6 +17,7 @@ the same row times k). :class:`SafetyIndex` is one row per sensed obstacle;
 from __future__ import annotations
 
 import re
+from typing import TypeGuard
 
 import casadi as ca
 import numpy as np
@@ -34,9 +35,16 @@ def function_name(name: str, suffix: str) -> str:
     return re.sub(r"_+", "_", f"{stem}_{suffix}")
 
 
+def is_real_number(value: object) -> TypeGuard[float | np.integer | np.floating]:
+    """A Python or NumPy int or float, not a bool (True is no gain)."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+        value, (bool, np.bool_)
+    )
+
+
 def check_lifts(lift: object, rows: int, what: str) -> list[float | None]:
     """One lift gain (or None) per row: a number for every row, or one per row."""
-    if lift is None or isinstance(lift, (int, float, np.integer, np.floating)):
+    if lift is None or is_real_number(lift):
         lifts = [lift] * rows
     else:
         try:
@@ -56,11 +64,7 @@ def check_lifts(lift: object, rows: int, what: str) -> list[float | None]:
         if k is None:
             out.append(None)
             continue
-        if (
-            isinstance(k, (bool, np.bool_))
-            or not isinstance(k, (int, float, np.integer, np.floating))
-            or not (np.isfinite(k) and k > 0)
-        ):
+        if not is_real_number(k) or not (np.isfinite(k) and k > 0):
             raise ConfigurationError(
                 f"{what}: the lift of row {i} must be a finite positive number (the k in "
                 f"phi + k phi_dot); got {k!r}."

@@ -10,10 +10,9 @@ import numpy as np
 import pytest
 
 from safefilter import SSA, ControlAffineSystem, StateIndex, UndefinedIndexError
-from safefilter.errors import EmptyControlSetError
-from safefilter.qp import min_violation
 from verify import certify
-from verify.__main__ import INTERNAL, REFUTED, UNKNOWN, USAGE, main
+from verify.__main__ import INTERNAL, PROVED, REFUTED, UNKNOWN, USAGE, main
+from verify.falsify import violation
 from verify.resume import ResumeError
 
 
@@ -29,13 +28,8 @@ def folded(bound: float, coeff: float = 0.3, gain: float = -6.7, u_max: float = 
 
 
 def lp_violation(index, eta, x):
-    c, phi, active = SSA(index, max(eta, 1e-12)).constraints(x, None)
-    if not active.any():
-        return -np.inf
-    try:
-        return min_violation(c)[0]
-    except EmptyControlSetError:
-        return np.inf
+    """The filter's exact LP at x (verify.falsify's measure; a state index has no obstacle)."""
+    return violation(SSA(index, max(eta, 1e-12)), x, np.zeros(0))
 
 
 def sampled_ok(index, eta, box, n=300, seed=0):
@@ -282,6 +276,5 @@ def test_fuzz_mutated_resume_files_are_refused(tmp_path, capsys):
         capsys.readouterr()
     intact = tmp_path / "intact.json"
     intact.write_text(json.dumps(saved))
-    assert main(["certify", "--v-max", "0", "--max-boxes", "10", "--resume", str(intact)]) in (
-        UNKNOWN, REFUTED, 0,
-    )  # fmt: skip
+    resumed = main(["certify", "--v-max", "0", "--max-boxes", "10", "--resume", str(intact)])
+    assert resumed in (UNKNOWN, PROVED)  # the claim is true: never refuted

@@ -1,6 +1,7 @@
 """The environment as generic RL libraries find it: the learner's action space, float32
 observations, checkers without warnings, a base install that imports it."""
 
+import contextlib
 import json
 import subprocess
 import sys
@@ -60,11 +61,11 @@ def test_vector_env_clips_the_same_way():
     actions = np.array([[0.0, 0.03], [0.0, -0.2], [0.004, 0.002]])
     for authority in (False, True):
         vec.reset(seed=4)
-        with vec.filter_authority() if authority else np.errstate():
+        with vec.filter_authority() if authority else contextlib.nullcontext():
             obs_v = vec.step(actions)[0]
         for i in range(3):
             single.reset(seed=4 + i)
-            with single.filter_authority() if authority else np.errstate():
+            with single.filter_authority() if authority else contextlib.nullcontext():
                 obs_s = single.step(actions[i])[0]
             np.testing.assert_array_equal(obs_v[i], obs_s)
 

@@ -39,7 +39,11 @@ def _nan_in(*bounds: Array) -> NDArray[np.bool_]:
 
 def _unknown(bad: NDArray[np.bool_], lo: Array, hi: Array) -> tuple[Array, Array]:
     """NaN bounds where ``bad``: an unknown operand gives an unknown result, never a
-    number (a box holding it is never decided; see :data:`NAN_IS_UNKNOWN`)."""
+    number (a box with a NaN bound is never decided). The rule everywhere: NaN never
+    becomes a number, and an operation that can leave its domain on its operand's
+    interval (sqrt or a fractional power below 0, log at or below 0, a division through
+    0) gives [-inf, inf] (:func:`_anything`): the filter gets inf or NaN there, and fmin,
+    fmax and comparisons turn NaN into other numbers (C's fmin(NaN, 1) is 1)."""
     return np.where(bad, np.nan, lo), np.where(bad, np.nan, hi)
 
 
@@ -73,13 +77,6 @@ def _sq(a: Array, b: Array) -> tuple[Array, Array]:
     return _unknown(_nan_in(a, b), np.maximum(_down(lo), 0.0), _up(hi))  # a square is >= 0
 
 
-NAN_IS_UNKNOWN = True
-"""NaN never becomes a number: an operation with a NaN operand bound gives NaN bounds
-(NaN is "unknown"; a box with one is never decided), and an operation that can leave its
-domain on its operand's interval (sqrt or a fractional power below 0, log at or below 0,
-a division through 0) gives [-inf, inf]: the filter gets inf or NaN there, and fmin,
-fmax and comparisons turn NaN into other numbers (C's fmin(NaN, 1) is 1), so the result
-may be anything. The box's centre is then tested at a point, as the filter evaluates it."""
 TRIG_EXACT_BELOW = 2.0**20
 """|x| up to which sin and cos bounds locate their extrema from x / pi (its rounding
 error stays far below the 1e-9 margin); beyond it the bounds are [-1, 1]."""

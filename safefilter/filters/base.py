@@ -17,7 +17,7 @@ from ..errors import (
     NonFiniteInputError,
     UndefinedIndexError,
 )
-from ..index import SafetyIndex
+from ..index import SafetyIndex, is_real_number
 from ..qp import Constraints, project
 from ..result import FilterResult, RowLayout
 from ..state_index import StateIndex
@@ -111,9 +111,7 @@ def index_list(indices: object, what: str) -> tuple[Index, ...]:
 
 def gains(value: object, n: int, name: str, allow_zero: bool = False) -> tuple[float, ...]:
     """One gain per index: a single number for all, or one per index."""
-    if isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
-        value, (bool, np.bool_)
-    ):
+    if is_real_number(value):
         values = [value] * n
     else:
         try:
@@ -129,10 +127,7 @@ def gains(value: object, n: int, name: str, allow_zero: bool = False) -> tuple[f
             )
     out = []
     for v in values:
-        ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(
-            v, (bool, np.bool_)
-        )
-        if not ok or not (np.isfinite(v) and (v >= 0 if allow_zero else v > 0)):
+        if not is_real_number(v) or not (np.isfinite(v) and (v >= 0 if allow_zero else v > 0)):
             raise ConfigurationError(
                 f"{name} must be {'nonnegative' if allow_zero else 'positive'} and finite; "
                 f"got {value!r}."

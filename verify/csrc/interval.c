@@ -31,7 +31,7 @@ static inline double dnk(double x, int k) { while (k-- > 0) x = dn(x); return x;
 static inline double upk(double x, int k) { while (k-- > 0) x = up(x); return x; }
 
 static inline double nz(double x) { return x != x ? 0.0 : x; } /* 0 * inf: the 0 is exact */
-/* verify.interval.NAN_IS_UNKNOWN: a NaN operand bound gives NaN bounds (never a number);
+/* as verify.interval._unknown: a NaN operand bound gives NaN bounds (never a number);
  * an operation that can leave its domain on its operand's interval gives [-inf, inf]. */
 static inline int nan4(double a, double b, double c, double d) {
     return a != a || b != b || c != c || d != d;
