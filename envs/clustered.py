@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import contextlib
 import numbers
-from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
@@ -92,19 +90,29 @@ class ControlAuthority:
     cfg: ClusteredConfig
     _filtering = False
 
-    @contextlib.contextmanager
-    def filter_authority(self) -> Iterator[None]:
+    def filter_authority(self) -> _Authority:
         """Within this block ``step`` takes controls in ``filter_action_space``."""
-        before = self._filtering
-        self._filtering = True
-        try:
-            yield
-        finally:
-            self._filtering = before
+        return _Authority(self)
 
     def _clip(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
         bound = self.cfg.filter_u_max if self._filtering else self.cfg.policy_u_max
         return np.clip(u, -bound, bound)
+
+
+class _Authority:
+    """The ``with`` block of :meth:`ControlAuthority.filter_authority` (a plain object, not
+    a generator: the wrappers enter one every step)."""
+
+    __slots__ = ("before", "env")
+
+    def __init__(self, env: ControlAuthority) -> None:
+        self.env, self.before = env, False
+
+    def __enter__(self) -> None:
+        self.before, self.env._filtering = self.env._filtering, True
+
+    def __exit__(self, *exc: object) -> None:
+        self.env._filtering = self.before
 
 
 def control_spaces(cfg: ClusteredConfig) -> tuple[spaces.Box, spaces.Box]:

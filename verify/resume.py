@@ -20,6 +20,7 @@ claim, of another version of the code, or of a finished search is refused.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import hmac
 import os
@@ -38,8 +39,10 @@ class ResumeError(ValueError):
     """A resume certificate that cannot be trusted for this claim; the message says why."""
 
 
+@functools.cache
 def code_digest() -> str:
-    """SHA-256 of the sources of ``verify`` (Python and C) that decide a claim."""
+    """SHA-256 of the sources of ``verify`` (Python and C) that decide a claim, read once
+    per process (the code the process runs)."""
     h = hashlib.sha256()
     root = resources.files("verify")
     for name in sorted(p.name for p in root.iterdir() if p.name.endswith(".py")):
