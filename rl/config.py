@@ -111,6 +111,31 @@ class RunConfig:
     when not 1, so the paper's runs keep their hashes."""
     cpo: CPOSettings = field(default_factory=lambda: CPOSettings())
     """CPO's options (used by the CPO variant only, and hashed only for it)."""
+    trainer: str = "single"
+    """Which code trains the run: "single" (:class:`rl.runner.Trainer`, one run per
+    process, the readable reference) or "population" (:mod:`rl.population`: many runs
+    in one process, their networks stacked). The two compute the same algorithm with
+    different kernels, so their numbers differ; a run is resumed by the trainer that
+    started it. Hashed only when not "single"."""
+    dtype: str = "float32"
+    """The population's matmul precision: "float32" or "bfloat16" (hidden layers under
+    CPU autocast; see :mod:`rl.stacked`). Hashed only when not "float32"."""
+
+    TRAINERS = ("single", "population")
+    DTYPES = ("float32", "bfloat16")
+
+    def __post_init__(self) -> None:
+        if self.trainer not in self.TRAINERS:
+            raise ValueError(f"trainer must be one of {self.TRAINERS}; got {self.trainer!r}.")
+        if self.dtype not in self.DTYPES:
+            raise ValueError(f"dtype must be one of {self.DTYPES}; got {self.dtype!r}.")
+        if self.dtype != "float32" and self.trainer != "population":
+            raise ValueError(
+                f"dtype {self.dtype!r} needs trainer='population' (the single trainer is "
+                "float32 only)."
+            )
+        if self.trainer == "population" and self.variant.replace(" ", "").upper() == "CPO":
+            raise ValueError("CPO trains one run per process: use trainer='single' for it.")
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -121,6 +146,9 @@ class RunConfig:
         for name in TD3Config.ABLATIONS:
             if not getattr(self.td3, name):
                 del out["td3"][name]  # the standard learner: the hash it always had
+        for name, default in (("trainer", "single"), ("dtype", "float32")):
+            if out[name] == default:
+                del out[name]  # the single trainer's runs keep the hashes they had
         return out
 
     @classmethod

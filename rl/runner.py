@@ -17,37 +17,26 @@ names the file and what to do.* Checkpoints load with ``torch.load(weights_only=
 
 from __future__ import annotations
 
-import json
 import logging
-import subprocess
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, SupportsFloat
 
 import numpy as np
 import torch
 
+from .book import RunBook
 from .buffers import ReplayBuffer, concat
 from .config import RunConfig, StopRule
 from .cpo_runner import CPOTrainer
 from .exploration import RND, perturbed_copy
 from .records import (
-    RecordsError,
-    episode_line,
-    load_checkpoint,
-    move_aside,
-    open_append,
-    read_lines,
     read_records,  # noqa: F401  (re-exported: the runner's readers import it from here)
     run_lock,
-    same_episode,
-    save_checkpoint,
-    truncate_torn,
-    write_atomic,
 )
-from .td3 import TD3
+from .td3 import TD3, Batch
 from .trainer_base import ACT_DIM, OBS_DIM, TrainerBase, environment  # noqa: F401
 from .variants import variant
 
@@ -67,6 +56,20 @@ def learner_reward(
     return float(reward)
 
 
+@dataclass
+class _EpisodeTally:
+    """What an episode's record counts, as its steps go by."""
+
+    min_distance: float
+    steps: int = 0
+    reward: float = 0.0
+    learned: float = 0.0
+    interventions: int = 0
+    projections: int = 0
+    infeasible: int = 0
+    info: dict[str, Any] = field(default_factory=dict)
+
+
 class Trainer(TrainerBase):
     """The training loop every variant shares; the variant switches parts on as data."""
 
@@ -83,8 +86,12 @@ class Trainer(TrainerBase):
         self.psn_gen = torch.Generator().manual_seed(cfg.seed)
 
     # -- one update ------------------------------------------------------------------
-    def update(self) -> None:
+    def batch(self) -> Batch | None:
+        """The next update's batch (LfD's mix, RND's bonus added, its predictor trained),
+        or None while the buffer holds no more than ``learning_starts`` transitions."""
         td3, dev = self.cfg.td3, self.agent.device
+        if self.buffer.size <= td3.learning_starts:
+            return None
         if self.demo is not None and self.demo.size > self.cfg.lfd_min:
             n_demo = round(self.cfg.lfd_fraction * td3.batch_size)
             batch = concat(
@@ -96,64 +103,78 @@ class Trainer(TrainerBase):
         if self.rnd is not None:
             batch.reward = batch.reward + self.rnd.intrinsic(batch.next_obs)
             self.rnd.train_step(batch.next_obs)
-        self.agent.update(batch)
+        return batch
 
-    # -- one episode -----------------------------------------------------------------
+    def update(self) -> None:
+        """One TD3 update, if the buffer is past ``learning_starts``."""
+        batch = self.batch()
+        if batch is not None:
+            self.agent.update(batch)
+
+    # -- one episode, one step at a time -------------------------------------------------
     def run_episode(self) -> dict[str, Any]:
         """Train through one episode; returns its record."""
-        start = time.perf_counter()
-        cfg, v = self.cfg, self.variant
-        obs, info = self.env.reset(seed=cfg.seed if self.episode == 0 else None)
-        actor = perturbed_copy(self.agent.actor, cfg.psn_std, self.psn_gen) if v.psn else None
-        steps = interventions = projections = infeasible = 0
-        reward = learned = 0.0
-        min_distance = float(info["min_distance"])
-        noise = cfg.td3.exploration_noise
+        self.begin_episode()
         while True:
-            a = self.agent.act(obs, actor)
-            if not v.psn:
-                a = np.clip(a + self.rng.normal(0.0, noise, ACT_DIM), -1.0, 1.0)
-            action = a * self.max_action
-            next_obs, r, terminated, truncated, info = self.env.step(action)
-            safety = bool(info.get("safety_intervened", False))
-            r_learn = learner_reward(r, action, info, v.penalty)
-            self.buffer.add(obs, a, r_learn, next_obs, terminated, truncated)
-            if self.demo is not None and safety:
-                self.demo.add(
-                    obs,
-                    info["u_applied"] / self.max_action,
-                    r_learn,
-                    next_obs,
-                    terminated,
-                    truncated,
-                )
-            if self.buffer.size > cfg.td3.learning_starts:
-                self.update()
-            steps += 1
-            reward += float(r)
-            learned += r_learn
-            interventions += safety
-            projections += info.get("filter_status", "passthrough") != "passthrough"
-            infeasible += info.get("filter_status") == "infeasible"
-            min_distance = min(min_distance, float(info["min_distance"]))
-            obs = next_obs
-            if terminated or truncated:
-                break
+            done = self.env_step()
+            self.update()
+            if done:
+                return self.end_episode()
+
+    def begin_episode(self) -> None:
+        """Reset the environment (and draw PSN's actor) for the next episode."""
+        cfg = self.cfg
+        self._start = time.perf_counter()
+        self._obs, info = self.env.reset(seed=cfg.seed if self.episode == 0 else None)
+        psn = self.variant.psn
+        self._actor = perturbed_copy(self.agent.actor, cfg.psn_std, self.psn_gen) if psn else None
+        self._ep = _EpisodeTally(min_distance=float(info["min_distance"]))
+
+    def env_step(self) -> bool:
+        """Act (with exploration noise), step the environment, store the transition;
+        returns whether the episode ended. The update of the step comes after this."""
+        v, ep = self.variant, self._ep
+        a = self.agent.act(self._obs, self._actor)
+        if not v.psn:
+            noise = self.rng.normal(0.0, self.cfg.td3.exploration_noise, ACT_DIM)
+            a = np.clip(a + noise, -1.0, 1.0)
+        action = a * self.max_action
+        next_obs, r, terminated, truncated, info = self.env.step(action)
+        safety = bool(info.get("safety_intervened", False))
+        r_learn = learner_reward(r, action, info, v.penalty)
+        self.buffer.add(self._obs, a, r_learn, next_obs, terminated, truncated)
+        if self.demo is not None and safety:
+            demo_a = info["u_applied"] / self.max_action
+            self.demo.add(self._obs, demo_a, r_learn, next_obs, terminated, truncated)
+        ep.steps += 1
+        ep.reward += float(r)
+        ep.learned += r_learn
+        ep.interventions += safety
+        ep.projections += info.get("filter_status", "passthrough") != "passthrough"
+        ep.infeasible += info.get("filter_status") == "infeasible"
+        ep.min_distance = min(ep.min_distance, float(info["min_distance"]))
+        ep.info = info
+        self._obs = next_obs
+        return bool(terminated or truncated)
+
+    def end_episode(self) -> dict[str, Any]:
+        """Count the finished episode; returns its record."""
+        ep, info = self._ep, self._ep.info
         self.episode += 1
-        self.total_steps += steps
+        self.total_steps += ep.steps
         outcome = "collision" if info["collision"] else "success" if info["success"] else "failure"
         return {
             "episode": self.episode - 1,
             "outcome": outcome,
-            "reward": reward,
-            "learner_reward": learned,
-            "steps": steps,
+            "reward": ep.reward,
+            "learner_reward": ep.learned,
+            "steps": ep.steps,
             "total_steps": self.total_steps,
-            "interventions": interventions,
-            "projections": projections,
-            "infeasible_steps": infeasible,
-            "min_distance": min_distance,
-            "wall_time": time.perf_counter() - start,
+            "interventions": ep.interventions,
+            "projections": ep.projections,
+            "infeasible_steps": ep.infeasible,
+            "min_distance": ep.min_distance,
+            "wall_time": time.perf_counter() - self._start,
         }
 
     # -- checkpoints -----------------------------------------------------------------
@@ -185,20 +206,6 @@ def make_trainer(cfg: RunConfig) -> TrainerBase:
     if variant(cfg.variant).algo == "cpo":
         return CPOTrainer(cfg)
     return Trainer(cfg)
-
-
-def git_commit() -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-            cwd=Path(__file__).resolve().parent,
-        )
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 @dataclass(frozen=True)
@@ -255,20 +262,6 @@ def run(
         return _run_locked(cfg, stop, paths, checkpoint_seconds, on_episode)
 
 
-def _read_or_move_aside(paths: RunPaths) -> tuple[Any, list[dict[str, Any]], list[str], bool]:
-    try:
-        return read_lines(paths.records)
-    except RecordsError as exc:
-        moved = move_aside(paths.records)
-        if paths.checkpoint.exists():  # its records are gone: it cannot be resumed from
-            moved += move_aside(paths.checkpoint)
-        raise RecordsError(
-            f"{exc}. The file breaks the records invariant (episodes 0..n-1, once each), so "
-            f"it was moved aside ({', '.join(map(str, moved))}); run again to start this run "
-            "afresh, or restore the file if it was damaged by hand."
-        ) from None
-
-
 def _run_locked(
     cfg: RunConfig,
     stop: StopRule,
@@ -276,63 +269,18 @@ def _run_locked(
     checkpoint_seconds: float,
     on_episode: Callable[[dict[str, Any]], None] | None,
 ) -> list[dict[str, Any]]:
-    header, records, lines, torn = _read_or_move_aside(paths)
-    want = cfg.config_hash()
-    if header is not None and header.get("config_hash") != want:
-        raise ValueError(
-            f"{paths.records} holds a run with config hash {header.get('config_hash')}, not "
-            f"{want} ({cfg.variant}, seed {cfg.seed}); use another --out directory (with its "
-            "own --checkpoints) or remove it."
-        )
-    if stop.done([r["reward"] for r in records]):
-        return records
+    book = RunBook(cfg, stop, paths, checkpoint_seconds)
+    if book.finished:
+        return book.records
     trainer = make_trainer(cfg)
-    if paths.checkpoint.exists() or paths.checkpoint.is_symlink():
-        state = load_checkpoint(paths.checkpoint, paths.records, lines)
-        if state["config_hash"] != want:
-            raise RecordsError(
-                f"{paths.checkpoint} is a checkpoint of config {state['config_hash']}, not "
-                f"{want}; remove it to start this run afresh."
-            )
-        trainer.load(state)
-    elif records:
-        log.warning(
-            "%s: no checkpoint; the run restarts from episode 0 and checks every recomputed "
-            "episode against its record", paths.records,
-        )  # fmt: skip
-    done = trainer.episode
-    if header is None:
-        head = {"header": {"config": cfg.to_dict(), "config_hash": want, "commit": git_commit()}}
-        write_atomic(paths.records, (json.dumps(head) + "\n").encode())
-    elif torn:
-        truncate_torn(paths.records)  # a kill mid-line: that line was never a record
-    recorded, records = records, records[:done]
-    last_save = time.monotonic()
-    with open_append(paths.records) as out:
-        while not stop.done([r["reward"] for r in records]):
-            rec = trainer.run_episode()
-            i = rec["episode"]
-            if i < len(recorded):  # recomputed after the checkpoint: must be what is there
-                if not same_episode(rec, recorded[i]):
-                    raise RecordsError(
-                        f"{paths.records}: episode {i} recomputed from the checkpoint differs "
-                        f"from its record ({recorded[i]} vs {rec}): the code or the machine "
-                        "changed since it was written. Resume it where it was written, or "
-                        "move the file aside to restart the run."
-                    )
-                rec = recorded[i]
-            else:
-                line = episode_line(rec)
-                out.write(line + "\n")
-                out.flush()
-                lines.append(line)
-            records.append(rec)
+    book.start(trainer)
+    try:
+        while not book.finished:
+            rec = book.add(trainer.run_episode())
             if on_episode is not None:
                 on_episode(rec)
-            finished = stop.done([r["reward"] for r in records])
-            if finished or time.monotonic() - last_save >= checkpoint_seconds:
-                save_checkpoint(
-                    paths.checkpoint, trainer.state(), paths.records, lines[: len(records)]
-                )
-                last_save = time.monotonic()
-    return records
+            if book.checkpoint_due():
+                book.save(trainer.state())
+    finally:
+        book.close()
+    return book.records

@@ -43,6 +43,16 @@ class TrainerBase:
         torch.manual_seed(cfg.seed)
         self.env, self.max_action = environment(cfg)
         self.episode, self.total_steps = 0, 0
+        self.torch_gen: torch.Generator | None = None
+        """The run's torch stream once the run owns one (a population member does, from
+        the state the global stream had after the member was built); None: the global
+        stream, as a single run uses it."""
+
+    def own_torch_stream(self) -> torch.Generator:
+        """Move the run onto a generator of its own, continuing the global stream."""
+        self.torch_gen = torch.Generator()
+        self.torch_gen.set_state(torch.get_rng_state())
+        return self.torch_gen
 
     def run_episode(self) -> dict[str, Any]:
         """Train through one episode; returns its record."""
@@ -62,14 +72,19 @@ class TrainerBase:
             "config_hash": self.cfg.config_hash(),
             "episode": self.episode,
             "total_steps": self.total_steps,
-            "torch_rng": torch.get_rng_state(),
+            "torch_rng": (
+                torch.get_rng_state() if self.torch_gen is None else self.torch_gen.get_state()
+            ),
             "env_rng": self.env.unwrapped.np_random.bit_generator.state,
         }
 
     def load_base(self, state: dict[str, Any]) -> None:
         """Restore the shared part (after the subclass restored its learner)."""
         self.episode, self.total_steps = int(state["episode"]), int(state["total_steps"])
-        torch.set_rng_state(state["torch_rng"])
+        if self.torch_gen is None:
+            torch.set_rng_state(state["torch_rng"])
+        else:
+            self.torch_gen.set_state(state["torch_rng"])
         if self.episode > 0:  # the next reset continues the environment's own stream
             self.env.reset(seed=self.cfg.seed)  # creates np_random; then its saved state
             self.env.unwrapped.np_random.bit_generator.state = state["env_rng"]

@@ -1,0 +1,199 @@
+"""One run's records and checkpoint while it trains: the runner's invariant, kept per run.
+
+A :class:`RunBook` opens a run's records file (its lock held by the caller), checks that
+it belongs to the run's config, restores the run's trainer from its checkpoint, writes
+the header of a new run, and then takes the run's episodes one by one: an episode
+recomputed after the checkpoint must equal its record, a new one is appended; the
+checkpoint is written at episode ends, at most every ``checkpoint_seconds`` and at the
+end. The single-run loop (:func:`rl.runner.run`) keeps one book, a population
+(:mod:`rl.population`) one per member.
+
+The header (written once, when the run starts) holds the config and its hash, the trainer
+and precision, the commit the run started on and a digest of the sources it executes
+(:func:`source_digest`): a run is resumed only by the code that started it.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import logging
+import subprocess
+import time
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from .config import RunConfig, StopRule
+from .records import (
+    RecordsError,
+    episode_line,
+    load_checkpoint,
+    move_aside,
+    open_append,
+    read_lines,
+    same_episode,
+    save_checkpoint,
+    truncate_torn,
+    write_atomic,
+)
+
+log = logging.getLogger("rl.runner")
+SOURCE_PACKAGES = ("rl", "envs", "safefilter")
+"""The packages whose sources (Python and C) decide what a run computes."""
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            cwd=Path(__file__).resolve().parent,
+        )
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+@functools.cache
+def source_digest() -> str:
+    """SHA-256 (16 hex digits) of every ``.py``, ``.c`` and ``.h`` file of the packages a
+    run executes, read once per process (the code the process runs, wherever it lives:
+    a checkout or a pinned snapshot)."""
+    h = hashlib.sha256()
+    for package in SOURCE_PACKAGES:
+        root = Path(str(resources.files(package)))
+        for path in sorted(root.rglob("*")):
+            if path.suffix in (".py", ".c", ".h") and "__pycache__" not in path.parts:
+                h.update(str(path.relative_to(root.parent)).encode())
+                h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+class RunBook:
+    """The records and checkpoint of one run (see the module docstring).
+
+    Raises (on opening):
+        ValueError: the records file belongs to a run with another configuration.
+        RecordsError: the records or the checkpoint break the invariant; a damaged
+            records file is moved aside (with its checkpoint) and the message says so.
+    """
+
+    def __init__(
+        self, cfg: RunConfig, stop: StopRule, paths: Any, checkpoint_seconds: float = 60.0
+    ) -> None:
+        self.cfg, self.stop, self.paths = cfg, stop, paths
+        self.checkpoint_seconds = checkpoint_seconds
+        self.header, self.records, self.lines, self._torn = self._read_or_move_aside()
+        want = cfg.config_hash()
+        if self.header is not None and self.header.get("config_hash") != want:
+            raise ValueError(
+                f"{paths.records} holds a run with config hash "
+                f"{self.header.get('config_hash')}, not {want} ({cfg.variant}, seed "
+                f"{cfg.seed}); use another --out directory (with its own --checkpoints) or "
+                "remove it."
+            )
+        self._out: Any = None
+
+    @property
+    def finished(self) -> bool:
+        return self.stop.done([r["reward"] for r in self.records])
+
+    def _read_or_move_aside(self) -> tuple[Any, list[dict[str, Any]], list[str], bool]:
+        paths = self.paths
+        try:
+            return read_lines(paths.records)
+        except RecordsError as exc:
+            moved = move_aside(paths.records)
+            if paths.checkpoint.exists():  # its records are gone: it cannot be resumed from
+                moved += move_aside(paths.checkpoint)
+            raise RecordsError(
+                f"{exc}. The file breaks the records invariant (episodes 0..n-1, once each), "
+                f"so it was moved aside ({', '.join(map(str, moved))}); run again to start "
+                "this run afresh, or restore the file if it was damaged by hand."
+            ) from None
+
+    def start(self, trainer: Any) -> None:
+        """Restore ``trainer`` from the checkpoint (if any), write a new run's header,
+        and open the records for appending."""
+        cfg, paths, want = self.cfg, self.paths, self.cfg.config_hash()
+        if self.header is not None:
+            self._check_source()
+        if paths.checkpoint.exists() or paths.checkpoint.is_symlink():
+            state = load_checkpoint(paths.checkpoint, paths.records, self.lines)
+            if state["config_hash"] != want:
+                raise RecordsError(
+                    f"{paths.checkpoint} is a checkpoint of config {state['config_hash']}, "
+                    f"not {want}; remove it to start this run afresh."
+                )
+            trainer.load(state)
+        elif self.records:
+            log.warning(
+                "%s: no checkpoint; the run restarts from episode 0 and checks every "
+                "recomputed episode against its record", paths.records,
+            )  # fmt: skip
+        if self.header is None:
+            self.header = {
+                "config": cfg.to_dict(),
+                "config_hash": want,
+                "trainer": cfg.trainer,
+                "dtype": cfg.dtype,
+                "commit": git_commit(),
+                "source_digest": source_digest(),
+            }
+            write_atomic(paths.records, (json.dumps({"header": self.header}) + "\n").encode())
+        elif self._torn:
+            truncate_torn(paths.records)  # a kill mid-line: that line was never a record
+        self.recorded, self.records = self.records, self.records[: trainer.episode]
+        self._last_save = time.monotonic()
+        self._out = open_append(paths.records)
+
+    def _check_source(self) -> None:
+        """A run is resumed by the sources that started it (older headers have no digest)."""
+        assert self.header is not None
+        theirs = self.header.get("source_digest")
+        if theirs is not None and theirs != source_digest():
+            raise RecordsError(
+                f"{self.paths.records} was started by sources with digest {theirs} (commit "
+                f"{self.header.get('commit')}); this code's digest is {source_digest()}. "
+                "Resume it from a snapshot of that commit (python -m rl.experiments ... "
+                "--pin COMMIT), or move the file aside to restart the run."
+            )
+
+    def add(self, rec: dict[str, Any]) -> dict[str, Any]:
+        """Take the trainer's next episode record; returns the record kept."""
+        i = rec["episode"]
+        if i < len(self.recorded):  # recomputed after the checkpoint: must be what is there
+            if not same_episode(rec, self.recorded[i]):
+                raise RecordsError(
+                    f"{self.paths.records}: episode {i} recomputed from the checkpoint "
+                    f"differs from its record ({self.recorded[i]} vs {rec}): the code or the "
+                    "machine changed since it was written. Resume it where it was written, "
+                    "or move the file aside to restart the run."
+                )
+            rec = self.recorded[i]
+        else:
+            line = episode_line(rec)
+            self._out.write(line + "\n")
+            self._out.flush()
+            self.lines.append(line)
+        self.records.append(rec)
+        return rec
+
+    def checkpoint_due(self) -> bool:
+        """Whether to checkpoint now (the run finished, or the interval has passed)."""
+        return self.finished or time.monotonic() - self._last_save >= self.checkpoint_seconds
+
+    def save(self, state: dict[str, Any]) -> None:
+        save_checkpoint(
+            self.paths.checkpoint, state, self.paths.records, self.lines[: len(self.records)]
+        )
+        self._last_save = time.monotonic()
+
+    def close(self) -> None:
+        if self._out is not None:
+            self._out.close()
+            self._out = None

@@ -1,0 +1,170 @@
+"""Many runs in one process: a population of TD3 runs, their networks stacked.
+
+Each member is a :class:`rl.runner.Trainer` (its own environment, filter, buffers, RNG
+streams, records file and checkpoint) whose learner is a slot of one
+:class:`rl.stacked.StackedTD3`. The population moves in lockstep: every member takes one
+environment step, then every member past its warm-up takes its TD3 update, all in one
+stacked call. A member whose episode ends is recorded and checkpointed by its own
+:class:`rl.book.RunBook`, exactly as a single run is; a member that finishes leaves and
+the next queued run takes its slot, so the stack stays full until the queue is empty.
+
+What a member computes depends on nothing but its own config (``rl.stacked`` says why),
+so its records are the same whichever runs share its population, in whatever order, and
+a member resumed from its checkpoint (after SIGKILL, say) continues bit for bit. They are
+not the numbers of the single trainer: a population run has ``trainer="population"`` in
+its config (and its hash) and header, and is resumed only by a population.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from .book import RunBook
+from .config import RunConfig, StopRule
+from .records import run_lock
+from .runner import RunPaths, Trainer
+from .stacked import StackedTD3
+
+log = logging.getLogger("rl.population")
+
+
+@dataclass
+class _Member:
+    index: int  # position in the caller's list
+    trainer: Trainer
+    book: RunBook
+    lock: contextlib.ExitStack
+
+
+def owned(obj: Any) -> Any:
+    """``obj`` with every tensor copied (a member's parameters are views of the stack,
+    and saving a view would save every member's)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().clone()
+    if isinstance(obj, dict):
+        return {k: owned(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(owned(v) for v in obj)
+    return obj
+
+
+def check_members(configs: Sequence[RunConfig]) -> None:
+    """One population trains one learner configuration at one precision."""
+    bad = [c for c in configs if c.trainer != "population"]
+    if bad:
+        raise ValueError(
+            f"{bad[0].variant} seed {bad[0].seed} has trainer={bad[0].trainer!r}; a "
+            "population trains configs with trainer='population' only."
+        )
+    kinds = {(c.td3, c.dtype) for c in configs}
+    if len(kinds) > 1:
+        raise ValueError(
+            "a population's members share one TD3 config and dtype (their networks are "
+            f"stacked); got {len(kinds)} different ones: split them into populations."
+        )
+
+
+def run_population(
+    configs: Sequence[RunConfig],
+    stop: StopRule,
+    paths: Sequence[RunPaths],
+    members: int = 8,
+    checkpoint_seconds: float = 60.0,
+    on_episode: Callable[[int, dict[str, Any]], None] | None = None,
+    threads: int | None = 1,
+    flush_denormal: bool = False,
+) -> tuple[dict[int, list[dict[str, Any]]], dict[int, str]]:
+    """Train (or resume) every run until ``stop`` holds, at most ``members`` at a time.
+
+    Returns the records of every run that finished, by its index in ``configs``, and a
+    one-line reason for every run that could not start (its records belong to another
+    config, or break the invariant; see :class:`rl.book.RunBook`); those do not stop the
+    others. ``on_episode(index, record)`` is called for every episode kept. ``threads``
+    and ``flush_denormal`` are as in :func:`rl.runner.run`.
+    """
+    check_members(configs)
+    if len(paths) != len(configs):
+        raise ValueError(f"{len(configs)} configs but {len(paths)} paths.")
+    if members < 1:
+        raise ValueError(f"members must be a positive integer; got {members}.")
+    if threads is not None:
+        torch.set_num_threads(threads)
+    if flush_denormal:
+        torch.set_flush_denormal(True)
+    dtype = configs[0].dtype if configs else "float32"
+    queue = list(range(len(configs)))
+    done: dict[int, list[dict[str, Any]]] = {}
+    failed: dict[int, str] = {}
+    active: list[_Member] = []
+    stack: StackedTD3 | None = None
+
+    def admit() -> None:
+        while queue and len(active) < members:
+            i = queue.pop(0)
+            lock = contextlib.ExitStack()
+            try:
+                lock.enter_context(run_lock(paths[i].records))
+                book = RunBook(configs[i], stop, paths[i], checkpoint_seconds)
+                if book.finished:
+                    done[i] = book.records
+                    lock.close()
+                    continue
+                trainer = Trainer(configs[i])
+                trainer.own_torch_stream()
+                book.start(trainer)
+            except (ValueError, OSError) as exc:  # RecordsError is a ValueError
+                lock.close()
+                failed[i] = f"{type(exc).__name__}: {exc}".replace("\n", " ")
+                continue
+            trainer.begin_episode()
+            active.append(_Member(i, trainer, book, lock))
+
+    def restack() -> StackedTD3 | None:
+        if not active:
+            return None
+        agents = [m.trainer.agent for m in active]
+        gens = [m.trainer.torch_gen for m in active]
+        return StackedTD3(agents, gens, dtype)  # type: ignore[arg-type]
+
+    try:
+        admit()
+        stack = restack()
+        while active:
+            assert stack is not None
+            ended = [m.trainer.env_step() for m in active]
+            stack.update([m.trainer.batch() for m in active])
+            leaving = []
+            for slot, (m, end) in enumerate(zip(active, ended, strict=True)):
+                if not end:
+                    continue
+                rec = m.book.add(m.trainer.end_episode())
+                if on_episode is not None:
+                    on_episode(m.index, rec)
+                if m.book.checkpoint_due():
+                    stack.export(slot)
+                    m.book.save(owned(m.trainer.state()))
+                if m.book.finished:
+                    leaving.append(slot)
+                else:
+                    m.trainer.begin_episode()
+            if leaving:
+                for slot in range(len(active)):
+                    stack.export(slot)  # the stack is rebuilt from the members' own state
+                for slot in reversed(leaving):
+                    m = active.pop(slot)
+                    m.book.close()
+                    m.lock.close()
+                    done[m.index] = m.book.records
+                admit()
+                stack = restack()
+    finally:
+        for m in active:  # interrupted: every file closed, every lock released
+            m.book.close()
+            m.lock.close()
+    return done, failed

@@ -1,0 +1,268 @@
+"""Many TD3 learners as one: their networks stacked, each layer one batched matmul.
+
+:class:`StackedTD3` adopts the :class:`rl.td3.TD3` of every member of a population and
+holds its networks as rows of a few tensors (one per network, ``(slots, heads, n)``); the
+members' own modules become views of those rows, so acting, parameter noise and
+checkpoints go through the member's TD3 as in a single run. One :meth:`StackedTD3.update`
+does the TD3 step of every member that has a batch, with ``torch.baddbmm`` per layer and
+one fused Adam call (the members' own step counts, the members' own moments).
+
+Members never share data, and what a member computes does not depend on the others: every
+op is either elementwise or a per-slot matmul, and a matmul over ``s >= 2`` slots gives
+each slot the bits it gives it in any other ``s >= 2`` (one slot takes another kernel on
+this CPU, so a lone member is padded with an idle slot). ``tests/test_population.py``
+checks that a member's run is the same alone and among others, bit for bit. The numbers
+are not those of :meth:`rl.td3.TD3.update` (another kernel, another summation order): a
+population run is its own computation, and its records say ``"trainer": "population"``.
+
+Precision: ``"float32"`` (the default) or ``"bfloat16"``: the hidden layers run under CPU
+autocast (bfloat16 matmuls, AMX where the CPU has it), the output layers and everything
+after them (Q values, TD targets, losses, Adam, the master weights) stay float32, since a
+bfloat16 Q value of 1000 is only resolved to 4.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.optim.adam import adam as adam_step
+
+from .td3 import TD3, Batch
+
+PRECISIONS = ("float32", "bfloat16")
+BETAS, EPS = (0.9, 0.999), 1e-8  # torch.optim.Adam's defaults, as rl.td3 uses them
+
+
+@dataclass
+class _Net:
+    """One network of every slot: one tensor per parameter, ``(slots, heads, *shape)``,
+    and its Adam moments and step counts."""
+
+    params: list[torch.Tensor]  # leaves the update differentiates
+    exp_avg: list[torch.Tensor] | None = None
+    exp_avg_sq: list[torch.Tensor] | None = None
+    steps: list[list[torch.Tensor]] | None = None  # per parameter, per slot: 0-d float32
+
+    def layers(self, head: int | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(weight, bias) per linear layer, batched over slots and heads: (S*H, out, in)
+        and (S*H, 1, out)."""
+        ts = self.params if head is None else [t[:, head : head + 1] for t in self.params]
+        flat = [t.reshape(t.shape[0] * t.shape[1], *t.shape[2:]) for t in ts]
+        return [(w, b.unsqueeze(1)) for w, b in zip(flat[::2], flat[1::2], strict=True)]
+
+    def requires_grad_(self, flag: bool) -> None:
+        for t in self.params:
+            t.requires_grad_(flag)
+
+
+def _modules(agent: TD3) -> dict[str, list[nn.Module]]:
+    """Each stacked network of an agent as its list of heads (parameters in order)."""
+    return {
+        "actor": [agent.actor.net],
+        "critic": [agent.critic.head1, agent.critic.head2],
+        "actor_target": [agent.actor_target.net],
+        "critic_target": [agent.critic_target.head1, agent.critic_target.head2],
+    }
+
+
+def mlp_forward(layers: list, x: torch.Tensor, low: bool = False) -> torch.Tensor:
+    """The stacked two-hidden-layer ReLU MLP; ``low``: hidden layers in bfloat16."""
+    ctx = torch.autocast("cpu", dtype=torch.bfloat16) if low else contextlib.nullcontext()
+    with ctx:
+        for w, b in layers[:-1]:
+            x = torch.relu(torch.baddbmm(b, x, w.transpose(1, 2)))
+    w, b = layers[-1]
+    return torch.baddbmm(b, x.float(), w.transpose(1, 2))
+
+
+class StackedTD3:
+    """The TD3 learners of ``agents`` (one per member, same sizes and config) as one."""
+
+    def __init__(
+        self, agents: Sequence[TD3], generators: Sequence[torch.Generator], dtype: str
+    ) -> None:
+        if dtype not in PRECISIONS:
+            raise ValueError(f"dtype must be one of {PRECISIONS}; got {dtype!r}.")
+        if not agents or len(agents) != len(generators):
+            raise ValueError("StackedTD3 needs one generator per agent, and some agents.")
+        self.agents, self.generators = list(agents), list(generators)
+        self.cfg, self.low = agents[0].cfg, dtype == "bfloat16"
+        self.slots = max(2, len(agents))  # a single slot would take another matmul kernel
+        self.nets: dict[str, _Net] = {}
+        for name, heads in _modules(agents[0]).items():
+            shapes = [tuple(p.shape) for p in heads[0].parameters()]
+            self.nets[name] = _Net([torch.zeros(self.slots, len(heads), *sh) for sh in shapes])
+        for name in ("actor", "critic"):
+            net = self.nets[name]
+            net.exp_avg = [torch.zeros_like(t) for t in net.params]
+            net.exp_avg_sq = [torch.zeros_like(t) for t in net.params]
+            net.steps = [[torch.tensor(0.0) for _ in range(self.slots)] for _ in net.params]
+        for slot, agent in enumerate(self.agents):
+            self._adopt(slot, agent)
+        for net in self.nets.values():
+            for t in net.params:  # an idle slot holds a copy of the first, never stepped
+                t[len(self.agents) :] = t[:1]
+        self.nets["actor"].requires_grad_(True)
+        self.nets["critic"].requires_grad_(True)
+
+    # -- members in and out ---------------------------------------------------------
+    def _adopt(self, slot: int, agent: TD3) -> None:
+        """Copy an agent's parameters and Adam state into ``slot``, then make its modules
+        views of the slot (so the agent acts with what the stack learns)."""
+        opts = {"actor": agent.actor_opt, "critic": agent.critic_opt}
+        for name, heads in _modules(agent).items():
+            net = self.nets[name]
+            for h, module in enumerate(heads):
+                named = list(module.named_parameters())
+                for j, (pname, p) in enumerate(named):
+                    view = net.params[j].data[slot, h]
+                    view.copy_(p.detach())
+                    st = opts[name].state.get(p) if name in opts else None
+                    if st:
+                        net.exp_avg[j][slot, h].copy_(st["exp_avg"])  # type: ignore[index]
+                        net.exp_avg_sq[j][slot, h].copy_(st["exp_avg_sq"])  # type: ignore[index]
+                        net.steps[j][slot] = st["step"].detach().clone().float()  # type: ignore[index]
+                    _set_param(module, pname, view)
+        # the member's optimisers are emptied: the stack holds their state until export
+        for opt, module in ((agent.actor_opt, agent.actor), (agent.critic_opt, agent.critic)):
+            opt.param_groups[0]["params"] = list(module.parameters())
+            opt.state.clear()
+        agent._online_params = [*agent.critic.parameters(), *agent.actor.parameters()]
+        agent._target_params = [*agent.critic_target.parameters(), *agent.actor_target.parameters()]
+
+    def export(self, slot: int) -> None:
+        """Write the slot's Adam state into its agent's optimisers (copies), so that the
+        agent's ``state_dict`` is a single run's checkpoint of the member."""
+        agent = self.agents[slot]
+        for name, opt in (("actor", agent.actor_opt), ("critic", agent.critic_opt)):
+            net = self.nets[name]
+            opt.state.clear()
+            if float(net.steps[0][slot]) == 0:  # type: ignore[index]
+                continue  # never stepped: torch's Adam has no state yet either
+            for h, module in enumerate(_modules(agent)[name]):
+                for j, p in enumerate(module.parameters()):
+                    opt.state[p] = {
+                        "step": net.steps[j][slot].clone(),  # type: ignore[index]
+                        "exp_avg": net.exp_avg[j][slot, h].clone(),  # type: ignore[index]
+                        "exp_avg_sq": net.exp_avg_sq[j][slot, h].clone(),  # type: ignore[index]
+                    }
+
+    # -- one update of every member with a batch ----------------------------------------
+    def update(self, batches: Sequence[Batch | None]) -> None:
+        """One TD3 step for every member whose entry is a batch (``None``: no update)."""
+        cfg, s = self.cfg, self.slots
+        learn = [i for i, b in enumerate(batches) if b is not None]
+        if not learn:
+            return
+        b = _stack(batches, s)
+        for i in learn:
+            self.agents[i].updates += 1
+        due = [i for i in learn if self.agents[i].updates % cfg.policy_delay == 0]
+        target = self._td_target(b, learn)
+        critic = self.nets["critic"]
+        q = self._critic("critic", b.obs, b.act)  # (slots, 2, B, 1)
+        per_member = (q - target.unsqueeze(1)).square().mean(dim=(2, 3)).sum(dim=1)
+        (per_member * _mask(learn, s)).sum().backward()
+        self._adam("critic", learn, cfg.critic_lr)
+        if due:
+            actor = self.nets["actor"]
+            critic.requires_grad_(False)  # the actor's step needs no critic gradient
+            act = torch.tanh(mlp_forward(actor.layers(), b.obs, self.low))
+            q1 = self._critic("critic", b.obs, act, head=0)[:, 0]
+            (-(q1.mean(dim=(1, 2)) * _mask(due, s)).sum()).backward()
+            critic.requires_grad_(True)
+            self._adam("actor", due, cfg.actor_lr)
+            with torch.no_grad():  # target <- (1 - tau) target + tau online
+                for online, tgt in (("critic", "critic_target"), ("actor", "actor_target")):
+                    src, dst = self.nets[online].params, self.nets[tgt].params
+                    if len(due) == s:
+                        torch._foreach_lerp_(dst, src, cfg.tau)
+                    else:
+                        rows = [(d[i], c[i]) for d, c in zip(dst, src, strict=True) for i in due]
+                        torch._foreach_lerp_([d for d, _ in rows], [c for _, c in rows], cfg.tau)
+
+    def _critic(
+        self, name: str, obs: torch.Tensor, act: torch.Tensor, head: int | None = None
+    ) -> torch.Tensor:
+        """Q of every slot (both heads, or one), shape (slots, heads, B, 1)."""
+        s, batch = obs.shape[0], obs.shape[1]
+        heads = 2 if head is None else 1
+        sa = torch.cat([obs, act], dim=2).unsqueeze(1).expand(s, heads, batch, -1)
+        layers = self.nets[name].layers(head)
+        out = mlp_forward(layers, sa.reshape(s * heads, batch, -1), self.low)
+        return out.view(s, heads, batch, 1)
+
+    @torch.no_grad()
+    def _td_target(self, b: Batch, learn: list[int]) -> torch.Tensor:
+        cfg = self.cfg
+        noise = torch.zeros_like(b.act)
+        for i in learn:  # each member's own stream, as its single run draws it
+            agent = self.agents[i]
+            std, clip = cfg.policy_noise, cfg.noise_clip
+            if cfg.absolute_target_noise:
+                std, clip = std / agent.action_scale, clip / agent.action_scale
+            draw = torch.randn(b.act.shape[1:], generator=self.generators[i])
+            noise[i] = (draw * std).clamp(-clip, clip)
+        actor_t = self.nets["actor_target"]
+        next_act = (torch.tanh(mlp_forward(actor_t.layers(), b.next_obs, self.low)) + noise).clamp(
+            -1.0, 1.0
+        )
+        q_t = self._critic("critic_target", b.next_obs, next_act)
+        go_on = 1.0 if cfg.bootstrap_terminal else (1.0 - b.terminated)
+        return b.reward + cfg.discount * go_on * torch.min(q_t[:, 0], q_t[:, 1])
+
+    def _adam(self, name: str, slots: list[int], lr: float) -> None:
+        """torch's fused Adam on the given slots' rows (each with its own step counts, as
+        torch keeps one per parameter); clears the gradients."""
+        net = self.nets[name]
+        assert net.exp_avg is not None and net.exp_avg_sq is not None and net.steps is not None
+        rows = [(j, i) for j in range(len(net.params)) for i in slots]
+        grads = [t.grad for t in net.params]
+        with torch.no_grad():
+            adam_step(
+                [net.params[j].data[i] for j, i in rows],
+                [grads[j][i] for j, i in rows],  # type: ignore[index]
+                [net.exp_avg[j][i] for j, i in rows],
+                [net.exp_avg_sq[j][i] for j, i in rows],
+                [],
+                [net.steps[j][i] for j, i in rows],
+                fused=True,
+                amsgrad=False,
+                beta1=BETAS[0],
+                beta2=BETAS[1],
+                lr=lr,
+                weight_decay=0.0,
+                eps=EPS,
+                maximize=False,
+            )
+        for t in net.params:
+            t.grad = None
+
+
+def _set_param(module: nn.Module, dotted: str, view: torch.Tensor) -> None:
+    owner_path, _, leaf = dotted.rpartition(".")
+    owner = module.get_submodule(owner_path) if owner_path else module
+    setattr(owner, leaf, nn.Parameter(view, requires_grad=False))
+
+
+def _mask(slots: list[int], n: int) -> torch.Tensor:
+    out = torch.zeros(n)
+    out[slots] = 1.0
+    return out
+
+
+def _stack(batches: Sequence[Batch | None], slots: int) -> Batch:
+    """The members' batches as (slots, B, .) tensors; zeros where a member has none."""
+    some = next(b for b in batches if b is not None)
+    fields = list(Batch.__dataclass_fields__)
+    out = []
+    for f in fields:
+        like = getattr(some, f)
+        rows = [getattr(b, f) if b is not None else torch.zeros_like(like) for b in batches]
+        rows += [torch.zeros_like(like)] * (slots - len(rows))
+        out.append(torch.stack(rows))
+    return Batch(*out)
