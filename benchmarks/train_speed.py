@@ -1,4 +1,5 @@
-"""Environment steps per second of SSA+RL training, ours next to stable-baselines3's TD3.
+"""Environment steps per second per core of SSA+RL training: the single-run trainer, the
+population trainer (P runs in one process, networks stacked) and stable-baselines3's TD3.
 
 Both train TD3 with the paper's sizes (actor and twin critics 256-256, batch 256, one
 update per environment step once the buffer holds more than 1024 transitions, policy
@@ -7,9 +8,10 @@ on the same environment: ``ClusteredDynamic-v0`` behind the compiled SSA filter
 (``envs.SafetyFilterWrapper``), in the same process, one torch thread each, float32.
 The rate counts the learning phase only (after the 1024 warm-up steps). For ours, the
 share of each step spent in the filter, the environment and the update is measured by
-timing those calls.
+timing those calls. The population (``rl.population``) trains P SSA+RL runs (seeds
+0..P-1) in one process on one core; its rate counts every member's steps.
 
-Run: python benchmarks/train_speed.py [--steps 3000] [--repeats 2]
+Run: python benchmarks/train_speed.py [--steps 3000] [--repeats 2] [--sizes 2 8 16]
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import numpy as np
 import torch
 
 from rl.config import RunConfig, TD3Config
+from rl.population import Population
 from rl.runner import Trainer
 
 WARMUP = 1024
@@ -65,6 +68,30 @@ def ours(steps: int, seed: int = 0) -> dict[str, float]:
         "update": update.total / elapsed,
         "steps": n,
     }
+
+
+def population(size: int, dtype: str, steps: int, seed: int = 0) -> dict[str, float]:
+    """``steps`` lockstep steps of a population of ``size`` SSA+RL runs, after warm-up."""
+    td3 = TD3Config(learning_starts=WARMUP)
+    trainers = []
+    for s in range(seed, seed + size):
+        cfg = RunConfig(variant="SSA+RL", seed=s, td3=td3, trainer="population", dtype=dtype)
+        t = Trainer(cfg)
+        t.own_torch_stream()
+        t.begin_episode()
+        trainers.append(t)
+    pop = Population(trainers, dtype)
+
+    def advance(n: int) -> None:
+        for _ in range(n):
+            for slot in pop.step():
+                pop.trainers[slot].end_episode()
+                pop.trainers[slot].begin_episode()
+
+    advance(WARMUP + 1)  # every member past its warm-up
+    start = time.perf_counter()
+    advance(steps)
+    return {"steps_per_s": size * steps / (time.perf_counter() - start), "steps": size * steps}
 
 
 def sb3(steps: int, seed: int = 0) -> dict[str, float]:
@@ -114,45 +141,63 @@ def sb3(steps: int, seed: int = 0) -> dict[str, float]:
     return {"steps_per_s": steps / elapsed, "steps": steps}
 
 
-def main(steps: int = 3000, repeats: int = 2) -> list[tuple[str, float, float]]:
+def main(
+    steps: int = 3000, repeats: int = 2, sizes: tuple[int, ...] = (2, 8, 16)
+) -> list[tuple[str, float, float]]:
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)  # as the sweep workers run; undone below
     try:
-        return _measure(steps, repeats)
+        return _measure(steps, repeats, sizes)
     finally:
         torch.set_flush_denormal(False)
 
 
-def _measure(steps: int, repeats: int) -> list[tuple[str, float, float]]:
+def _measure(steps: int, repeats: int, sizes: tuple[int, ...]) -> list[tuple[str, float, float]]:
+    pops = [(p, d) for p in sizes for d in ("float32", "bfloat16")]
     runs: dict[str, list[dict[str, float]]] = {"ours": [], "sb3": []}
-    for r in range(repeats):  # interleaved, so drift of the machine hits both
+    runs |= {f"pop{p}-{d}": [] for p, d in pops}
+    for r in range(repeats):  # interleaved, so drift of the machine hits every row
         runs["ours"].append(ours(steps, seed=r))
+        for p, d in pops:  # a population's steps are P times as many: as long a run
+            runs[f"pop{p}-{d}"].append(population(p, d, max(1, steps // p), seed=r))
         try:
             runs["sb3"].append(sb3(steps, seed=r))
         except ImportError:
             print("stable-baselines3 is not installed (pip install stable-baselines3): row skipped")
-    ours_rate = float(np.median([x["steps_per_s"] for x in runs["ours"]]))
-    rows = [("safefilter rl (SSA+RL)", ours_rate, 1.0)]
+
+    def rate(key: str) -> float:
+        return float(np.median([x["steps_per_s"] for x in runs[key]]))
+
+    ours_rate = rate("ours")
+    rows = [("single-run Trainer, float32 (SSA+RL)", ours_rate, 1.0)]
+    for p, d in pops:
+        rows.append(
+            (f"population P={p}, {d}", rate(f"pop{p}-{d}"), rate(f"pop{p}-{d}") / ours_rate)
+        )
     if runs["sb3"]:
-        sb3_rate = float(np.median([x["steps_per_s"] for x in runs["sb3"]]))
-        rows.append(("stable-baselines3 TD3 (same env, filter)", sb3_rate, sb3_rate / ours_rate))
-    print(f"\nSSA+RL training, {steps} learning steps per run, median of {repeats} runs\n")
-    print("| trainer | env steps per second | vs ours |")
+        rows.append(
+            ("stable-baselines3 TD3 (same env, filter)", rate("sb3"), rate("sb3") / ours_rate)
+        )
+    print(f"\nSSA+RL training, about {steps} learning steps per row and repeat, one core, "
+          f"median of {repeats}\n")  # fmt: skip
+    print("| trainer | env steps per second per core | vs single |")
     print("| --- | ---: | ---: |")
-    for name, rate, rel in rows:
-        print(f"| {name} | {rate:.1f} | {rel:.2f}x |")
+    for name, r, rel in rows:
+        print(f"| {name} | {r:.1f} | {rel:.2f}x |")
     shares = {
         k: float(np.median([x[k] for x in runs["ours"]])) for k in ("filter", "env", "update")
     }
     rest = 1.0 - sum(shares.values())
-    print("\nShare of our step: " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in shares.items())
+    print("\nShare of the single run's step: "
+          + ", ".join(f"{k} {100 * v:.1f}%" for k, v in shares.items())
           + f", the rest (policy, buffers, Python) {100 * rest:.1f}%")  # fmt: skip
     return rows
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--steps", type=int, default=3000, help="learning steps per run")
-    parser.add_argument("--repeats", type=int, default=2, help="runs of each trainer")
+    parser.add_argument("--steps", type=int, default=3000, help="learning steps per row")
+    parser.add_argument("--repeats", type=int, default=2, help="runs of each row")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[2, 8, 16], help="population sizes")
     args = parser.parse_args()
-    main(args.steps, args.repeats)
+    main(args.steps, args.repeats, tuple(args.sizes))

@@ -134,6 +134,58 @@ def _one(cfg: RunConfig, stop: StopRule, paths: RunPaths, checkpoint_seconds: fl
     return len(records)
 
 
+def _population(
+    cfgs: list[RunConfig],
+    stop: StopRule,
+    paths: list[RunPaths],
+    members: int,
+    checkpoint_seconds: float,
+) -> list[str]:
+    """A worker's job: a population through its queue of runs; returns one line per run
+    that could not start (the others are not affected)."""
+    from .population import run_population
+
+    logging.basicConfig(level=logging.WARNING)
+    _, failed = run_population(
+        cfgs, stop, paths, members=members, checkpoint_seconds=checkpoint_seconds,
+        flush_denormal=True,
+    )  # fmt: skip
+    return [f"{cfgs[i].variant} seed {cfgs[i].seed}: {why}" for i, why in sorted(failed.items())]
+
+
+def _jobs(
+    todo: list[tuple[RunConfig, RunPaths]], stop: StopRule, workers: int, members: int,
+    checkpoint_seconds: float,
+) -> list[tuple[Any, tuple, list[str]]]:  # fmt: skip
+    """The sweep's jobs: (function, arguments, labels of its runs). A single-trainer run
+    is a job of its own; population runs of one learner config and dtype are split over
+    ``workers`` populations (seed-major, so each holds every variant's first seeds)."""
+    jobs: list[tuple[Any, tuple, list[str]]] = []
+    groups: dict[tuple, list[tuple[RunConfig, RunPaths]]] = {}
+    for cfg, paths in todo:
+        if cfg.trainer == "population":
+            groups.setdefault((cfg.td3, cfg.dtype), []).append((cfg, paths))
+        else:
+            jobs.append((_one, (cfg, stop, paths, checkpoint_seconds), [_label(cfg)]))
+    for group in groups.values():
+        n = min(workers, math.ceil(len(group) / members))  # no population half empty
+        for w in range(n):
+            part = group[w::n]
+            cfgs, where = [c for c, _ in part], [p for _, p in part]
+            args = (cfgs, stop, where, members, checkpoint_seconds)
+            jobs.append((_population, args, [_label(c) for c in cfgs]))
+    return jobs
+
+
+def _call(fn: Any, *args: Any) -> Any:
+    """``fn(*args)``: one job function for :func:`rl.processes.run_all`."""
+    return fn(*args)
+
+
+def _label(cfg: RunConfig) -> str:
+    return f"{cfg.variant} seed {cfg.seed}"
+
+
 def sweep(
     configs: list[RunConfig],
     stop: StopRule,
@@ -143,10 +195,13 @@ def sweep(
     ray_address: str | None = None,
     checkpoint_seconds: float = 60.0,
     progress: bool = True,
+    members: int = 8,
 ) -> list[str]:
-    """Run every config under ``stop`` (finished ones are skipped, others resumed), each
-    in a fresh process (:mod:`rl.processes`) or a Ray task. Returns one line per run that
-    failed (empty when all finished); the other runs are not affected by a failure."""
+    """Run every config under ``stop`` (finished ones are skipped, others resumed): a
+    single-trainer run in a fresh process (:mod:`rl.processes`) or a Ray task of its own,
+    population runs (``trainer="population"``) ``members`` at a time in one process or
+    task per population. Returns one line per run that failed (empty when all finished);
+    the other runs are not affected by a failure."""
     from tqdm import tqdm
 
     jobs = [(cfg, RunPaths.of(cfg, results, checkpoints)) for cfg in configs]
@@ -189,29 +244,41 @@ def sweep(
     if not todo:
         bar.close()
         return []
-    labels = [f"{c.variant} seed {c.seed}" for c, _ in todo]
+    work = _jobs(todo, stop, workers, members, checkpoint_seconds)
     failures: list[str] = []
+
+    def runs_done() -> int:
+        return sum(finished(c, p) for c, p in jobs)
+
     try:
         if ray_address is not None:
-            futures = _submit_ray(todo, stop, ray_address, checkpoint_seconds)
+            futures = _submit_ray(work, ray_address)
             while True:
                 ready = _ray_finished(futures)
-                _progress(bar, count(), len(jobs) - len(todo) + ready, len(jobs))
+                _progress(bar, count(), runs_done(), len(jobs))
                 if ready == len(futures):
                     break
                 time.sleep(2.0)
-            failures = _ray_failures(futures, labels)
+            failures = _ray_failures(futures, work)
         else:
 
-            def on_poll(finished: int) -> None:
-                _progress(bar, count(), len(jobs) - len(todo) + finished, len(jobs))
+            def on_poll(_: int) -> None:
+                _progress(bar, count(), runs_done(), len(jobs))
 
-            jobs_args = [(c, stop, p, checkpoint_seconds) for c, p in todo]
-            outcomes = run_all(_one, jobs_args, workers, on_poll=on_poll)
-            failures = [f"{labels[o.index]}: {o.error}" for o in outcomes if o.error is not None]
+            calls = [(fn, *args) for fn, args, _ in work]
+            for o in run_all(_call, calls, workers, on_poll=on_poll):
+                failures += _failures(work[o.index], o.error, o.value)
     finally:
         bar.close()
     return failures
+
+
+def _failures(job: tuple[Any, tuple, list[str]], error: str | None, value: Any) -> list[str]:
+    """A job's failed runs, one line each: all of its runs if the job itself failed."""
+    fn, _, labels = job
+    if error is not None:
+        return [f"{label}: {error}" for label in labels]
+    return list(value) if fn is _population else []
 
 
 def _progress(bar, episodes: int, done_runs: int, total: int) -> None:  # type: ignore[no-untyped-def]
@@ -220,7 +287,7 @@ def _progress(bar, episodes: int, done_runs: int, total: int) -> None:  # type: 
     bar.refresh()
 
 
-def _submit_ray(todo, stop, address, checkpoint_seconds):  # type: ignore[no-untyped-def]
+def _submit_ray(work, address):  # type: ignore[no-untyped-def]
     try:
         import ray
     except ImportError:
@@ -232,8 +299,8 @@ def _submit_ray(todo, stop, address, checkpoint_seconds):  # type: ignore[no-unt
             ray.init(include_dashboard=False, log_to_driver=False)
         else:
             ray.init(address=address, log_to_driver=False)
-    remote = ray.remote(num_cpus=1)(_one)
-    return [remote.remote(c, stop, p, checkpoint_seconds) for c, p in todo]
+    remote = {fn: ray.remote(num_cpus=1)(fn) for fn in {job[0] for job in work}}
+    return [remote[fn].remote(*args) for fn, args, _ in work]  # one run or one population
 
 
 def _ray_finished(futures) -> int:  # type: ignore[no-untyped-def]
@@ -243,17 +310,19 @@ def _ray_finished(futures) -> int:  # type: ignore[no-untyped-def]
     return len(ready)
 
 
-def _ray_failures(futures, labels: list[str]) -> list[str]:  # type: ignore[no-untyped-def]
+def _ray_failures(futures, work) -> list[str]:  # type: ignore[no-untyped-def]
     import ray
 
     failures = []
-    for future, label in zip(futures, labels, strict=True):
+    for future, job in zip(futures, work, strict=True):
         try:
-            ray.get(future)
+            value = ray.get(future)
         except Exception as exc:  # a failed run fails itself, not the sweep
             cause = getattr(exc, "cause", None) or exc
             text = f"{type(cause).__name__}: {cause}".replace("\n", " ")
-            failures.append(f"{label}: {text[:500]}")
+            failures += _failures(job, text[:500], None)
+        else:
+            failures += _failures(job, None, value)
     return failures
 
 
@@ -270,8 +339,13 @@ def _configs(args: argparse.Namespace) -> list[RunConfig]:
     )  # fmt: skip
     from dataclasses import replace
 
+    def one(name: str, seed: int) -> RunConfig:
+        if args.trainer == "single" or variant(name).algo == "cpo":  # CPO: one per process
+            return replace(base, variant=name, seed=seed)
+        return replace(base, variant=name, seed=seed, trainer="population", dtype=args.dtype)
+
     # seed-major order: a partial sweep already holds every variant on its first seeds
-    return [replace(base, variant=n, seed=s) for s in seeds for n in names]
+    return [one(n, s) for s in seeds for n in names]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -376,6 +450,29 @@ def build_parser() -> argparse.ArgumentParser:
         help="ablation: target smoothing noise 0.2 in the environment's units, as the "
         "authors' code has it (own records folder and table row)",
     )
+    runs.add_argument(
+        "--trainer",
+        choices=("population", "single"),
+        default="population",
+        help="population (default): TD3 runs train --members at a time in one process, "
+        "their networks stacked (rl.population); single: one run per process, the "
+        "reference trainer (the committed records of results/records used it). CPO "
+        "always trains one run per process. The two give different numbers: a run is "
+        "resumed by the trainer it started with",
+    )
+    runs.add_argument(
+        "--members",
+        type=_positive_int,
+        default=8,
+        help="runs per population (default: 8; --workers populations run at once)",
+    )
+    runs.add_argument(
+        "--dtype",
+        choices=("float32", "bfloat16"),
+        default="float32",
+        help="the population's matmul precision (default: float32; bfloat16 puts the "
+        "hidden layers under CPU autocast, see rl.stacked)",
+    )
     runs.add_argument("--no-progress", action="store_true", help="no progress bar")
     p_safety = sub.add_parser(
         "safety", parents=[common, runs], help="Table I: train every run for 50 episodes"
@@ -472,6 +569,7 @@ def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
             ray_address=args.ray,
             checkpoint_seconds=args.checkpoint_seconds,
             progress=not args.no_progress,
+            members=args.members,
         )
         from .tables import write_tables
 

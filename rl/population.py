@@ -70,6 +70,51 @@ def check_members(configs: Sequence[RunConfig]) -> None:
         )
 
 
+class Population:
+    """Trainers stepped in lockstep, their learners one :class:`StackedTD3`.
+
+    Every trainer must own its torch stream (:meth:`rl.trainer_base.TrainerBase.own_torch_stream`)
+    and be inside an episode (``begin_episode`` called).
+    """
+
+    def __init__(self, trainers: Sequence[Trainer], dtype: str) -> None:
+        self.trainers, self.dtype = list(trainers), dtype
+        self.stack = self._restack()
+
+    def _restack(self) -> StackedTD3 | None:
+        if not self.trainers:
+            return None
+        gens = [t.torch_gen for t in self.trainers]
+        if any(g is None for g in gens):
+            raise ValueError("a population member must own its torch stream (own_torch_stream).")
+        return StackedTD3([t.agent for t in self.trainers], gens, self.dtype)  # type: ignore[arg-type]
+
+    def step(self) -> list[int]:
+        """One environment step of every member, then one stacked update of those past
+        their warm-up; returns the slots whose episode ended (``end_episode`` is theirs
+        to call)."""
+        assert self.stack is not None, "an empty population has nothing to step"
+        ended = [t.env_step() for t in self.trainers]
+        self.stack.update([t.batch() for t in self.trainers])
+        return [i for i, end in enumerate(ended) if end]
+
+    def state(self, slot: int) -> dict[str, Any]:
+        """The member's checkpoint state: a single run's, its tensors its own."""
+        assert self.stack is not None
+        self.stack.export(slot)
+        return owned(self.trainers[slot].state())
+
+    def replace(self, leaving: Sequence[int], joining: Sequence[Trainer]) -> None:
+        """Members at ``leaving`` go, ``joining`` ones come (at the end); the stack is
+        rebuilt from every member's own state (no number changes)."""
+        if self.stack is not None:
+            for slot in range(len(self.trainers)):
+                self.stack.export(slot)
+        gone = set(leaving)
+        self.trainers = [t for i, t in enumerate(self.trainers) if i not in gone] + list(joining)
+        self.stack = self._restack()
+
+
 def run_population(
     configs: Sequence[RunConfig],
     stop: StopRule,
@@ -97,14 +142,13 @@ def run_population(
         torch.set_num_threads(threads)
     if flush_denormal:
         torch.set_flush_denormal(True)
-    dtype = configs[0].dtype if configs else "float32"
     queue = list(range(len(configs)))
     done: dict[int, list[dict[str, Any]]] = {}
     failed: dict[int, str] = {}
     active: list[_Member] = []
-    stack: StackedTD3 | None = None
 
-    def admit() -> None:
+    def admit() -> list[Trainer]:
+        joining = []
         while queue and len(active) < members:
             i = queue.pop(0)
             lock = contextlib.ExitStack()
@@ -124,45 +168,31 @@ def run_population(
                 continue
             trainer.begin_episode()
             active.append(_Member(i, trainer, book, lock))
+            joining.append(trainer)
+        return joining
 
-    def restack() -> StackedTD3 | None:
-        if not active:
-            return None
-        agents = [m.trainer.agent for m in active]
-        gens = [m.trainer.torch_gen for m in active]
-        return StackedTD3(agents, gens, dtype)  # type: ignore[arg-type]
-
+    pop = Population(admit(), configs[0].dtype if configs else "float32")
     try:
-        admit()
-        stack = restack()
         while active:
-            assert stack is not None
-            ended = [m.trainer.env_step() for m in active]
-            stack.update([m.trainer.batch() for m in active])
             leaving = []
-            for slot, (m, end) in enumerate(zip(active, ended, strict=True)):
-                if not end:
-                    continue
+            for slot in pop.step():
+                m = active[slot]
                 rec = m.book.add(m.trainer.end_episode())
                 if on_episode is not None:
                     on_episode(m.index, rec)
                 if m.book.checkpoint_due():
-                    stack.export(slot)
-                    m.book.save(owned(m.trainer.state()))
+                    m.book.save(pop.state(slot))
                 if m.book.finished:
                     leaving.append(slot)
                 else:
                     m.trainer.begin_episode()
             if leaving:
-                for slot in range(len(active)):
-                    stack.export(slot)  # the stack is rebuilt from the members' own state
                 for slot in reversed(leaving):
                     m = active.pop(slot)
                     m.book.close()
                     m.lock.close()
                     done[m.index] = m.book.records
-                admit()
-                stack = restack()
+                pop.replace(leaving, admit())
     finally:
         for m in active:  # interrupted: every file closed, every lock released
             m.book.close()

@@ -23,9 +23,9 @@ bfloat16 Q value of 1000 is only resolved to 4.
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
@@ -47,12 +47,14 @@ class _Net:
     exp_avg_sq: list[torch.Tensor] | None = None
     steps: list[list[torch.Tensor]] | None = None  # per parameter, per slot: 0-d float32
 
-    def layers(self, head: int | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """(weight, bias) per linear layer, batched over slots and heads: (S*H, out, in)
-        and (S*H, 1, out)."""
-        ts = self.params if head is None else [t[:, head : head + 1] for t in self.params]
-        flat = [t.reshape(t.shape[0] * t.shape[1], *t.shape[2:]) for t in ts]
-        return [(w, b.unsqueeze(1)) for w, b in zip(flat[::2], flat[1::2], strict=True)]
+    def cast(self, low: bool, detach: bool = False) -> list[torch.Tensor]:
+        """The parameters for a forward pass: the hidden layers' in bfloat16 if ``low``
+        (one cast per call: make one per update and net), the output layer's float32;
+        ``detach``: no gradient flows back to them."""
+        ts = [t.detach() for t in self.params] if detach else list(self.params)
+        if low:
+            ts = [t.to(torch.bfloat16) for t in ts[:-2]] + ts[-2:]
+        return ts
 
     def requires_grad_(self, flag: bool) -> None:
         for t in self.params:
@@ -69,14 +71,48 @@ def _modules(agent: TD3) -> dict[str, list[nn.Module]]:
     }
 
 
-def mlp_forward(layers: list, x: torch.Tensor, low: bool = False) -> torch.Tensor:
-    """The stacked two-hidden-layer ReLU MLP; ``low``: hidden layers in bfloat16."""
-    ctx = torch.autocast("cpu", dtype=torch.bfloat16) if low else contextlib.nullcontext()
-    with ctx:
-        for w, b in layers[:-1]:
-            x = torch.relu(torch.baddbmm(b, x, w.transpose(1, 2)))
+def as_layers(
+    ts: list[torch.Tensor], head: int | None = None
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(weight, bias) per linear layer of parameters ``ts`` (each ``(slots, heads, ...)``),
+    batched over slots and heads (or one head): (S*H, out, in) and (S*H, 1, out)."""
+    if head is not None:
+        ts = [t[:, head : head + 1] for t in ts]
+    flat = [t.reshape(t.shape[0] * t.shape[1], *t.shape[2:]) for t in ts]
+    return [(w, b.unsqueeze(1)) for w, b in zip(flat[::2], flat[1::2], strict=True)]
+
+
+def mlp_forward(layers: list, x: torch.Tensor) -> torch.Tensor:
+    """The stacked two-hidden-layer ReLU MLP (hidden layers in the dtype of their weights,
+    the output layer's forward in float32)."""
+    x = x.to(layers[0][0].dtype)
+    for w, b in layers[:-1]:
+        x = torch.relu(torch.baddbmm(b, x, w))
     w, b = layers[-1]
-    return torch.baddbmm(b, x.float(), w.transpose(1, 2))
+    if x.dtype == torch.bfloat16:
+        return _OutputLayer.apply(x, w, b)
+    return torch.baddbmm(b, x, w)
+
+
+class _OutputLayer(torch.autograd.Function):
+    """``x @ w + b`` for bfloat16 activations and float32 weights: the forward in float32
+    (so Q values keep float32's resolution), the backward's products in bfloat16 (the
+    gradient the hidden layers take, and the weight's), as their own matmuls are."""
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x, w)
+        return torch.baddbmm(b, x.float(), w)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        x, w = ctx.saved_tensors
+        g16 = grad.to(torch.bfloat16)
+        w16 = w.transpose(1, 2).to(torch.bfloat16)
+        # one output (a Q head): an outer product, which a K = 1 matmul does slowly
+        grad_x = g16 * w16 if w.shape[-1] == 1 else torch.bmm(g16, w16)
+        grad_w = torch.bmm(x.transpose(1, 2), g16).float()
+        return grad_x, grad_w, grad.sum(dim=1, keepdim=True)
 
 
 class StackedTD3:
@@ -94,7 +130,7 @@ class StackedTD3:
         self.slots = max(2, len(agents))  # a single slot would take another matmul kernel
         self.nets: dict[str, _Net] = {}
         for name, heads in _modules(agents[0]).items():
-            shapes = [tuple(p.shape) for p in heads[0].parameters()]
+            shapes = [tuple(p.shape)[::-1] for p in heads[0].parameters()]  # weights (in, out)
             self.nets[name] = _Net([torch.zeros(self.slots, len(heads), *sh) for sh in shapes])
         for name in ("actor", "critic"):
             net = self.nets[name]
@@ -108,6 +144,7 @@ class StackedTD3:
                 t[len(self.agents) :] = t[:1]
         self.nets["actor"].requires_grad_(True)
         self.nets["critic"].requires_grad_(True)
+        self._targets: dict[str, list[torch.Tensor]] | None = None
 
     # -- members in and out ---------------------------------------------------------
     def _adopt(self, slot: int, agent: TD3) -> None:
@@ -119,12 +156,12 @@ class StackedTD3:
             for h, module in enumerate(heads):
                 named = list(module.named_parameters())
                 for j, (pname, p) in enumerate(named):
-                    view = net.params[j].data[slot, h]
+                    view = _row(net.params[j].data, slot, h)
                     view.copy_(p.detach())
                     st = opts[name].state.get(p) if name in opts else None
                     if st:
-                        net.exp_avg[j][slot, h].copy_(st["exp_avg"])  # type: ignore[index]
-                        net.exp_avg_sq[j][slot, h].copy_(st["exp_avg_sq"])  # type: ignore[index]
+                        _row(net.exp_avg[j], slot, h).copy_(st["exp_avg"])  # type: ignore[index]
+                        _row(net.exp_avg_sq[j], slot, h).copy_(st["exp_avg_sq"])  # type: ignore[index]
                         net.steps[j][slot] = st["step"].detach().clone().float()  # type: ignore[index]
                     _set_param(module, pname, view)
         # the member's optimisers are emptied: the stack holds their state until export
@@ -147,8 +184,8 @@ class StackedTD3:
                 for j, p in enumerate(module.parameters()):
                     opt.state[p] = {
                         "step": net.steps[j][slot].clone(),  # type: ignore[index]
-                        "exp_avg": net.exp_avg[j][slot, h].clone(),  # type: ignore[index]
-                        "exp_avg_sq": net.exp_avg_sq[j][slot, h].clone(),  # type: ignore[index]
+                        "exp_avg": _row(net.exp_avg[j], slot, h).clone(),  # type: ignore[index]
+                        "exp_avg_sq": _row(net.exp_avg_sq[j], slot, h).clone(),  # type: ignore[index]
                     }
 
     # -- one update of every member with a batch ----------------------------------------
@@ -163,19 +200,17 @@ class StackedTD3:
             self.agents[i].updates += 1
         due = [i for i in learn if self.agents[i].updates % cfg.policy_delay == 0]
         target = self._td_target(b, learn)
-        critic = self.nets["critic"]
-        q = self._critic("critic", b.obs, b.act)  # (slots, 2, B, 1)
+        critic, low = self.nets["critic"], self.low
+        q = self._critic(critic.cast(low), b.obs, b.act)  # (slots, 2, B, 1)
         per_member = (q - target.unsqueeze(1)).square().mean(dim=(2, 3)).sum(dim=1)
         (per_member * _mask(learn, s)).sum().backward()
         self._adam("critic", learn, cfg.critic_lr)
-        if due:
-            actor = self.nets["actor"]
-            critic.requires_grad_(False)  # the actor's step needs no critic gradient
-            act = torch.tanh(mlp_forward(actor.layers(), b.obs, self.low))
-            q1 = self._critic("critic", b.obs, act, head=0)[:, 0]
+        if due:  # the actor's step, through the stepped critic (no gradient to it)
+            act = torch.tanh(mlp_forward(as_layers(self.nets["actor"].cast(low)), b.obs))
+            q1 = self._critic(critic.cast(low, detach=True), b.obs, act, head=0)[:, 0]
             (-(q1.mean(dim=(1, 2)) * _mask(due, s)).sum()).backward()
-            critic.requires_grad_(True)
             self._adam("actor", due, cfg.actor_lr)
+            self._targets = None
             with torch.no_grad():  # target <- (1 - tau) target + tau online
                 for online, tgt in (("critic", "critic_target"), ("actor", "actor_target")):
                     src, dst = self.nets[online].params, self.nets[tgt].params
@@ -185,16 +220,25 @@ class StackedTD3:
                         rows = [(d[i], c[i]) for d, c in zip(dst, src, strict=True) for i in due]
                         torch._foreach_lerp_([d for d, _ in rows], [c for _, c in rows], cfg.tau)
 
+    @staticmethod
     def _critic(
-        self, name: str, obs: torch.Tensor, act: torch.Tensor, head: int | None = None
+        ts: list[torch.Tensor], obs: torch.Tensor, act: torch.Tensor, head: int | None = None
     ) -> torch.Tensor:
-        """Q of every slot (both heads, or one), shape (slots, heads, B, 1)."""
+        """Q of every slot (both heads, or one) with critic parameters ``ts``, shape
+        (slots, heads, B, 1)."""
         s, batch = obs.shape[0], obs.shape[1]
         heads = 2 if head is None else 1
         sa = torch.cat([obs, act], dim=2).unsqueeze(1).expand(s, heads, batch, -1)
-        layers = self.nets[name].layers(head)
-        out = mlp_forward(layers, sa.reshape(s * heads, batch, -1), self.low)
+        out = mlp_forward(as_layers(ts, head), sa.reshape(s * heads, batch, -1))
         return out.view(s, heads, batch, 1)
+
+    def _target_params(self) -> dict[str, list[torch.Tensor]]:
+        """The target networks' forward parameters, cast once per target change."""
+        if self._targets is None:
+            self._targets = {
+                n: self.nets[n].cast(self.low) for n in ("actor_target", "critic_target")
+            }
+        return self._targets
 
     @torch.no_grad()
     def _td_target(self, b: Batch, learn: list[int]) -> torch.Tensor:
@@ -207,11 +251,10 @@ class StackedTD3:
                 std, clip = std / agent.action_scale, clip / agent.action_scale
             draw = torch.randn(b.act.shape[1:], generator=self.generators[i])
             noise[i] = (draw * std).clamp(-clip, clip)
-        actor_t = self.nets["actor_target"]
-        next_act = (torch.tanh(mlp_forward(actor_t.layers(), b.next_obs, self.low)) + noise).clamp(
-            -1.0, 1.0
-        )
-        q_t = self._critic("critic_target", b.next_obs, next_act)
+        targets = self._target_params()
+        next_act = torch.tanh(mlp_forward(as_layers(targets["actor_target"]), b.next_obs))
+        next_act = (next_act + noise).clamp(-1.0, 1.0)
+        q_t = self._critic(targets["critic_target"], b.next_obs, next_act)
         go_on = 1.0 if cfg.bootstrap_terminal else (1.0 - b.terminated)
         return b.reward + cfg.discount * go_on * torch.min(q_t[:, 0], q_t[:, 1])
 
@@ -241,6 +284,12 @@ class StackedTD3:
             )
         for t in net.params:
             t.grad = None
+
+
+def _row(t: torch.Tensor, slot: int, head: int) -> torch.Tensor:
+    """A member's tensor in the module's shape: weights are stacked as (in, out)."""
+    v = t[slot, head]
+    return v.t() if v.dim() == 2 else v
 
 
 def _set_param(module: nn.Module, dotted: str, view: torch.Tensor) -> None:

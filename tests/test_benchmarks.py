@@ -32,10 +32,10 @@ def test_env_speed_runs(capsys):
 def test_train_speed_runs(capsys):
     import train_speed
 
-    rows = train_speed.main(steps=40, repeats=1)
-    assert rows[0][1] > 0
+    rows = train_speed.main(steps=40, repeats=1, sizes=(2,))
+    assert len(rows) >= 3 and all(r[1] > 0 for r in rows)
     out = capsys.readouterr().out
-    assert "| safefilter rl (SSA+RL) |" in out and "Share of our step" in out
+    assert "| population P=2, bfloat16 |" in out and "Share of the single run's step" in out
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")

@@ -3,6 +3,7 @@
 import argparse
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -52,8 +53,9 @@ def test_table_two_leaves_out_unfinished_runs_only_among_the_given_seeds(tmp_pat
     assert "| 2/2 | 2/2 |" in ssa
 
 
-def test_sweep_skips_finished_runs_and_resumes(tmp_path):
-    cfgs = [tiny("SSA+RL", seed=s, steps=40) for s in (0, 1)]
+@pytest.mark.parametrize("trainer", ["single", "population"])
+def test_sweep_skips_finished_runs_and_resumes(tmp_path, trainer):
+    cfgs = [replace(tiny("SSA+RL", seed=s, steps=40), trainer=trainer) for s in (0, 1, 2)]
     stop = StopRule(min_episodes=2)
     sweep(cfgs, stop, tmp_path, tmp_path / "ck", workers=2, checkpoint_seconds=0, progress=False)
     paths = [RunPaths.of(c, tmp_path, tmp_path / "ck") for c in cfgs]
@@ -61,14 +63,16 @@ def test_sweep_skips_finished_runs_and_resumes(tmp_path):
     sweep(cfgs, stop, tmp_path, tmp_path / "ck", workers=2, progress=False)
     assert [p.records.stat().st_mtime_ns for p in paths] == mtimes  # finished: skipped
     longer = StopRule(min_episodes=3)
-    sweep(cfgs, longer, tmp_path, tmp_path / "ck", workers=2, progress=False)
+    sweep(cfgs, longer, tmp_path, tmp_path / "ck", workers=2, progress=False, members=1)
     for p in paths:
-        assert [r["episode"] for r in read_records(p.records)[1]] == [0, 1, 2]
+        header, records = read_records(p.records)
+        assert [r["episode"] for r in records] == [0, 1, 2] and header["trainer"] == trainer
 
 
 def test_sweep_through_a_local_ray_instance(tmp_path):
     ray = pytest.importorskip("ray")
     cfgs = [tiny("RL", seed=s, steps=30) for s in (0, 1)]
+    cfgs += [replace(tiny("SSA+RL", seed=s, steps=30), trainer="population") for s in (0, 1)]
     try:
         sweep(
             cfgs,

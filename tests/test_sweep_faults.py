@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -59,8 +60,9 @@ def test_no_run_outlives_a_killed_sweep(tmp_path):
     pytest.fail("the run's process outlived the sweep by 10 s")
 
 
-def test_a_sweep_reports_failed_runs_and_keeps_the_others(tmp_path):
-    good, bad = tiny("SSA+RL", seed=0), tiny("RL", seed=0)
+@pytest.mark.parametrize("trainer", ["single", "population"])
+def test_a_sweep_reports_failed_runs_and_keeps_the_others(tmp_path, trainer):
+    good, bad = (replace(tiny(v, seed=0), trainer=trainer) for v in ("SSA+RL", "RL"))
     stop = StopRule(min_episodes=1)
     from rl.runner import RunPaths
 
