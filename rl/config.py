@@ -102,6 +102,12 @@ class RunConfig:
     """LfD: share of every batch drawn from the demonstration buffer..."""
     lfd_min: int = 128
     """...once it holds more than this many transitions."""
+    lfd_buffers: str = "disjoint"
+    """LfD: where a transition the filter acted on goes. "disjoint" (the paper's and the
+    authors'): only to the demonstration buffer, with the filter's action; "both" (what
+    this project did before; the committed LfD records used it): to the main buffer with
+    the policy's action as well. Hashed for LfD runs only, and "both" not at all (so the
+    earlier runs keep their hashes)."""
     max_episode_steps: int = 1000
     """The environment's time limit (a truncation, not a terminal state)."""
     index_k: float = 1.0
@@ -127,6 +133,8 @@ class RunConfig:
     def __post_init__(self) -> None:
         if self.trainer not in self.TRAINERS:
             raise ValueError(f"trainer must be one of {self.TRAINERS}; got {self.trainer!r}.")
+        if self.lfd_buffers not in ("disjoint", "both"):
+            raise ValueError(f"lfd_buffers must be 'disjoint' or 'both'; got {self.lfd_buffers!r}.")
         if self.dtype not in self.DTYPES:
             raise ValueError(f"dtype must be one of {self.DTYPES}; got {self.dtype!r}.")
         if self.dtype != "float32" and self.trainer != "population":
@@ -149,6 +157,8 @@ class RunConfig:
         for name, default in (("trainer", "single"), ("dtype", "float32")):
             if out[name] == default:
                 del out[name]  # the single trainer's runs keep the hashes they had
+        if out["lfd_buffers"] == "both" or "lfd" not in self.variant.lower():
+            del out["lfd_buffers"]  # the runs before the option keep their hashes
         return out
 
     @classmethod
@@ -156,6 +166,7 @@ class RunConfig:
         data = dict(data)
         data["td3"] = TD3Config(**data.get("td3", {}))
         data["cpo"] = CPOSettings(**data.get("cpo", {}))
+        data.setdefault("lfd_buffers", "both")  # a config written before the option
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:

@@ -142,10 +142,12 @@ class Trainer(TrainerBase):
         next_obs, r, terminated, truncated, info = self.env.step(action)
         safety = bool(info.get("safety_intervened", False))
         r_learn = learner_reward(r, action, info, v.penalty)
-        self.buffer.add(self._obs, a, r_learn, next_obs, terminated, truncated)
-        if self.demo is not None and safety:
+        to_demo = self.demo is not None and safety
+        if not to_demo or self.cfg.lfd_buffers == "both":
+            self.buffer.add(self._obs, a, r_learn, next_obs, terminated, truncated)
+        if to_demo:  # LfD: the filter's action, as a demonstration
             demo_a = info["u_applied"] / self.max_action
-            self.demo.add(self._obs, demo_a, r_learn, next_obs, terminated, truncated)
+            self.demo.add(self._obs, demo_a, r_learn, next_obs, terminated, truncated)  # type: ignore[union-attr]
         ep.steps += 1
         ep.reward += float(r)
         ep.learned += r_learn

@@ -56,8 +56,9 @@ class Variant:
     rnd: bool = False
     """Add RND's intrinsic reward to the learner's reward."""
     lfd: bool = False
-    """Also store safety-intervened transitions, with the filter's action, in a
-    demonstration buffer that supplies part of every batch."""
+    """Store safety-intervened transitions, with the filter's action, in a demonstration
+    buffer that supplies part of every batch (only there, by default: see
+    :attr:`rl.config.RunConfig.lfd_buffers`)."""
     penalty: bool = False
     """Subtract ``||a_filter - a||^2`` from the learner's reward."""
     algo: str = "td3"

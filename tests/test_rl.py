@@ -86,6 +86,43 @@ def test_lfd_batches_take_forty_percent_from_demonstrations(monkeypatch):
     assert torch.all(batch.act[batch.obs[:, 0] == 1] == 8.0)  # the filter's action, kept
 
 
+@pytest.mark.parametrize("buffers", ["disjoint", "both"])
+def test_lfd_filtered_transitions_go_to_the_demonstrations_only_by_default(buffers):
+    from dataclasses import replace
+
+    trainer = Trainer(replace(tiny("LfD+SSA+RL", steps=200), lfd_buffers=buffers))
+    trainer.begin_episode()
+    while trainer.demo.size == 0 or trainer.buffer.size == 0:
+        if trainer.env_step():
+            trainer.end_episode()
+            trainer.begin_episode()
+    steps = trainer.total_steps + trainer._ep.steps
+    assert trainer.demo.size + trainer.buffer.size == steps + (
+        trainer.demo.size if buffers == "both" else 0
+    )
+    for i in range(trainer.demo.size):  # a demonstration holds the filter's action
+        row = trainer.demo.obs[i]
+        hits = np.flatnonzero((trainer.buffer.obs[: trainer.buffer.size] == row).all(axis=1))
+        assert (hits.size > 0) == (buffers == "both")
+
+
+def test_lfd_buffers_option_keeps_the_old_hashes():
+    old = tiny("LfD+SSA+RL").to_dict()
+    del old["lfd_buffers"]
+    from rl.config import RunConfig
+
+    assert RunConfig.from_dict(old).lfd_buffers == "both"  # a record from before the option
+    assert RunConfig.from_dict(old).config_hash() != tiny("LfD+SSA+RL").config_hash()
+    assert "lfd_buffers" not in tiny("SSA+RL").to_dict()  # other variants: unchanged
+    from pathlib import Path
+
+    from rl.records import read_records
+
+    committed = Path(__file__).parent.parent / "results/records/lfd-ssa-rl/seed0.jsonl"
+    header, _ = read_records(committed)
+    assert RunConfig.from_dict(header["config"]).config_hash() == header["config_hash"]
+
+
 def test_lfd_waits_for_more_than_128_demonstrations(monkeypatch):
     trainer = Trainer(tiny("LfD+SSA+RL"))
     for _ in range(128):
