@@ -473,6 +473,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="the population's matmul precision (default: float32; bfloat16 puts the "
         "hidden layers under CPU autocast, see rl.stacked)",
     )
+    runs.add_argument(
+        "--pin",
+        metavar="COMMIT",
+        default=None,
+        help="run the sweep with the code of COMMIT (e.g. HEAD): a git worktree of it under "
+        ".snapshots/, so that editing the checkout cannot change a running sweep; resume "
+        "it with the same --pin (a run refuses other sources)",
+    )
     runs.add_argument("--no-progress", action="store_true", help="no progress bar")
     p_safety = sub.add_parser(
         "safety", parents=[common, runs], help="Table I: train every run for 50 episodes"
@@ -521,17 +529,74 @@ def build_parser() -> argparse.ArgumentParser:
         "from leaving only the fast ones in)",
     )  # fmt: skip
     sub.add_parser("plot", parents=[common], help="training curves like the paper's Fig. 4")
+    p_rep = sub.add_parser(
+        "reproduce",
+        help="re-run the first episodes of recorded runs with the code that wrote them "
+        "(a snapshot of their commit) and say whether every number matches bit for bit",
+    )
+    p_rep.add_argument("runs", nargs="+", type=Path, metavar="RUN", help="records files")
+    p_rep.add_argument(
+        "--episodes", type=_positive_int, default=3, help="episodes to re-run (default: 3)"
+    )
     return parser
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
+    if getattr(args, "pin", None):
+        raise SystemExit(_pinned(parser, args, argv))
+    if args.command == "reproduce":
+        raise SystemExit(_reproduce(args))
     try:
         _main(parser, args)
     except RecordsError as exc:  # a damaged records file met while writing the tables
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         raise SystemExit(1) from None
+
+
+def _pinned(parser: argparse.ArgumentParser, args: argparse.Namespace, argv: list[str]) -> int:
+    """Re-run this command, without --pin, in a snapshot of the pinned commit."""
+    import subprocess
+
+    from .provenance import ProvenanceError, snapshot
+
+    try:
+        where = snapshot(args.pin)
+    except ProvenanceError as exc:
+        parser.error(str(exc))
+    rest, skip = [], False
+    for token in argv:
+        if skip:
+            skip = False
+        elif token == "--pin":
+            skip = True
+        elif not token.startswith("--pin="):
+            rest.append(token)
+    rest += ["--out", str(args.out.resolve())]  # the last one wins: paths from here
+    if args.checkpoints is not None:
+        rest += ["--checkpoints", str(args.checkpoints.resolve())]
+    print(f"pinned: running the code of {where.name[:12]} from {where}", file=sys.stderr)
+    env = {**os.environ, "PYTHONPATH": str(where)}
+    cmd = [sys.executable, "-m", "rl.experiments", *rest]
+    return subprocess.run(cmd, cwd=where, env=env, check=False).returncode
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from .provenance import ProvenanceError, reproduce
+
+    status = 0
+    for path in args.runs:
+        try:
+            outcome = reproduce(path, args.episodes)
+        except (ProvenanceError, RecordsError, OSError) as exc:
+            print(f"{path}: cannot reproduce: {exc}", file=sys.stderr)
+            status = 1
+            continue
+        print(outcome.report())
+        status |= 0 if outcome.exact else 1
+    return status
 
 
 def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
