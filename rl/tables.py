@@ -324,64 +324,91 @@ def write_tables(
     )
 
 
+PANELS = (
+    ("without a filter", ("RL", "PSN+RL", "RND+RL")),
+    ("SSA and its variants", ("SSA+RL", "Adapted SSA+RL", "Penalty+SSA+RL")),
+    ("exploration under SSA", ("SSA+RL", "PSN+SSA+RL", "RND+SSA+RL")),
+    ("learning from SSA", ("SSA+RL", "LfD+SSA+RL")),
+)
+"""Fig. 4's small multiples: each panel the rows one hypothesis compares (SSA+RL, the
+reference, in several); rows of no panel (other gains, ablations) get one of their own."""
+TABLE3_PANELS = (
+    (
+        "filters behind TD3",
+        ("SSA+RL", "Probabilistic Shields+RL", "CBF+RL", "CBF+Safety Index phi+RL"),
+    ),
+    ("CPO", ("SSA+RL", "CPO")),
+)
+
+
 def plot_curves(out: Path, smooth: int = 10, min_episodes: int = 50) -> list[Path]:
-    """Fig. 4: episode reward (moving mean over ``smooth`` episodes) per variant, mean over
-    seeds with a 95% bootstrap band, against training episodes; runs with fewer than
-    ``min_episodes`` episodes are left out, the others cut to the shortest. The paper's
-    variants go into ``fig4_training_curves.png``; where Table III's baselines have run,
-    they and SSA+RL go into ``table3_training_curves.png``."""
+    """Fig. 4 as small multiples: episode reward (moving mean over ``smooth`` episodes),
+    mean over seeds with a 95% bootstrap band, against training episodes, one panel per
+    group of rows (:data:`PANELS`); runs with fewer than ``min_episodes`` episodes are
+    left out, the others cut to the shortest. The paper's variants go into
+    ``fig4_training_curves.png``; where Table III's baselines have run, they and SSA+RL
+    go into ``table3_training_curves.png``."""
     runs = load_runs(out)
-    table3 = {*BASELINES, "SSA+RL"}
-    figures = [
-        (out / "fig4_training_curves.png", [n for n in runs if n.split(" (")[0] in VARIANTS],
-         "Training curves (mean over seeds, 95% bootstrap band)"),
-        (out / "table3_training_curves.png", [n for n in runs if n.split(" (")[0] in table3],
-         "SSA+RL and Table III's baselines (mean over seeds, 95% bootstrap band)"),
-    ]  # fmt: skip
+    fig4 = [n for n in runs if n.split(" (")[0] in VARIANTS]
+    panels = [(t, [n for n in names if n in fig4]) for t, names in PANELS]
+    placed = {n for _, names in panels for n in names}
+    panels.append(("other rows", [n for n in _order(fig4) if n not in placed]))
     paths = []
-    for path, names, title in figures:
-        if path.name.startswith("table3") and not any(n in BASELINES for n in names):
-            continue
-        _plot({n: runs[n] for n in names}, path, title, smooth, min_episodes)
+    if fig4:
+        path = out / "fig4_training_curves.png"
+        _plot(runs, [p for p in panels if p[1]], path, smooth, min_episodes)
+        paths.append(path)
+    if any(n in BASELINES for n in runs):
+        path = out / "table3_training_curves.png"
+        t3 = [(t, [n for n in names if n in runs]) for t, names in TABLE3_PANELS]
+        _plot(runs, [p for p in t3 if p[1]], path, smooth, min_episodes)
         paths.append(path)
     return paths
 
 
-def _plot(runs: dict, path: Path, title: str, smooth: int, min_episodes: int) -> None:
+def _plot(
+    runs: dict, panels: list[tuple[str, list[str]]], path: Path, smooth: int, min_episodes: int
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    cols = 2 if len(panels) > 1 else 1
+    rows = (len(panels) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 3.4 * rows), squeeze=False, sharey=True)
+    for ax, (title, names) in zip(axes.flat, panels, strict=False):
+        others = iter(f"C{i}" for i in (0, 1, 2, 4, 5, 6, 7, 8, 9))  # C3: SSA+RL everywhere
+        for name in names:
+            colour = "C3" if name == "SSA+RL" else next(others)
+            _curve(ax, name, runs[name], colour, smooth, min_episodes)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("training episode")
+        ax.set_ylabel(f"episode reward (mean of {smooth})")
+        ax.legend(fontsize=7, loc="lower right")
+    for ax in list(axes.flat)[len(panels) :]:
+        ax.set_visible(False)
+    fig.suptitle("Training curves (mean over seeds, 95% bootstrap band)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _curve(ax: Any, name: str, seeds: list, colour: str, smooth: int, min_episodes: int) -> None:
     from scipy.stats import bootstrap
 
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for name in _order(list(runs)):
-        curves = [np.array([r["reward"] for r in recs]) for _, recs in runs[name]]
-        curves = [c for c in curves if len(c) >= min_episodes]  # runs still short: left out
-        if not curves:
-            continue
-        n = min(len(c) for c in curves)
-        if n < smooth:
-            continue
-        kernel = np.ones(smooth) / smooth
-        data = np.array([np.convolve(c[:n], kernel, mode="valid") for c in curves])
-        x = np.arange(smooth, n + 1)
-        mean = data.mean(axis=0)
-        (line,) = ax.plot(x, mean, label=f"{name} ({len(curves)} seeds)")
-        if len(curves) >= 2:
-            ci = bootstrap(
-                (data,),
-                np.mean,
-                axis=0,
-                n_resamples=999,
-                method="percentile",
-                random_state=np.random.default_rng(0),
-            ).confidence_interval
-            ax.fill_between(x, ci.low, ci.high, color=line.get_color(), alpha=0.2)
-    ax.set_xlabel("training episode")
-    ax.set_ylabel(f"episode reward (mean of {smooth})")
-    ax.set_title(title)
-    ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    curves = [np.array([r["reward"] for r in recs]) for _, recs in seeds]
+    curves = [c for c in curves if len(c) >= min_episodes]  # runs still short: left out
+    if not curves or min(len(c) for c in curves) < smooth:
+        return
+    n = min(len(c) for c in curves)
+    kernel = np.ones(smooth) / smooth
+    data = np.array([np.convolve(c[:n], kernel, mode="valid") for c in curves])
+    x = np.arange(smooth, n + 1)
+    ax.plot(x, data.mean(axis=0), color=colour, label=f"{name} ({len(curves)} seeds)")
+    if len(curves) >= 2:
+        ci = bootstrap(
+            (data,), np.mean, axis=0, n_resamples=999, method="percentile",
+            random_state=np.random.default_rng(0),
+        ).confidence_interval  # fmt: skip
+        ax.fill_between(x, ci.low, ci.high, color=colour, alpha=0.15)

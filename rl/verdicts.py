@@ -1,0 +1,305 @@
+"""The paper's hypotheses judged by paired tests, and Table II as time-to-event data.
+
+Each hypothesis H1-H5 is a set of paired comparisons of two table rows on one Table I
+metric (runs of two variants with the same seed share the seed's initial actor and
+environment stream, so the difference per seed is the comparison; :mod:`rl.stats`):
+the mean difference with a paired bootstrap interval, Wilcoxon's signed-rank test, and
+Holm's correction over every comparison of every hypothesis together. A comparison
+*supports* its claim when its Holm-adjusted p is below 0.05 and its difference has the
+claimed sign, *contradicts* it when significant the other way, and *shows nothing*
+otherwise; a hypothesis is supported when all its comparisons are, contradicted when
+one is, "partly" when some are, and "not shown" when none are.
+
+Table II: a run's "episodes to the threshold" is an event time, censored at the cap when
+the run did not reach it (or at its last episode while it is still running). Per
+variant: the Kaplan-Meier curve, its median with a 95% interval (``scipy.stats.ecdf``),
+and the log-rank test between the variants a hypothesis compares (``scipy.stats.logrank``).
+
+    python -m rl.verdicts OUT [--episodes 50] [--cap 300] [--efficiency-seeds 0-9] [--plot]
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Collection
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import StopRule, threshold_episode
+from .stats import Paired, holm, paired, per_run
+from .variants import VARIANTS
+
+ALPHA = 0.05
+FIRST_UPDATE_STEPS = 1024
+"""A run's first TD3 update comes after its 1024th transition: an episode over by then
+was decided by the initial actor and the noise alone."""
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    name: str
+    claim: str
+    comparisons: tuple[tuple[str, str, str, int], ...]
+    """(row a, row b, metric, claimed sign of b - a)."""
+    survival: tuple[tuple[str, str], ...] = ()
+    """Pairs (a, b) whose Table II curves the claim compares (b is claimed faster)."""
+
+
+HYPOTHESES = (
+    Hypothesis("H1", "SSA+RL collides less than RL", (("RL", "SSA+RL", "collision", -1),)),
+    Hypothesis(
+        "H2",
+        "adapted SSA succeeds more than vanilla SSA",
+        (("SSA+RL", "Adapted SSA+RL", "success", +1),),
+        (("SSA+RL", "Adapted SSA+RL"),),
+    ),
+    Hypothesis(
+        "H3",
+        "exploration helps under SSA and harms safety without it",
+        (
+            ("SSA+RL", "PSN+SSA+RL", "success", +1),
+            ("SSA+RL", "RND+SSA+RL", "success", +1),
+            ("RL", "PSN+RL", "collision", +1),
+            ("RL", "RND+RL", "collision", +1),
+        ),
+        (("SSA+RL", "PSN+SSA+RL"), ("SSA+RL", "RND+SSA+RL")),
+    ),
+    Hypothesis(
+        "H4",
+        "learning from SSA's demonstrations is the most efficient and the safest",
+        (
+            ("SSA+RL", "LfD+SSA+RL", "success", +1),
+            ("SSA+RL", "LfD+SSA+RL", "collision", -1),
+        ),
+        (("SSA+RL", "LfD+SSA+RL"),),
+    ),
+    Hypothesis(
+        "H5",
+        "SSA+RL is the safest of the safe RL methods",
+        tuple(
+            (b, "SSA+RL", "collision", -1)
+            for b in ("Probabilistic Shields+RL", "CBF+RL", "CBF+Safety Index phi+RL", "CPO")
+        ),
+    ),
+)
+
+
+@dataclass(frozen=True)
+class Judged:
+    hypothesis: str
+    row_a: str
+    row_b: str
+    sign: int
+    result: Paired
+    holm_p: float
+
+    @property
+    def outcome(self) -> str:
+        if self.holm_p >= ALPHA or self.result.diff == 0:
+            return "shows nothing"
+        return "supports" if np.sign(self.result.diff) == self.sign else "contradicts"
+
+
+def judge(
+    runs: dict[str, list[tuple[int, list[dict[str, Any]]]]], episodes: int = 50
+) -> list[Judged]:
+    """Every comparison of every hypothesis whose two rows have runs, Holm-corrected."""
+    table = {
+        name: {s: per_run(r, episodes) for s, r in seeds if len(r) >= episodes}
+        for name, seeds in runs.items()
+    }
+    todo = []
+    for h in HYPOTHESES:
+        for a, b, metric, sign in h.comparisons:
+            if table.get(a) and table.get(b) and set(table[a]) & set(table[b]):
+                todo.append((h.name, a, b, sign, paired(table[a], table[b], metric)))
+    adjusted = holm([t[-1].p_value for t in todo]) if todo else []
+    return [Judged(*t, p) for t, p in zip(todo, adjusted, strict=True)]
+
+
+def verdict(name: str, judged: list[Judged]) -> str:
+    mine = [j.outcome for j in judged if j.hypothesis == name]
+    if not mine:
+        return "not tested (no runs)"
+    if "contradicts" in mine:
+        return "contradicted"
+    if all(o == "supports" for o in mine):
+        return "supported"
+    return "partly supported" if "supports" in mine else "not shown"
+
+
+# -- Table II as survival data ------------------------------------------------------------
+def event_times(
+    runs: list[tuple[int, list[dict[str, Any]]]], cap: int, seeds: Collection[int] | None
+) -> tuple[list[int], list[int]]:
+    """(episodes to the threshold of the runs that reached it, censoring times of the
+    others: the cap, or the episodes so far of a run still short of it)."""
+    rule = StopRule(until_threshold=True, max_episodes=cap)
+    reached, censored = [], []
+    for seed, recs in runs:
+        if seeds is not None and seed not in seeds:
+            continue
+        n = threshold_episode([r["reward"] for r in recs], rule)
+        if n is not None and n <= cap:
+            reached.append(n)
+        else:
+            censored.append(min(len(recs), cap))
+    return reached, censored
+
+
+def km_median(reached: list[int], censored: list[int]) -> tuple[float, float, float]:
+    """The Kaplan-Meier median of episodes to the threshold and its 95% interval
+    (inf where the curve never falls to one half)."""
+    from scipy.stats import CensoredData, ecdf
+
+    import warnings
+
+    sf = ecdf(CensoredData(uncensored=reached, right=censored)).sf
+    with warnings.catch_warnings():  # undefined at the last observations: reported as inf
+        warnings.simplefilter("ignore", RuntimeWarning)
+        band = sf.confidence_interval(0.95)
+    times = sf.quantiles
+
+    def first_below(values: np.ndarray) -> float:
+        hit = np.flatnonzero(values <= 0.5)
+        return float(times[hit[0]]) if hit.size else float("inf")
+
+    low, high = band.low.probabilities, band.high.probabilities  # low crosses first
+    return first_below(sf.probabilities), first_below(low), first_below(high)
+
+
+def logrank_p(a: tuple[list[int], list[int]], b: tuple[list[int], list[int]]) -> float:
+    """Two-sided log-rank p-value of two variants' times to the threshold."""
+    from scipy.stats import CensoredData, logrank
+
+    if not a[0] and not b[0]:
+        return 1.0  # no event on either side: nothing to compare
+    x = CensoredData(uncensored=a[0], right=a[1])
+    y = CensoredData(uncensored=b[0], right=b[1])
+    return float(logrank(x, y).pvalue)
+
+
+def early_successes(runs: list[tuple[int, list[dict[str, Any]]]], episodes: int) -> tuple[int, int]:
+    """(successes in episodes over before the first update, successes in all first
+    ``episodes`` episodes), summed over the variant's runs."""
+    before = total = 0
+    for _, recs in runs:
+        for r in recs[:episodes]:
+            if r["outcome"] == "success":
+                total += 1
+                before += r["total_steps"] <= FIRST_UPDATE_STEPS
+    return before, total
+
+
+def report(
+    out: Path, episodes: int = 50, cap: int = 300, seeds: Collection[int] | None = None
+) -> str:
+    """The results page's verdicts section, in markdown."""
+    from .tables import load_runs
+
+    runs = load_runs(out)
+    judged = judge(runs, episodes)
+    lines = [
+        f"Paired by seed over the first {episodes} episodes; Holm over all "
+        f"{len(judged)} comparisons; alpha {ALPHA}.\n",
+        "| hypothesis | a | b | metric | n | a | b | b - a [95% CI] | b>a / b<a | p | Holm p "
+        "| this comparison |",
+        "|" + " --- |" * 12,
+    ]
+    for j in judged:
+        r = j.result
+        lines.append(
+            f"| {j.hypothesis} | {j.row_a} | {j.row_b} | {r.metric} | {r.n} | {r.mean_a:.1f} "
+            f"| {r.mean_b:.1f} | {r.diff:+.1f} [{r.ci[0]:+.1f}, {r.ci[1]:+.1f}] | {r.higher} / "
+            f"{r.lower} | {r.p_value:.3g} | {j.holm_p:.3g} | {j.outcome} |"
+        )
+    lines.append("")
+    for h in HYPOTHESES:
+        lines.append(f"- **{h.name} ({h.claim}): {verdict(h.name, judged)}.**")
+    lines += ["", f"Table II as time to the threshold (cap {cap}; censored at the cap):", ""]
+    lines += [
+        "| variant | runs | reached | KM median [95% CI] | successes before the first update "
+        f"/ all successes (first {episodes}) |",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
+    from .tables import _order
+
+    table2 = [n for n in _order(list(runs)) if n.split(" (")[0] in VARIANTS]  # Table I's
+    times = {n: event_times(runs[n], cap, seeds) for n in table2}
+    for name, (reached, censored) in times.items():
+        if not reached and not censored:
+            continue
+        med, lo, hi = km_median(reached, censored) if reached else (np.inf,) * 3
+        before, total = early_successes(runs[name], episodes)
+        lines.append(
+            f"| {name} | {len(reached) + len(censored)} | {len(reached)} | "
+            f"{_ep(med)} [{_ep(lo)}, {_ep(hi)}] | {before} / {total} |"
+        )
+    tests = [(h.name, a, b) for h in HYPOTHESES for a, b in h.survival]
+    tests = [(h, a, b) for h, a, b in tests if a in times and b in times]
+    if tests:
+        lines += ["", "| hypothesis | a | b | log-rank p |", "| --- | --- | --- | ---: |"]
+        for h, a, b in tests:
+            lines.append(f"| {h} | {a} | {b} | {logrank_p(times[a], times[b]):.3g} |")
+    return "\n".join(lines) + "\n"
+
+
+def _ep(value: float) -> str:
+    return "not reached" if not np.isfinite(value) else f"{value:.0f}"
+
+
+def plot_survival(out: Path, cap: int = 300, seeds: Collection[int] | None = None) -> Path:
+    """Kaplan-Meier curves of the share of runs not yet at the threshold, per variant."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scipy.stats import CensoredData, ecdf
+
+    from .tables import _order, load_runs
+
+    runs = load_runs(out)
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for name in [n for n in _order(list(runs)) if n.split(" (")[0] in VARIANTS]:
+        reached, censored = event_times(runs[name], cap, seeds)
+        if not reached:
+            continue
+        sf = ecdf(CensoredData(uncensored=reached, right=censored)).sf
+        x = np.concatenate([[0], sf.quantiles, [cap]])
+        y = np.concatenate([[1.0], sf.probabilities, [sf.probabilities[-1]]])
+        ax.step(x, y, where="post", label=f"{name} ({len(reached)}/{len(reached) + len(censored)})")
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("share of runs below the threshold")
+    ax.set_title(f"Episodes to a last-20 mean reward of 1900 (Kaplan-Meier, censored at {cap})")
+    ax.set_ylim(0, 1.02)
+    if ax.lines:
+        ax.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    path = out / "table2_survival.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main(argv: list[str] | None = None) -> None:
+    from .experiments import parse_seeds
+
+    parser = argparse.ArgumentParser(
+        prog="python -m rl.verdicts", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument("out", type=Path, help="results directory (records under OUT/records)")
+    parser.add_argument("--episodes", type=int, default=50, help="Table I's episodes (50)")
+    parser.add_argument("--cap", type=int, default=300, help="Table II's cap (300)")
+    parser.add_argument("--efficiency-seeds", type=parse_seeds, default=None, metavar="SEEDS")
+    parser.add_argument("--plot", action="store_true", help="also draw OUT/table2_survival.png")
+    args = parser.parse_args(argv)
+    print(report(args.out, args.episodes, args.cap, args.efficiency_seeds))
+    if args.plot:
+        print(f"wrote {plot_survival(args.out, args.cap, args.efficiency_seeds)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,87 @@
+"""The hypotheses' paired verdicts and Table II as survival data."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rl.verdicts import (
+    early_successes,
+    event_times,
+    judge,
+    km_median,
+    logrank_p,
+    plot_survival,
+    report,
+    verdict,
+)
+
+DATA = Path(__file__).parent / "data" / "results"
+
+
+def run_of(outcomes, steps=100):
+    recs, total = [], 0
+    for i, o in enumerate(outcomes):
+        total += steps
+        reward = {"success": 2000.0, "collision": -500.0, "failure": 0.0}[o]
+        recs.append({"episode": i, "outcome": o, "reward": reward, "total_steps": total})
+    return recs
+
+
+def test_h1_is_supported_when_every_seed_collides_less_with_the_filter():
+    runs = {
+        "RL": [(s, run_of(["collision"] * (5 + s % 3) + ["failure"] * 5)) for s in range(10)],
+        "SSA+RL": [(s, run_of(["failure"] * 10)) for s in range(10)],
+    }
+    judged = judge(runs, episodes=10)
+    assert [(j.hypothesis, j.result.metric) for j in judged] == [("H1", "collision")]
+    assert judged[0].result.lower == 10 and judged[0].outcome == "supports"
+    assert verdict("H1", judged) == "supported"
+    assert verdict("H2", judged) == "not tested (no runs)"
+
+
+def test_a_significant_difference_the_wrong_way_contradicts():
+    runs = {
+        "SSA+RL": [(s, run_of(["success"] * 8 + ["failure"] * 2)) for s in range(10)],
+        "Adapted SSA+RL": [(s, run_of(["failure"] * 10)) for s in range(10)],
+    }
+    judged = judge(runs, episodes=10)
+    assert judged[0].outcome == "contradicts" and verdict("H2", judged) == "contradicted"
+
+
+def test_holm_counts_every_comparison_of_the_family():
+    same = [(s, run_of(["success", "failure"] * 5)) for s in range(10)]
+    runs = {"RL": same, "SSA+RL": same, "PSN+RL": same, "RND+RL": same}
+    judged = judge(runs, episodes=10)
+    assert len(judged) == 3  # H1, and H3's two comparisons without a filter
+    assert all(j.outcome == "shows nothing" and j.holm_p == 1.0 for j in judged)
+
+
+def test_kaplan_meier_median_and_censoring():
+    assert km_median([10, 20, 30], [])[0] == 20
+    assert km_median([10], [300, 300, 300])[0] == np.inf  # never falls to one half
+    runs = [
+        (0, run_of(["success"] * 25)),
+        (1, run_of(["failure"] * 40)),
+        (2, run_of(["failure"] * 5)),
+    ]
+    reached, censored = event_times(runs, cap=30, seeds=None)
+    assert reached == [20] and censored == [30, 5]  # capped; still running at 5
+    assert event_times(runs, cap=30, seeds={1}) == ([], [30])
+    assert logrank_p(([10, 12, 14], []), ([10, 12, 14], [])) == pytest.approx(1.0)
+    assert logrank_p(([5] * 8, []), ([], [100] * 8)) < 0.001
+
+
+def test_successes_before_the_first_update_are_counted():
+    recs = run_of(["success"] * 20, steps=300)  # 3 episodes end by step 1024
+    assert early_successes([(0, recs)], episodes=10) == (3, 10)
+
+
+def test_report_and_plot_from_records(tmp_path):
+    text = report(DATA, episodes=3, cap=5)
+    assert "| hypothesis | a | b | metric |" in text and "KM median" in text
+    assert "**H1 (SSA+RL collides less than RL):" in text
+    import shutil
+
+    shutil.copytree(DATA, tmp_path / "r")
+    assert plot_survival(tmp_path / "r", cap=5).exists()
