@@ -84,3 +84,11 @@ def test_peer_cbf_agrees_with_cbfpy(capsys):
         r = peer_cbf.compare(name, n=60, repeats=1)
         assert r["compared"] >= 30, r
         assert r["max_rel_diff"] <= 1e-8, r
+
+
+def test_population_memory_runs(capsys):
+    import population_memory
+
+    out = population_memory.main(size=2, steps=2)
+    assert out["peak_GiB"] >= out["buffers_GiB"] > 0.25  # two runs, four full buffers
+    assert "the buffers take" in capsys.readouterr().out

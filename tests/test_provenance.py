@@ -1,0 +1,85 @@
+"""Provenance: headers name the code, runs refuse other code, snapshots pin a commit,
+and a recorded run re-runs bit for bit."""
+
+import json
+import shutil
+from dataclasses import replace
+
+import pytest
+from rl_helpers import tiny
+
+from rl.book import source_digest
+from rl.config import StopRule
+from rl.experiments import main
+from rl.provenance import REPO, ProvenanceError, reproduce, snapshot
+from rl.records import RecordsError
+from rl.runner import RunPaths, read_records, run
+
+needs_git = pytest.mark.skipif(
+    shutil.which("git") is None or not (REPO / ".git").exists(), reason="needs a git checkout"
+)
+
+
+def _recorded(tmp_path, trainer="single", n=3):
+    cfg = replace(tiny("SSA+RL", seed=2, steps=40), trainer=trainer)
+    paths = RunPaths.of(cfg, tmp_path, tmp_path / "ck")
+    run(cfg, StopRule(min_episodes=n), paths) if trainer == "single" else _pop(cfg, paths, n)
+    return cfg, paths
+
+
+def _pop(cfg, paths, n):
+    from rl.population import run_population
+
+    run_population([cfg], StopRule(min_episodes=n), [paths], flush_denormal=True)
+
+
+@pytest.mark.parametrize("trainer", ["single", "population"])
+def test_a_recorded_run_reproduces_and_a_changed_number_is_found(tmp_path, trainer, capsys):
+    _, paths = _recorded(tmp_path, trainer)
+    header, _ = read_records(paths.records)
+    assert header["source_digest"] == source_digest() and header["trainer"] == trainer
+    assert reproduce(paths.records, 3).exact
+    lines = paths.records.read_text().splitlines()
+    rec = json.loads(lines[2])
+    rec["min_distance"] += 1e-12  # one number, one ulp-ish change: must be found
+    lines[2] = json.dumps(rec)
+    paths.records.write_text("\n".join(lines) + "\n")
+    outcome = reproduce(paths.records, 3)
+    assert not outcome.exact and outcome.mismatches[0][0] == 1
+    assert "episode 1 (min_distance: recorded" in outcome.report()
+    with pytest.raises(SystemExit) as stop:
+        main(["reproduce", str(paths.records), "--episodes", "2"])
+    assert stop.value.code == 1 and "1 of 2 episodes differ" in capsys.readouterr().out
+
+
+def test_reproduce_refuses_what_it_cannot_do(tmp_path):
+    _, paths = _recorded(tmp_path, n=2)
+    with pytest.raises(ProvenanceError, match="ask for 1 to 2"):
+        reproduce(paths.records, 5)
+
+
+def test_a_run_is_not_resumed_by_other_sources(tmp_path):
+    cfg, paths = _recorded(tmp_path, n=2)
+    lines = paths.records.read_text().splitlines()
+    head = json.loads(lines[0])
+    head["header"]["source_digest"] = "0" * 16  # as if started by other code
+    lines[0] = json.dumps(head)
+    paths.records.write_text("\n".join(lines) + "\n")
+    paths.checkpoint.unlink()
+    with pytest.raises(RecordsError, match="started by sources with digest 0000000000000000"):
+        run(cfg, StopRule(min_episodes=3), paths)
+
+
+@needs_git
+def test_snapshot_pins_a_clean_worktree_of_a_commit(tmp_path):
+    where = snapshot("HEAD", root=tmp_path)
+    assert (where / "rl" / "book.py").exists() and where.name == where.name.lower()
+    assert snapshot("HEAD", root=tmp_path) == where  # found again, still clean
+    (where / "rl" / "book.py").write_text("# edited\n")
+    with pytest.raises(ProvenanceError, match="not a clean snapshot"):
+        snapshot("HEAD", root=tmp_path)
+    import subprocess
+
+    subprocess.run(["git", "worktree", "remove", "--force", str(where)], cwd=REPO, check=True)
+    with pytest.raises(ProvenanceError, match="rev-parse"):
+        snapshot("no-such-commit", root=tmp_path)
