@@ -158,8 +158,8 @@ def _jobs(
     checkpoint_seconds: float,
 ) -> list[tuple[Any, tuple, list[str]]]:  # fmt: skip
     """The sweep's jobs: (function, arguments, labels of its runs). A single-trainer run
-    is a job of its own; population runs of one learner config and dtype are split over
-    ``workers`` populations (seed-major, so each holds every variant's first seeds)."""
+    is a job of its own; population runs of one learner config and dtype are dealt round
+    the ``workers`` populations in the sweep's (seed-major) order."""
     jobs: list[tuple[Any, tuple, list[str]]] = []
     groups: dict[tuple, list[tuple[RunConfig, RunPaths]]] = {}
     for cfg, paths in todo:

@@ -27,7 +27,7 @@ import torch
 
 from .book import RunBook
 from .config import RunConfig, StopRule
-from .records import run_lock
+from .records import RecordsError, run_lock
 from .runner import RunPaths, Trainer
 from .stacked import StackedTD3
 
@@ -128,9 +128,10 @@ def run_population(
     """Train (or resume) every run until ``stop`` holds, at most ``members`` at a time.
 
     Returns the records of every run that finished, by its index in ``configs``, and a
-    one-line reason for every run that could not start (its records belong to another
-    config, or break the invariant; see :class:`rl.book.RunBook`); those do not stop the
-    others. ``on_episode(index, record)`` is called for every episode kept. ``threads``
+    one-line reason for every run that could not start or go on (its records belong to
+    another config or break the invariant, or an episode recomputed after its checkpoint
+    differs from its record; see :class:`rl.book.RunBook`); those do not stop the others.
+    ``on_episode(index, record)`` is called for every episode kept. ``threads``
     and ``flush_denormal`` are as in :func:`rl.runner.run`.
     """
     check_members(configs)
@@ -177,7 +178,12 @@ def run_population(
             leaving = []
             for slot in pop.step():
                 m = active[slot]
-                rec = m.book.add(m.trainer.end_episode())
+                try:
+                    rec = m.book.add(m.trainer.end_episode())
+                except RecordsError as exc:  # its recomputed episode differs: it alone stops
+                    failed[m.index] = f"RecordsError: {exc}".replace("\n", " ")
+                    leaving.append(slot)
+                    continue
                 if on_episode is not None:
                     on_episode(m.index, rec)
                 if m.book.checkpoint_due():
@@ -191,7 +197,8 @@ def run_population(
                     m = active.pop(slot)
                     m.book.close()
                     m.lock.close()
-                    done[m.index] = m.book.records
+                    if m.index not in failed:
+                        done[m.index] = m.book.records
                 pop.replace(leaving, admit())
     finally:
         for m in active:  # interrupted: every file closed, every lock released

@@ -153,9 +153,9 @@ def event_times(
 def km_median(reached: list[int], censored: list[int]) -> tuple[float, float, float]:
     """The Kaplan-Meier median of episodes to the threshold and its 95% interval
     (inf where the curve never falls to one half)."""
-    from scipy.stats import CensoredData, ecdf
-
     import warnings
+
+    from scipy.stats import CensoredData, ecdf
 
     sf = ecdf(CensoredData(uncensored=reached, right=censored)).sf
     with warnings.catch_warnings():  # undefined at the last observations: reported as inf

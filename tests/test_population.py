@@ -200,3 +200,19 @@ def test_sigkill_then_resume_gives_the_uninterrupted_records(tmp_path):
     for c in cfgs:
         lines = RunPaths.of(c, res, ck).records.read_text().splitlines()
         assert [json.loads(x)["episode"] for x in lines[1:]] == list(range(n))
+
+
+def test_a_member_whose_recomputed_episode_differs_fails_alone(tmp_path):
+    cfgs = [member("RL", 0), member("SSA+RL", 1)]
+    train(tmp_path, cfgs, n=3)
+    bad = RunPaths.of(cfgs[0], tmp_path, tmp_path / "ck")
+    lines = bad.records.read_text().splitlines()
+    rec = json.loads(lines[2])
+    rec["reward"] += 1.0  # episode 1 no longer what the code computes
+    lines[2] = json.dumps(rec)
+    bad.records.write_text("\n".join(lines) + "\n")
+    bad.checkpoint.unlink()  # so the run restarts from episode 0 and recomputes
+    paths = [RunPaths.of(c, tmp_path, tmp_path / "ck") for c in cfgs]
+    done, failed = run_population(cfgs, StopRule(min_episodes=4), paths, checkpoint_seconds=0)
+    assert list(failed) == [0] and "episode 1 recomputed" in failed[0]
+    assert [r["episode"] for r in done[1]] == [0, 1, 2, 3]
