@@ -73,6 +73,11 @@ def source_digest() -> str:
     return h.hexdigest()[:16]
 
 
+def mixed_marker(records: Path) -> Path:
+    """The file that marks a run resumed by other sources than its start's."""
+    return records.with_name(records.name + ".mixed")
+
+
 class RunBook:
     """The records and checkpoint of one run (see the module docstring).
 
@@ -83,9 +88,14 @@ class RunBook:
     """
 
     def __init__(
-        self, cfg: RunConfig, stop: StopRule, paths: Any, checkpoint_seconds: float = 60.0
+        self,
+        cfg: RunConfig,
+        stop: StopRule,
+        paths: Any,
+        checkpoint_seconds: float = 60.0,
+        allow_mixed: bool = False,
     ) -> None:
-        self.cfg, self.stop, self.paths = cfg, stop, paths
+        self.cfg, self.stop, self.paths, self.allow_mixed = cfg, stop, paths, allow_mixed
         self.checkpoint_seconds = checkpoint_seconds
         self.header, self.records, self.lines, self._torn = self._read_or_move_aside()
         want = cfg.config_hash()
@@ -120,8 +130,6 @@ class RunBook:
         """Restore ``trainer`` from the checkpoint (if any), write a new run's header,
         and open the records for appending."""
         cfg, paths, want = self.cfg, self.paths, self.cfg.config_hash()
-        if self.header is not None:
-            self._check_source()
         if paths.checkpoint.exists() or paths.checkpoint.is_symlink():
             state = load_checkpoint(paths.checkpoint, paths.records, self.lines)
             if state["config_hash"] != want:
@@ -130,7 +138,9 @@ class RunBook:
                     f"not {want}; remove it to start this run afresh."
                 )
             trainer.load(state)
-        elif self.records:
+        if self.header is not None:
+            self._check_source(trainer.episode)
+        if self.records and not (paths.checkpoint.exists() or paths.checkpoint.is_symlink()):
             log.warning(
                 "%s: no checkpoint; the run restarts from episode 0 and checks every "
                 "recomputed episode against its record", paths.records,
@@ -151,16 +161,30 @@ class RunBook:
         self._last_save = time.monotonic()
         self._out = open_append(paths.records)
 
-    def _check_source(self) -> None:
-        """A run is resumed by the sources that started it (older headers have no digest)."""
+    def _check_source(self, episode: int) -> None:
+        """A run is resumed by the sources that started it (older headers have no digest),
+        unless ``allow_mixed``: then the resume is noted in ``RECORDS.mixed`` (one JSON
+        line: the episode it resumed at, the commit and the digest), and the tables leave
+        the run out unless asked to keep it."""
         assert self.header is not None
         theirs = self.header.get("source_digest")
         if theirs is not None and theirs != source_digest():
+            if self.allow_mixed:
+                note = {
+                    "episode": episode,
+                    "commit": git_commit(),
+                    "source_digest": source_digest(),
+                }
+                with open(mixed_marker(self.paths.records), "a") as f:
+                    f.write(json.dumps(note) + "\n")
+                log.warning("%s: resumed by other sources; marked mixed", self.paths.records)
+                return
             raise RecordsError(
                 f"{self.paths.records} was started by sources with digest {theirs} (commit "
                 f"{self.header.get('commit')}); this code's digest is {source_digest()}. "
                 "Resume it from a snapshot of that commit (python -m rl.experiments ... "
-                "--pin COMMIT), or move the file aside to restart the run."
+                "--pin COMMIT), or move the file aside to restart the run, or pass "
+                "--allow-mixed to go on with this code (the run is then marked mixed)."
             )
 
     def add(self, rec: dict[str, Any]) -> dict[str, Any]:

@@ -127,10 +127,16 @@ def _variants(names: list[str] | None) -> list[str]:
     return out
 
 
-def _one(cfg: RunConfig, stop: StopRule, paths: RunPaths, checkpoint_seconds: float) -> int:
+def _one(
+    cfg: RunConfig, stop: StopRule, paths: RunPaths, checkpoint_seconds: float,
+    allow_mixed: bool = False,
+) -> int:  # fmt: skip
     """A worker's job: one run to completion; returns its episode count."""
     logging.basicConfig(level=logging.WARNING)
-    records = run(cfg, stop, paths, checkpoint_seconds=checkpoint_seconds, flush_denormal=True)
+    records = run(
+        cfg, stop, paths, checkpoint_seconds=checkpoint_seconds, flush_denormal=True,
+        allow_mixed=allow_mixed,
+    )  # fmt: skip
     return len(records)
 
 
@@ -140,6 +146,7 @@ def _population(
     paths: list[RunPaths],
     members: int,
     checkpoint_seconds: float,
+    allow_mixed: bool = False,
 ) -> list[str]:
     """A worker's job: a population through its queue of runs; returns one line per run
     that could not start (the others are not affected)."""
@@ -148,14 +155,14 @@ def _population(
     logging.basicConfig(level=logging.WARNING)
     _, failed = run_population(
         cfgs, stop, paths, members=members, checkpoint_seconds=checkpoint_seconds,
-        flush_denormal=True,
+        flush_denormal=True, allow_mixed=allow_mixed,
     )  # fmt: skip
     return [f"{cfgs[i].variant} seed {cfgs[i].seed}: {why}" for i, why in sorted(failed.items())]
 
 
 def _jobs(
     todo: list[tuple[RunConfig, RunPaths]], stop: StopRule, workers: int, members: int,
-    checkpoint_seconds: float,
+    checkpoint_seconds: float, allow_mixed: bool = False,
 ) -> list[tuple[Any, tuple, list[str]]]:  # fmt: skip
     """The sweep's jobs: (function, arguments, labels of its runs). A single-trainer run
     is a job of its own; population runs of one learner config and dtype are dealt round
@@ -166,13 +173,14 @@ def _jobs(
         if cfg.trainer == "population":
             groups.setdefault((cfg.td3, cfg.dtype), []).append((cfg, paths))
         else:
-            jobs.append((_one, (cfg, stop, paths, checkpoint_seconds), [_label(cfg)]))
+            one = (cfg, stop, paths, checkpoint_seconds, allow_mixed)
+            jobs.append((_one, one, [_label(cfg)]))
     for group in groups.values():
         n = min(workers, math.ceil(len(group) / members))  # no population half empty
         for w in range(n):
             part = group[w::n]
             cfgs, where = [c for c, _ in part], [p for _, p in part]
-            args = (cfgs, stop, where, members, checkpoint_seconds)
+            args = (cfgs, stop, where, members, checkpoint_seconds, allow_mixed)
             jobs.append((_population, args, [_label(c) for c in cfgs]))
     return jobs
 
@@ -196,6 +204,7 @@ def sweep(
     checkpoint_seconds: float = 60.0,
     progress: bool = True,
     members: int = 8,
+    allow_mixed: bool = False,
 ) -> list[str]:
     """Run every config under ``stop`` (finished ones are skipped, others resumed): a
     single-trainer run in a fresh process (:mod:`rl.processes`) or a Ray task of its own,
@@ -244,7 +253,7 @@ def sweep(
     if not todo:
         bar.close()
         return []
-    work = _jobs(todo, stop, workers, members, checkpoint_seconds)
+    work = _jobs(todo, stop, workers, members, checkpoint_seconds, allow_mixed)
     failures: list[str] = []
 
     def runs_done() -> int:
@@ -481,6 +490,13 @@ def build_parser() -> argparse.ArgumentParser:
         ".snapshots/, so that editing the checkout cannot change a running sweep; resume "
         "it with the same --pin (a run refuses other sources)",
     )
+    runs.add_argument(
+        "--allow-mixed",
+        action="store_true",
+        help="resume runs that other sources started (refused by default); such a run is "
+        "marked mixed (RECORDS.mixed) and left out of the tables unless table "
+        "--include-mixed",
+    )
     runs.add_argument("--no-progress", action="store_true", help="no progress bar")
     p_safety = sub.add_parser(
         "safety", parents=[common, runs], help="Table I: train every run for 50 episodes"
@@ -528,6 +544,11 @@ def build_parser() -> argparse.ArgumentParser:
         "as unfinished, so give the seeds to keep the runs that have not reached it yet "
         "from leaving only the fast ones in)",
     )  # fmt: skip
+    p_table.add_argument(
+        "--include-mixed",
+        action="store_true",
+        help="keep runs resumed by other sources than their start's (see --allow-mixed)",
+    )
     sub.add_parser("plot", parents=[common], help="training curves like the paper's Fig. 4")
     p_rep = sub.add_parser(
         "reproduce",
@@ -635,6 +656,7 @@ def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
             checkpoint_seconds=args.checkpoint_seconds,
             progress=not args.no_progress,
             members=args.members,
+            allow_mixed=args.allow_mixed,
         )
         from .tables import write_tables
 
@@ -661,6 +683,7 @@ def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
                 cap=args.cap,
                 safety_episodes=args.safety_episodes,
                 efficiency_seeds=args.efficiency_seeds,
+                include_mixed=args.include_mixed,
             )  # fmt: skip
         )
     elif args.command == "plot":

@@ -124,6 +124,7 @@ def run_population(
     on_episode: Callable[[int, dict[str, Any]], None] | None = None,
     threads: int | None = 1,
     flush_denormal: bool = False,
+    allow_mixed: bool = False,
 ) -> tuple[dict[int, list[dict[str, Any]]], dict[int, str]]:
     """Train (or resume) every run until ``stop`` holds, at most ``members`` at a time.
 
@@ -131,8 +132,8 @@ def run_population(
     one-line reason for every run that could not start or go on (its records belong to
     another config or break the invariant, or an episode recomputed after its checkpoint
     differs from its record; see :class:`rl.book.RunBook`); those do not stop the others.
-    ``on_episode(index, record)`` is called for every episode kept. ``threads``
-    and ``flush_denormal`` are as in :func:`rl.runner.run`.
+    ``on_episode(index, record)`` is called for every episode kept. ``threads``,
+    ``flush_denormal`` and ``allow_mixed`` are as in :func:`rl.runner.run`.
     """
     check_members(configs)
     if len(paths) != len(configs):
@@ -155,7 +156,7 @@ def run_population(
             lock = contextlib.ExitStack()
             try:
                 lock.enter_context(run_lock(paths[i].records))
-                book = RunBook(configs[i], stop, paths[i], checkpoint_seconds)
+                book = RunBook(configs[i], stop, paths[i], checkpoint_seconds, allow_mixed)
                 if book.finished:
                     done[i] = book.records
                     lock.close()

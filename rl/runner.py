@@ -241,6 +241,7 @@ def run(
     on_episode: Callable[[dict[str, Any]], None] | None = None,
     threads: int | None = 1,
     flush_denormal: bool = False,
+    allow_mixed: bool = False,
 ) -> list[dict[str, Any]]:
     """Train (or resume) the run until ``stop`` holds; returns its episode records.
 
@@ -250,6 +251,7 @@ def run(
     which speeds the CPU update by 5-10% but sets the process's floating-point mode for
     everything in it: the sweep workers (processes of their own) use it, an in-process
     call does not by default. A run must be resumed with the setting it started with.
+    ``allow_mixed``: resume a run that other sources started (:class:`rl.book.RunBook`).
 
     Raises:
         ValueError: the records file belongs to a run with another configuration.
@@ -261,7 +263,7 @@ def run(
     if flush_denormal:
         torch.set_flush_denormal(True)
     with run_lock(paths.records):
-        return _run_locked(cfg, stop, paths, checkpoint_seconds, on_episode)
+        return _run_locked(cfg, stop, paths, checkpoint_seconds, on_episode, allow_mixed)
 
 
 def _run_locked(
@@ -270,8 +272,9 @@ def _run_locked(
     paths: RunPaths,
     checkpoint_seconds: float,
     on_episode: Callable[[dict[str, Any]], None] | None,
+    allow_mixed: bool = False,
 ) -> list[dict[str, Any]]:
-    book = RunBook(cfg, stop, paths, checkpoint_seconds)
+    book = RunBook(cfg, stop, paths, checkpoint_seconds, allow_mixed)
     if book.finished:
         return book.records
     trainer = make_trainer(cfg)

@@ -104,10 +104,18 @@ def estimate(values: list[float], seed: int = 0) -> Estimate:
     return Estimate(float(x.mean()), float(ci.low), float(ci.high), int(x.size))
 
 
-def load_runs(out: Path) -> dict[str, list[tuple[int, list[dict[str, Any]]]]]:
-    """variant name -> [(seed, records)] for every records file under ``out/records``."""
+def load_runs(
+    out: Path, include_mixed: bool = False
+) -> dict[str, list[tuple[int, list[dict[str, Any]]]]]:
+    """variant name -> [(seed, records)] for every records file under ``out/records``;
+    a run resumed by other sources than its start's (:func:`rl.book.mixed_marker`) only
+    with ``include_mixed``."""
+    from .book import mixed_marker
+
     runs: dict[str, list[tuple[int, list[dict[str, Any]]]]] = {}
     for path in sorted((out / "records").glob("*/seed*.jsonl")):
+        if not include_mixed and mixed_marker(path).exists():
+            continue
         header, records = read_records(path)  # a damaged file is an error naming it
         if header is None:
             raise RecordsError(
@@ -298,10 +306,12 @@ def write_tables(
     cap: int = 1000,
     safety_episodes: int = 50,
     efficiency_seeds: Collection[int] | None = None,
+    include_mixed: bool = False,
 ) -> str:
     """Write table1/table2 as Markdown and CSV into ``out``; returns the Markdown.
-    Table II counts only the runs of ``efficiency_seeds`` (default: all)."""
-    runs = load_runs(out)
+    Table II counts only the runs of ``efficiency_seeds`` (default: all); mixed runs are
+    left out unless ``include_mixed``."""
+    runs = load_runs(out, include_mixed)
     if not runs:
         return f"no records under {out / 'records'}; run `python -m rl.experiments safety` first."
     md1, csv1 = table1(_only(runs, VARIANTS), safety_episodes)

@@ -238,12 +238,13 @@ def report(
             f"| {name} | {len(reached) + len(censored)} | {len(reached)} | "
             f"{_ep(med)} [{_ep(lo)}, {_ep(hi)}] | {before} / {total} |"
         )
-    tests = [(h.name, a, b) for h in HYPOTHESES for a, b in h.survival]
-    tests = [(h, a, b) for h, a, b in tests if a in times and b in times]
+    tests = [
+        (hyp.name, a, b) for hyp in HYPOTHESES for a, b in hyp.survival if a in times and b in times
+    ]
     if tests:
         lines += ["", "| hypothesis | a | b | log-rank p |", "| --- | --- | --- | ---: |"]
-        for h, a, b in tests:
-            lines.append(f"| {h} | {a} | {b} | {logrank_p(times[a], times[b]):.3g} |")
+        for name, a, b in tests:
+            lines.append(f"| {name} | {a} | {b} | {logrank_p(times[a], times[b]):.3g} |")
     return "\n".join(lines) + "\n"
 
 

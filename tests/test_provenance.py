@@ -83,3 +83,22 @@ def test_snapshot_pins_a_clean_worktree_of_a_commit(tmp_path):
     subprocess.run(["git", "worktree", "remove", "--force", str(where)], cwd=REPO, check=True)
     with pytest.raises(ProvenanceError, match="rev-parse"):
         snapshot("no-such-commit", root=tmp_path)
+
+
+def test_allow_mixed_resumes_marks_the_run_and_the_tables_leave_it_out(tmp_path):
+    from rl.book import mixed_marker
+    from rl.tables import load_runs
+
+    cfg, paths = _recorded(tmp_path, n=2)
+    lines = paths.records.read_text().splitlines()
+    head = json.loads(lines[0])
+    head["header"]["source_digest"] = "0" * 16
+    lines[0] = json.dumps(head)
+    paths.records.write_text("\n".join(lines) + "\n")
+    paths.checkpoint.unlink()  # (its records digest changed with the header)
+    records = run(cfg, StopRule(min_episodes=3), paths, allow_mixed=True)
+    assert len(records) == 3
+    note = json.loads(mixed_marker(paths.records).read_text())
+    assert note["episode"] == 0 and note["source_digest"] == source_digest()
+    assert load_runs(tmp_path) == {}
+    assert [s for s, _ in load_runs(tmp_path, include_mixed=True)["SSA+RL"]] == [2]
