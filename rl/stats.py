@@ -8,6 +8,10 @@ interval over seeds, and Wilcoxon's signed-rank test (scipy; exact for small sam
 :func:`holm` corrects a family of p-values.
 
     python -m rl.stats OUT "SSA+RL" "SSA+RL (bootstrap-terminal)" [--episodes 50]
+    python -m rl.stats results/final "SSA+RL" "SSA+RL" --out-b results/precision-float32
+
+(``--out-b``: row b's runs come from another results directory, e.g. the same variant
+trained another way.)
 """
 
 from __future__ import annotations
@@ -81,17 +85,20 @@ def holm(p_values: list[float]) -> list[float]:
     return adjusted.tolist()
 
 
-def compare_rows(out: Path, row_a: str, row_b: str, episodes: int = 50) -> list[Paired]:
-    """Every Table I metric of two rows of the tables under ``out``, paired by seed."""
+def compare_rows(
+    out: Path, row_a: str, row_b: str, episodes: int = 50, out_b: Path | None = None
+) -> list[Paired]:
+    """Every Table I metric of two rows of the tables under ``out`` (row b's under
+    ``out_b`` if given), paired by seed."""
     from .tables import load_runs
 
-    runs = load_runs(out)
-    for row in (row_a, row_b):
+    found = []
+    for row, where in ((row_a, out), (row_b, out_b or out)):
+        runs = load_runs(where)
         if row not in runs:
-            raise SystemExit(f"no runs of {row!r} under {out}/records; rows: {sorted(runs)}")
-    a = {s: per_run(r, episodes) for s, r in runs[row_a] if len(r) >= episodes}
-    b = {s: per_run(r, episodes) for s, r in runs[row_b] if len(r) >= episodes}
-    return [paired(a, b, m) for m in METRICS]
+            raise SystemExit(f"no runs of {row!r} under {where}/records; rows: {sorted(runs)}")
+        found.append({s: per_run(r, episodes) for s, r in runs[row] if len(r) >= episodes})
+    return [paired(found[0], found[1], m) for m in METRICS]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -102,8 +109,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("row_a", help='a table row, e.g. "SSA+RL"')
     parser.add_argument("row_b", help='another, e.g. "SSA+RL (bootstrap-terminal)"')
     parser.add_argument("--episodes", type=int, default=50, help="first episodes per run (50)")
+    parser.add_argument("--out-b", type=Path, default=None, help="row b's results directory")
     args = parser.parse_args(argv)
-    rows = compare_rows(args.out, args.row_a, args.row_b, args.episodes)
+    rows = compare_rows(args.out, args.row_a, args.row_b, args.episodes, args.out_b)
     holm_p = holm([r.p_value for r in rows])
     print(f"{args.row_b} minus {args.row_a}, paired by seed ({rows[0].n} seeds, first "
           f"{args.episodes} episodes)\n")  # fmt: skip

@@ -31,3 +31,15 @@ def test_paired_difference_ci_and_test():
 def test_holm_is_the_step_down_adjustment():
     p = [0.01, 0.04, 0.03, 0.5]
     np.testing.assert_allclose(holm(p), [0.04, 0.09, 0.09, 0.5])
+
+
+def test_rows_from_two_results_directories_pair_by_seed(tmp_path):
+    import shutil
+    from pathlib import Path
+
+    from rl.stats import compare_rows
+
+    data = Path(__file__).parent / "data" / "results"
+    shutil.copytree(data, tmp_path / "b")
+    same = compare_rows(data, "SSA+RL", "SSA+RL", episodes=3, out_b=tmp_path / "b")
+    assert all(r.diff == 0 and r.p_value == 1.0 and r.n >= 1 for r in same)
