@@ -135,6 +135,8 @@ class RunConfig:
             raise ValueError(f"trainer must be one of {self.TRAINERS}; got {self.trainer!r}.")
         if self.lfd_buffers not in ("disjoint", "both"):
             raise ValueError(f"lfd_buffers must be 'disjoint' or 'both'; got {self.lfd_buffers!r}.")
+        if "lfd" not in self.variant.lower():  # meaningless without LfD: one value
+            object.__setattr__(self, "lfd_buffers", "disjoint")
         if self.dtype not in self.DTYPES:
             raise ValueError(f"dtype must be one of {self.DTYPES}; got {self.dtype!r}.")
         if self.dtype != "float32" and self.trainer != "population":
@@ -166,7 +168,8 @@ class RunConfig:
         data = dict(data)
         data["td3"] = TD3Config(**data.get("td3", {}))
         data["cpo"] = CPOSettings(**data.get("cpo", {}))
-        data.setdefault("lfd_buffers", "both")  # a config written before the option
+        if "lfd" in str(data.get("variant", "")).lower():
+            data.setdefault("lfd_buffers", "both")  # an LfD config written before the option
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
