@@ -93,7 +93,9 @@ def test_sweep_through_a_local_ray_instance(tmp_path):
 def test_cli_help_explains_every_option(capsys):
     parser = build_parser()
     subparsers = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    assert set(subparsers.choices) == {"safety", "efficiency", "compare", "table", "plot"}
+    assert set(subparsers.choices) == {
+        "safety", "efficiency", "compare", "table", "plot", "reproduce",
+    }  # fmt: skip
     for name, sub in subparsers.choices.items():
         for action in sub._actions:
             assert action.help and action.help.strip(), f"{name} {action.option_strings}: no help"
@@ -103,7 +105,10 @@ def test_cli_help_explains_every_option(capsys):
     with pytest.raises(SystemExit):
         main(["safety", "--help"])
     out = capsys.readouterr().out
-    for option in ("--seeds", "--workers", "--ray", "--quick", "--checkpoints", "--robot-model"):
+    for option in (
+        "--seeds", "--workers", "--ray", "--quick", "--checkpoints", "--robot-model",
+        "--trainer", "--members", "--dtype", "--pin", "--allow-mixed",
+    ):  # fmt: skip
         assert option in out
 
 

@@ -30,7 +30,7 @@ def _recorded(tmp_path, trainer="single", n=3):
 def _pop(cfg, paths, n):
     from rl.population import run_population
 
-    run_population([cfg], StopRule(min_episodes=n), [paths], flush_denormal=True)
+    run_population([cfg], StopRule(min_episodes=n), [paths])  # in-process: no flush mode
 
 
 @pytest.mark.parametrize("trainer", ["single", "population"])
