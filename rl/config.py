@@ -124,8 +124,8 @@ class RunConfig:
     different kernels, so their numbers differ; a run is resumed by the trainer that
     started it. Hashed only when not "single"."""
     dtype: str = "float32"
-    """The population's matmul precision: "float32" or "bfloat16" (hidden layers under
-    CPU autocast; see :mod:`rl.stacked`). Hashed only when not "float32"."""
+    """The population's matmul precision: "float32" or "bfloat16" (the hidden layers in
+    bfloat16; see :mod:`rl.stacked`). Hashed only when not "float32"."""
 
     TRAINERS = ("single", "population")
     DTYPES = ("float32", "bfloat16")

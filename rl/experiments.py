@@ -480,7 +480,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("float32", "bfloat16"),
         default="float32",
         help="the population's matmul precision (default: float32; bfloat16 puts the "
-        "hidden layers under CPU autocast, see rl.stacked)",
+        "hidden layers' matmuls in bfloat16, see rl.stacked)",
     )
     runs.add_argument(
         "--pin",

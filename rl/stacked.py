@@ -1,7 +1,8 @@
 """Many TD3 learners as one: their networks stacked, each layer one batched matmul.
 
 :class:`StackedTD3` adopts the :class:`rl.td3.TD3` of every member of a population and
-holds its networks as rows of a few tensors (one per network, ``(slots, heads, n)``); the
+holds each network's parameters as tensors ``(slots, heads, *shape)``, weights as
+``(in, out)`` so that the forward and backward matmuls need no transposed copy; the
 members' own modules become views of those rows, so acting, parameter noise and
 checkpoints go through the member's TD3 as in a single run. One :meth:`StackedTD3.update`
 does the TD3 step of every member that has a batch, with ``torch.baddbmm`` per layer and
@@ -15,10 +16,11 @@ checks that a member's run is the same alone and among others, bit for bit. The 
 are not those of :meth:`rl.td3.TD3.update` (another kernel, another summation order): a
 population run is its own computation, and its records say ``"trainer": "population"``.
 
-Precision: ``"float32"`` (the default) or ``"bfloat16"``: the hidden layers run under CPU
-autocast (bfloat16 matmuls, AMX where the CPU has it), the output layers and everything
-after them (Q values, TD targets, losses, Adam, the master weights) stay float32, since a
-bfloat16 Q value of 1000 is only resolved to 4.
+Precision: ``"float32"`` (the default) or ``"bfloat16"``: the hidden layers' weights are
+cast to bfloat16 once per network and update (the targets' once per target change) and
+their matmuls, ReLUs and activations are bfloat16 (AMX where the CPU has it); the output
+layers' forward and everything after them (Q values, TD targets, losses, Adam, the master
+weights) stay float32, since a bfloat16 Q value of 1000 is only resolved to 4.
 """
 
 from __future__ import annotations
