@@ -478,9 +478,10 @@ def build_parser() -> argparse.ArgumentParser:
     runs.add_argument(
         "--dtype",
         choices=("float32", "bfloat16"),
-        default="float32",
-        help="the population's matmul precision (default: float32; bfloat16 puts the "
-        "hidden layers' matmuls in bfloat16, see rl.stacked)",
+        default="bfloat16",
+        help="the population's matmul precision (default: bfloat16, the hidden layers' "
+        "matmuls in bfloat16, see rl.stacked: 1.9x float32's speed, and no difference "
+        "from float32 in a paired 10-seed comparison, results/README.md)",
     )
     runs.add_argument(
         "--pin",
