@@ -92,3 +92,11 @@ def test_population_memory_runs(capsys):
     out = population_memory.main(size=2, steps=2)
     assert out["peak_GiB"] >= out["buffers_GiB"] > 0.25  # two runs, four full buffers
     assert "the buffers take" in capsys.readouterr().out
+
+
+def test_stacked_compile_runs(capsys):
+    import stacked_compile
+
+    rows = stacked_compile.main(members=2, updates=2)
+    assert [r[0] for r in rows] == ["float32", "bfloat16"] and all(r[1] > 0 < r[2] for r in rows)
+    assert "| bfloat16 |" in capsys.readouterr().out
