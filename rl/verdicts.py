@@ -121,14 +121,21 @@ def judge(
 
 
 def verdict(name: str, judged: list[Judged]) -> str:
+    """The hypothesis's verdict from its comparisons that have runs (and how many of its
+    comparisons those are, when not all)."""
     mine = [j.outcome for j in judged if j.hypothesis == name]
     if not mine:
         return "not tested (no runs)"
     if "contradicts" in mine:
-        return "contradicted"
-    if all(o == "supports" for o in mine):
-        return "supported"
-    return "partly supported" if "supports" in mine else "not shown"
+        text = "contradicted"
+    elif all(o == "supports" for o in mine):
+        text = "supported"
+    else:
+        text = "partly supported" if "supports" in mine else "not shown"
+    total = len(next(h for h in HYPOTHESES if h.name == name).comparisons)
+    return (
+        text if len(mine) == total else f"{text} ({len(mine)} of its {total} comparisons have runs)"
+    )
 
 
 # -- Table II as survival data ------------------------------------------------------------
@@ -219,7 +226,12 @@ def report(
     lines.append("")
     for h in HYPOTHESES:
         lines.append(f"- **{h.name} ({h.claim}): {verdict(h.name, judged)}.**")
-    lines += ["", f"Table II as time to the threshold (cap {cap}; censored at the cap):", ""]
+    lines += [
+        "",
+        f"Table II as time to the threshold (cap {cap}; a run that has not reached it is "
+        "censored at the cap, or at its last episode while it is still short of the cap):",
+        "",
+    ]
     lines += [
         "| variant | runs | reached | KM median [95% CI] | successes before the first update "
         f"/ all successes (first {episodes}) |",

@@ -85,3 +85,12 @@ def test_report_and_plot_from_records(tmp_path):
 
     shutil.copytree(DATA, tmp_path / "r")
     assert plot_survival(tmp_path / "r", cap=5).exists()
+
+
+def test_a_hypothesis_with_untested_comparisons_says_so():
+    runs = {
+        "CPO": [(s, run_of(["collision"] * 5 + ["failure"] * 5)) for s in range(10)],
+        "SSA+RL": [(s, run_of(["failure"] * 10)) for s in range(10)],
+    }
+    judged = judge(runs, episodes=10)
+    assert verdict("H5", judged) == "supported (1 of its 4 comparisons have runs)"
