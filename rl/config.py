@@ -68,6 +68,21 @@ class CPOSettings:
     """Trust-region size."""
     hidden: int = 64
     """Hidden units of the policy and the two value functions."""
+    preset: str = "ours"
+    """The rest of CPO's constants: "ours" (:class:`rl.cpo.CPOConfig`'s defaults) or
+    "omnisafe", the reference library's where they differ and are read unambiguously from
+    its source (PKU-Alignment/omnisafe, ``GaussianLearningActor`` and
+    ``configs/on-policy/CPO.yaml``): initial log std 0 (std 1) instead of -0.5, cost
+    advantages standardised (divided by their std) as the reward's are, GAE lambda 0.95
+    instead of 0.97, 15 conjugate-gradient iterations instead of 10. Its reward
+    normalisation, critic schedule (10 epochs of minibatches of 128, gradient clip 40, L2
+    0.001) and learning-rate decay are not reproduced. Hashed only when not "ours"."""
+
+    PRESETS = ("ours", "omnisafe")
+
+    def __post_init__(self) -> None:
+        if self.preset not in self.PRESETS:
+            raise ValueError(f"CPO preset must be one of {self.PRESETS}; got {self.preset!r}.")
 
 
 @dataclass(frozen=True)
@@ -151,6 +166,8 @@ class RunConfig:
         out = asdict(self)
         if self.variant != "CPO":
             del out["cpo"]  # what a TD3 run computes does not depend on it
+        elif out["cpo"]["preset"] == "ours":
+            del out["cpo"]["preset"]  # the CPO runs before the option keep their hashes
         if self.index_k == 1.0:
             del out["index_k"]  # the paper's index: the hash it always had
         for name in TD3Config.ABLATIONS:

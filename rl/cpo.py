@@ -56,6 +56,19 @@ class CPOConfig:
     """Value-function gradient steps per update, on the whole batch."""
     init_log_std: float = -0.5
     """Initial log standard deviation of the Gaussian policy (normalised actions)."""
+    standardize_cost_adv: bool = False
+    """Divide the cost advantages by their standard deviation (after centring them), as
+    the reward advantages are; False: centred only."""
+
+    @classmethod
+    def preset(cls, name: str, **fields: Any) -> CPOConfig:
+        """The constants of a preset (see :attr:`rl.config.CPOSettings.preset`)."""
+        if name == "omnisafe":
+            fields = {"init_log_std": 0.0, "standardize_cost_adv": True, "lam": 0.95,
+                      "cg_iters": 15, **fields}  # fmt: skip
+        elif name != "ours":
+            raise ValueError(f"unknown CPO preset {name!r}; choose 'ours' or 'omnisafe'.")
+        return cls(**fields)
 
 
 def conjugate_gradient(
@@ -191,6 +204,8 @@ class CPO:
             old = Normal(old.mean.clone(), old.stddev.clone())
         adv_r = (b.adv_r - b.adv_r.mean()) / (b.adv_r.std() + 1e-8)
         adv_c = b.adv_c - b.adv_c.mean()
+        if cfg.standardize_cost_adv:
+            adv_c = adv_c / (b.adv_c.std() + 1e-8)
 
         def surrogates() -> tuple[torch.Tensor, torch.Tensor]:
             ratio = torch.exp(self.policy.dist(b.obs).log_prob(b.act).sum(-1) - b.logp)

@@ -38,9 +38,10 @@ class CPOTrainer(TrainerBase):
     def __init__(self, cfg: RunConfig) -> None:
         super().__init__(cfg)
         s = cfg.cpo
-        self.agent = CPO(
-            OBS_DIM, ACT_DIM, CPOConfig(hidden=s.hidden, max_kl=s.max_kl, cost_limit=s.cost_limit)
+        constants = CPOConfig.preset(
+            s.preset, hidden=s.hidden, max_kl=s.max_kl, cost_limit=s.cost_limit
         )
+        self.agent = CPO(OBS_DIM, ACT_DIM, constants)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.pending: list[Batch] = []
 

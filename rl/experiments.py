@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .config import RunConfig, StopRule, TD3Config
+from .config import CPOSettings, RunConfig, StopRule, TD3Config
 from .processes import run_all
 from .records import RecordsError, read_records
 from .runner import RunPaths, run
@@ -344,7 +344,7 @@ def _configs(args: argparse.Namespace) -> list[RunConfig]:
     )
     base = RunConfig(
         robot_model=args.robot_model, max_episode_steps=args.max_episode_steps,
-        index_k=args.index_k, td3=td3,
+        index_k=args.index_k, td3=td3, cpo=CPOSettings(preset=args.cpo_preset),
     )  # fmt: skip
     from dataclasses import replace
 
@@ -490,6 +490,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the sweep with the code of COMMIT (e.g. HEAD): a git worktree of it under "
         ".snapshots/, so that editing the checkout cannot change a running sweep; resume "
         "it with the same --pin (a run refuses other sources)",
+    )
+    runs.add_argument(
+        "--cpo-preset",
+        choices=("ours", "omnisafe"),
+        default="ours",
+        help="CPO's constants: ours (default) or the reference library's where they differ "
+        "(initial std 1, standardised cost advantages, GAE lambda 0.95, 15 CG iterations; "
+        "see rl.config.CPOSettings); own records folder and table row",
     )
     runs.add_argument(
         "--allow-mixed",

@@ -229,6 +229,8 @@ class RunPaths:
         for name, tag in ABLATION_TAGS.items():  # an ablation's runs never share a folder
             if getattr(cfg.td3, name):
                 folder += f"-{tag}"
+        if cfg.variant == "CPO" and cfg.cpo.preset != "ours":
+            folder += f"-{cfg.cpo.preset}"
         name = f"{folder}/seed{cfg.seed}"
         return cls(results / "records" / f"{name}.jsonl", checkpoints / f"{name}.pt")
 

@@ -128,6 +128,8 @@ def load_runs(
         for field_name, tag in ABLATION_TAGS.items():
             if cfg.get("td3", {}).get(field_name):
                 name += f" ({tag})"
+        if cfg.get("cpo", {}).get("preset", "ours") != "ours":
+            name += f" ({cfg['cpo']['preset']})"
         runs.setdefault(name, []).append((int(cfg["seed"]), records))
     for name in runs:
         runs[name].sort(key=lambda t: t[0])

@@ -101,3 +101,55 @@ def test_cpo_runs_through_the_runner_and_resumes_exactly(tmp_path):
 
     assert strip(resumed) == strip(full)
     assert "cpo" in cfg.to_dict() and "cpo" not in tiny("SSA+RL").to_dict()
+
+
+def test_the_omnisafe_preset_is_its_own_run_and_keeps_the_old_hashes(tmp_path):
+    import json
+    from dataclasses import replace
+    from pathlib import Path
+
+    from rl.config import CPOSettings, RunConfig, StopRule
+    from rl.cpo import CPOConfig
+    from rl.cpo_runner import CPOTrainer
+    from rl.runner import RunPaths, run
+    from rl.tables import load_runs
+
+    committed = Path(__file__).parent.parent / "results/records/cpo/seed0.jsonl"
+    header = json.loads(committed.open().readline())["header"]
+    assert RunConfig.from_dict(header["config"]).config_hash() == header["config_hash"]
+    ours = RunConfig(variant="CPO", seed=3, max_episode_steps=40)
+    ref = replace(ours, cpo=CPOSettings(preset="omnisafe"))
+    assert ours.config_hash() != ref.config_hash()
+    constants = CPOTrainer(ref).agent.cfg
+    assert (constants.init_log_std, constants.lam, constants.cg_iters) == (0.0, 0.95, 15)
+    assert constants.standardize_cost_adv and CPOConfig.preset("ours") == CPOConfig()
+    assert float(CPOTrainer(ref).agent.policy.log_std.detach()[0]) == 0.0
+    paths = RunPaths.of(ref, tmp_path, tmp_path / "ck")
+    assert paths.records.parent.name == "cpo-omnisafe"
+    run(ref, StopRule(min_episodes=1), paths)
+    assert list(load_runs(tmp_path)) == ["CPO (omnisafe)"]
+    with pytest.raises(ValueError, match="preset must be one of"):
+        CPOSettings(preset="sb3")
+
+
+def test_standardised_cost_advantages_change_the_step():
+    from rl.cpo import CPO, CPOConfig
+
+    steps = []
+    for flag in (False, True):
+        torch.manual_seed(0)
+        agent = CPO(6, 2, CPOConfig(standardize_cost_adv=flag))
+        g = torch.Generator().manual_seed(1)
+        n = 200
+        obs, act = torch.randn(n, 6, generator=g), torch.randn(n, 2, generator=g)
+        with torch.no_grad():
+            logp = agent.policy.dist(obs).log_prob(act).sum(-1)
+        adv_c = 5.0 * torch.randn(n, generator=g)
+        from rl.cpo import Batch
+
+        b = Batch(obs, act, logp, torch.randn(n, generator=g), adv_c, torch.zeros(n),
+                  torch.zeros(n), episode_cost=2.0, episode_length=100.0)  # fmt: skip
+        before = agent._flat().clone()
+        agent.update(b)
+        steps.append(agent._flat() - before)
+    assert not torch.equal(steps[0], steps[1])
