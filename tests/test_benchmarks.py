@@ -94,7 +94,8 @@ def test_population_memory_runs(capsys):
     assert "the buffers take" in capsys.readouterr().out
 
 
-def test_stacked_compile_runs(capsys):
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
+def test_stacked_compile_runs(capsys):  # (inductor itself triggers torch's jit deprecation)
     import stacked_compile
 
     rows = stacked_compile.main(members=2, updates=2)
