@@ -73,6 +73,11 @@ def source_digest() -> str:
     return h.hexdigest()[:16]
 
 
+def resume_log(records: Path) -> Path:
+    """The file that logs every resume of a run (its episode, commit and source digest)."""
+    return records.with_name(records.name + ".resumes")
+
+
 def mixed_marker(records: Path) -> Path:
     """The file that marks a run resumed by other sources than its start's."""
     return records.with_name(records.name + ".mixed")
@@ -163,22 +168,15 @@ class RunBook:
 
     def _check_source(self, episode: int) -> None:
         """A run is resumed by the sources that started it (older headers have no digest),
-        unless ``allow_mixed``: then the resume is noted in ``RECORDS.mixed`` (one JSON
-        line: the episode it resumed at, the commit and the digest), and the tables leave
-        the run out unless asked to keep it."""
+        unless ``allow_mixed``: then the resume is noted in ``RECORDS.mixed`` too, and the
+        tables leave the run out unless asked to keep it. Every resume is logged in
+        ``RECORDS.resumes`` (one JSON line: the episode it resumed at, the commit and the
+        digest of the code that resumed it), the header being written once."""
         assert self.header is not None
         theirs = self.header.get("source_digest")
-        if theirs is not None and theirs != source_digest():
-            if self.allow_mixed:
-                note = {
-                    "episode": episode,
-                    "commit": git_commit(),
-                    "source_digest": source_digest(),
-                }
-                with open(mixed_marker(self.paths.records), "a") as f:
-                    f.write(json.dumps(note) + "\n")
-                log.warning("%s: resumed by other sources; marked mixed", self.paths.records)
-                return
+        note = {"episode": episode, "commit": git_commit(), "source_digest": source_digest()}
+        mixed = theirs is not None and theirs != source_digest()
+        if mixed and not self.allow_mixed:
             raise RecordsError(
                 f"{self.paths.records} was started by sources with digest {theirs} (commit "
                 f"{self.header.get('commit')}); this code's digest is {source_digest()}. "
@@ -186,6 +184,13 @@ class RunBook:
                 "--pin COMMIT), or move the file aside to restart the run, or pass "
                 "--allow-mixed to go on with this code (the run is then marked mixed)."
             )
+        markers = [resume_log(self.paths.records)]
+        if mixed:
+            markers.append(mixed_marker(self.paths.records))
+            log.warning("%s: resumed by other sources; marked mixed", self.paths.records)
+        for marker in markers:
+            with open(marker, "a") as f:
+                f.write(json.dumps(note) + "\n")
 
     def add(self, rec: dict[str, Any]) -> dict[str, Any]:
         """Take the trainer's next episode record; returns the record kept."""

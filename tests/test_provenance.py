@@ -102,3 +102,15 @@ def test_allow_mixed_resumes_marks_the_run_and_the_tables_leave_it_out(tmp_path)
     assert note["episode"] == 0 and note["source_digest"] == source_digest()
     assert load_runs(tmp_path) == {}
     assert [s for s, _ in load_runs(tmp_path, include_mixed=True)["SSA+RL"]] == [2]
+
+
+def test_every_resume_is_logged_with_its_commit_and_digest(tmp_path):
+    from rl.book import resume_log
+
+    cfg, paths = _recorded(tmp_path, n=2)
+    assert not resume_log(paths.records).exists()  # a run that never resumed
+    run(cfg, StopRule(min_episodes=3), paths)
+    run(cfg, StopRule(min_episodes=4), paths)
+    notes = [json.loads(x) for x in resume_log(paths.records).read_text().splitlines()]
+    assert [n["episode"] for n in notes] == [2, 3]
+    assert all(n["source_digest"] == source_digest() and n["commit"] for n in notes)
