@@ -18,7 +18,6 @@ its config (and its hash) and header, and is resumed only by a population.
 from __future__ import annotations
 
 import contextlib
-import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -30,8 +29,6 @@ from .config import RunConfig, StopRule
 from .records import RecordsError, run_lock
 from .runner import RunPaths, Trainer
 from .stacked import StackedTD3
-
-log = logging.getLogger("rl.population")
 
 
 @dataclass

@@ -205,7 +205,7 @@ def report(
     out: Path, episodes: int = 50, cap: int = 300, seeds: Collection[int] | None = None
 ) -> str:
     """The results page's verdicts section, in markdown."""
-    from .tables import load_runs
+    from .tables import _order, load_runs
 
     runs = load_runs(out)
     judged = judge(runs, episodes)
@@ -237,8 +237,6 @@ def report(
         f"/ all successes (first {episodes}) |",
         "| --- | ---: | ---: | ---: | ---: |",
     ]
-    from .tables import _order
-
     table2 = [n for n in _order(list(runs)) if n.split(" (")[0] in VARIANTS]  # Table I's
     times = {n: event_times(runs[n], cap, seeds) for n in table2}
     for name, (reached, censored) in times.items():

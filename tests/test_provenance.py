@@ -73,13 +73,14 @@ def test_a_run_is_not_resumed_by_other_sources(tmp_path):
 @needs_git
 def test_snapshot_pins_a_clean_worktree_of_a_commit(tmp_path):
     where = snapshot("HEAD", root=tmp_path)
-    assert (where / "rl" / "book.py").exists() and where.name == where.name.lower()
+    import subprocess
+
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True)
+    assert (where / "rl" / "book.py").exists() and where.name == head.stdout.strip()
     assert snapshot("HEAD", root=tmp_path) == where  # found again, still clean
     (where / "rl" / "book.py").write_text("# edited\n")
     with pytest.raises(ProvenanceError, match="not a clean snapshot"):
         snapshot("HEAD", root=tmp_path)
-    import subprocess
-
     subprocess.run(["git", "worktree", "remove", "--force", str(where)], cwd=REPO, check=True)
     with pytest.raises(ProvenanceError, match="rev-parse"):
         snapshot("no-such-commit", root=tmp_path)
