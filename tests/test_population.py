@@ -216,3 +216,13 @@ def test_a_member_whose_recomputed_episode_differs_fails_alone(tmp_path):
     done, failed = run_population(cfgs, StopRule(min_episodes=4), paths, checkpoint_seconds=0)
     assert list(failed) == [0] and "episode 1 recomputed" in failed[0]
     assert [r["episode"] for r in done[1]] == [0, 1, 2, 3]
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_a_resumed_member_gives_the_uninterrupted_records(tmp_path, dtype):
+    # every variant whose episode starts with a draw (PSN's perturbed actor is drawn when
+    # a member joins: on resume, before its weights are views of the stack)
+    cfgs = [member(v, s, dtype) for s, v in enumerate(("PSN+SSA+RL", "PSN+RL", "RND+SSA+RL"))]
+    ref = train(tmp_path / "ref", cfgs, n=5)
+    train(tmp_path / "b", cfgs, n=2)
+    assert train(tmp_path / "b", cfgs[::-1], n=5, members=2) == ref
