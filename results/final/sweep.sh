@@ -7,13 +7,15 @@
 # two at a time on this 2-core machine; CPO one run per process).
 set -u
 cd "$(dirname "$0")/../.."
-PIN=3d7a5a5e74af7ab2a859ee877af739f5e2ccfaf8
+PIN=ea845d3a21f4e1423efdd0dae8cc5fe108a9c40d
 PY=${PYTHON:-.venv/bin/python}
 COMMON=(--pin "$PIN" --out results/final --dtype bfloat16 --workers 2 --no-progress)
 # Table I: the nine variants, 30 seeds, 50 episodes each
 $PY -m rl.experiments safety --seeds 0-29 "${COMMON[@]}"
 # Table III: the filter baselines and CPO, 30 seeds (SSA+RL's runs are Table I's)
 $PY -m rl.experiments compare --seeds 0-29 "${COMMON[@]}"
+# and CPO with the reference library's constants (OmniSafe's), Table III's second CPO row
+$PY -m rl.experiments compare --variants CPO --cpo-preset omnisafe --seeds 0-29 "${COMMON[@]}"
 # Table II: seeds 0-9 of every variant continue to the threshold, at most 300 episodes
 $PY -m rl.experiments efficiency --seeds 0-9 --cap 300 "${COMMON[@]}"
 # Ablations of the authors' TD target and target noise; the continuous robot model
