@@ -11,7 +11,15 @@ four ways, each adding one change to the one before:
 - + centred form: phi and the margin also bounded by the mean-value form, boxes split
   where phi changes most (``verify.bounds``);
 - + best first: the largest open box first, half of each batch a dive
-  (``verify.frontier``): the default.
+  (``verify.frontier``);
+- + kinks, shares: the margin's gradient through its kinks (a min over controls) and
+  the split by each side's share of phi's and the margin's bounds (``verify.bounds``):
+  the default.
+
+Then the paper's claims (the command line's defaults: the one-step robot model,
+|u| <= 0.04, |v + u| <= 0.02, obstacles up to 0.015 per axis, one eighth of the region
+by symmetry), the last two ways only, up to ``--budget`` boxes each: k = 4, and the
+boundary claim of k = 1 with eta 0 on both robot models.
 
 A proof's box count does not depend on the search order, so the last two rows differ
 only in time; the order matters for "unknown" (how much is decided) and "refuted". The
@@ -37,9 +45,17 @@ from verify.interval_c import CompiledIntervalFunction
 WAYS = {
     "before": {"compiled": False, "tighten": False, "search": "depth"},
     "+ C": {"compiled": True, "tighten": False, "search": "depth"},
-    "+ centred form": {"compiled": True, "tighten": True, "search": "depth"},
-    "+ best first": {"compiled": True, "tighten": True, "search": "best"},
+    "+ centred form": {"compiled": True, "tighten": "phi", "search": "depth"},
+    "+ best first": {"compiled": True, "tighten": "phi", "search": "best"},
+    "+ kinks, shares": {"compiled": True, "tighten": True, "search": "best"},
 }
+PAPER = {  # the paper's bounds (the command line's defaults): the two last ways only
+    "paper, k 4": ["--k", "4"],
+    "paper, boundary 1e-3, eta 0": ["--boundary", "1e-3", "--eta", "0"],
+    "paper, boundary 1e-3, eta 0, continuous": [
+        "--boundary", "1e-3", "--eta", "0", "--robot-model", "continuous",
+    ],
+}  # fmt: skip
 
 
 def claim(d_low: float, d_high: float, v: float = 0.04):  # type: ignore[no-untyped-def]
@@ -52,9 +68,9 @@ def claim(d_low: float, d_high: float, v: float = 0.04):  # type: ignore[no-unty
     return index, [d - d_low, d_high - d], boxes
 
 
-def compile_seconds(index, where) -> float:  # type: ignore[no-untyped-def]
+def compile_seconds(index, eta, where) -> float:  # type: ignore[no-untyped-def]
     """Time to build both C programs of a claim into an empty cache."""
-    fn = margin_function(index, 0.5, where)
+    fn = margin_function(index, eta, where)
     grad = gradient_function(index, fn)
     old = os.environ.get("SAFEFILTER_CACHE")
     with tempfile.TemporaryDirectory() as tmp:
@@ -71,21 +87,40 @@ def compile_seconds(index, where) -> float:  # type: ignore[no-untyped-def]
                 os.environ["SAFEFILTER_CACHE"] = old
 
 
-def main(quick: bool = False) -> list[tuple[str, str, str, int, float, float]]:
-    cases = [(0.03, 0.12, 4_000_000), (0.03, 0.25, 14_000_000), (0.01, 0.18, 5_000_000)]
+def paper_claim(argv: list[str]):  # type: ignore[no-untyped-def]
+    """``python -m verify certify ARGV``'s claim: (index, eta, where, (x_box, o_box))."""
+    from verify.__main__ import _parser, build_claim
+
+    args = _parser().parse_args(["certify", *argv])
+    _, _, index, x_box, o_box, where = build_claim(args)
+    return index, args.eta, where, (x_box, o_box)
+
+
+def main(
+    quick: bool = False, paper: bool = True, budget: int = 20_000_000
+) -> list[tuple[str, str, str, int, float, float]]:
+    cases: list = [
+        (f"d in [{lo}, {hi}]", *claim(lo, hi), n, WAYS)
+        for lo, hi, n in ((0.03, 0.12, 4_000_000), (0.03, 0.25, 14_000_000),
+                          (0.01, 0.18, 5_000_000))
+    ]  # fmt: skip
+    last = {k: WAYS[k] for k in ("+ best first", "+ kinks, shares")}
+    if paper:
+        for name, argv in PAPER.items():
+            index, eta, where, boxes = paper_claim(argv)
+            cases.append((name, index, where, boxes, budget, last, eta))
     if quick:
-        cases = [(0.04, 0.06, 1_000_000)]
+        cases = [("d in [0.04, 0.06]", *claim(0.04, 0.06), 1_000_000, WAYS)]
     rows = []
     print("| claim | way | verdict | boxes | seconds | speed-up |")
     print("| --- | --- | --- | ---: | ---: | ---: |")
-    for d_low, d_high, budget in cases:
-        index, where, (bx, bo) = claim(d_low, d_high)
-        name = f"d in [{d_low}, {d_high}]"
-        for kwargs in WAYS.values():  # build (or load) the libraries outside the timing
-            certify(index, bx, bo, 0.5, where=where, max_boxes=1, **kwargs)
+    for name, index, where, (bx, bo), budget_i, ways, *eta_given in cases:
+        eta = eta_given[0] if eta_given else 0.5
+        for kwargs in ways.values():  # build (or load) the libraries outside the timing
+            certify(index, bx, bo, eta, where=where, max_boxes=1, **kwargs)
         base = None
-        for way, kwargs in WAYS.items():
-            cert = certify(index, bx, bo, 0.5, where=where, max_boxes=budget, **kwargs)
+        for way, kwargs in ways.items():
+            cert = certify(index, bx, bo, eta, where=where, max_boxes=budget_i, **kwargs)
             base = base or cert.seconds
             verdict = cert.status
             if verdict == "unknown":
@@ -96,11 +131,19 @@ def main(quick: bool = False) -> list[tuple[str, str, str, int, float, float]]:
                 f"{base / cert.seconds:.1f}x |",
                 flush=True,
             )
-        print(f"|  | (compiling the C programs once: {compile_seconds(index, where):.1f} s) |")
+        print(f"|  | (compiling the C programs once: {compile_seconds(index, eta, where):.1f} s) |")
     return rows
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="one small claim (seconds)")
-    main(parser.parse_args().quick)
+    parser.add_argument(
+        "--no-paper", dest="paper", action="store_false",
+        help="leave out the paper's claims (minutes: the way before them runs to its budget)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--budget", type=int, default=20_000_000, help="boxes per paper claim (20,000,000)"
+    )
+    a = parser.parse_args()
+    main(a.quick, a.paper, a.budget)

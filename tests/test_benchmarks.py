@@ -43,11 +43,11 @@ def test_certify_speed_runs(capsys):
     import certify_speed
 
     rows = certify_speed.main(quick=True)
-    assert len(rows) == 4
+    assert len(rows) == 5
     # every way proves the claim; C evaluates the same boxes; the centred form needs fewer
     assert {r[2] for r in rows} == {"proved"}
-    assert rows[0][3] == rows[1][3] > rows[2][3] == rows[3][3]
-    assert "| + best first |" in capsys.readouterr().out
+    assert rows[0][3] == rows[1][3] > rows[2][3] == rows[3][3] > rows[4][3]
+    assert "| + kinks, shares |" in capsys.readouterr().out
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")

@@ -51,13 +51,14 @@ def test_compiled_bounds_equal_numpy_bounds_bit_for_bit():
 
 
 @needs_cc
-@pytest.mark.parametrize("tighten", [True, False])
+@pytest.mark.parametrize("tighten", [True, False, "phi"])
 def test_compiled_step_makes_the_same_boxes_as_numpy(tighten):
     from verify.interval_c import CompiledIntervalFunction
 
     index, where, _ = relative()
     fn = margin_function(index, 0.5, where)
-    grad = gradient_function(index, fn) if tighten else None
+    grad = gradient_function(index, fn, kinks=tighten is True) if tighten else None
+    phi_only = tighten == "phi"
     rng = np.random.default_rng(2)
     centre = np.c_[np.zeros((4000, 2)), rng.uniform(-0.04, 0.04, (4000, 2)),
                    rng.uniform(-0.12, 0.12, (4000, 2)), np.zeros((4000, 2))]  # fmt: skip
@@ -66,8 +67,8 @@ def test_compiled_step_makes_the_same_boxes_as_numpy(tighten):
     scale = np.r_[1, 1, 0.08, 0.08, 0.24, 0.24, 1, 1]
     free = scale != 1
     with np.errstate(all="ignore"):
-        va, a = NumpyStep(fn, grad).step(lo, hi, scale, free)
-        vb, b = CompiledIntervalFunction(fn, grad).step(lo, hi, scale, free)
+        va, a = NumpyStep(fn, grad).step(lo, hi, scale, free, phi_only)
+        vb, b = CompiledIntervalFunction(fn, grad).step(lo, hi, scale, free, phi_only)
     assert 0 < len(a["index"]) < len(lo)  # some decided, some not
     assert set(a) == set(b)
     for key in a:
@@ -139,7 +140,8 @@ def test_unknown_best_first_leaves_deeper_boxes_than_depth_first():
                    for lo, hi in cert.undecided)  # fmt: skip
 
     assert largest(best) * 16 <= largest(depth)  # 2^-15 and 2^-10 when written
-    assert best.proved_fraction > depth.proved_fraction + 0.1  # 0.90 and 0.70
+    # 0.90 and 0.70 when written; 0.93 and 0.86 since the split follows the margin too
+    assert best.proved_fraction > depth.proved_fraction
 
 
 def test_best_first_still_refutes_a_thin_violation_quickly():

@@ -86,8 +86,9 @@ def test_public_functions():
 
 def test_boundary_claims_on_the_paper_index(capsys):
     """On the band 0 <= phi <= 1e-3: the strict claim (eta 0.5) is refuted with the paper's
-    velocity bound; phi_dot <= 0 is proved without it."""
-    assert main(["certify", "--boundary", "1e-3"]) == REFUTED
+    velocity bound and obstacles as fast as the robot; phi_dot <= 0 is proved without the
+    velocity bound. (With the paper's obstacle speeds both are proved: test_certify_paper.)"""
+    assert main(["certify", "--boundary", "1e-3", "--obstacle-speed", "0.02"]) == REFUTED
     assert main(["certify", "--boundary", "1e-3", "--eta", "0", "--v-max", "0"]) == PROVED
     with pytest.raises(SystemExit) as info:
         main(["certify", "--boundary", "-1"])

@@ -14,7 +14,8 @@ ran out), 64 a usage error (a bad option value, or a --resume file that is not a
 result of this claim written by certify on this account), 70 an internal error.
 
 Examples:
-  python -m verify certify                      # the paper's parameters and bounds
+  python -m verify certify                      # the paper's index (k 1) and bounds: refuted
+  python -m verify certify --k 4                # k 4: proved
   python -m verify certify --v-max 0            # no velocity bound
   python -m verify certify --k 0.05 --v-max 0   # an invalid choice of k
   python -m verify certify --v-max 0 --max-boxes 100000 --json > open.json   # unknown
@@ -63,8 +64,12 @@ def _parser() -> argparse.ArgumentParser:
         "(v + u, u) (default; what SSA+RL trains with, rl --robot-model) or the continuous "
         "double integrator x_dot = (v, u)",
     )  # fmt: skip
-    shared.add_argument("--robot-speed", type=float, default=0.02, help="|v_robot| per axis")
-    shared.add_argument("--obstacle-speed", type=float, default=0.02, help="|v_obst| per axis")
+    shared.add_argument("--robot-speed", type=float, default=0.02, help="|v_robot| per axis (0.02)")
+    shared.add_argument(
+        "--obstacle-speed", type=float, default=0.015,
+        help="|v_obst| per axis (0.015: the environment's obstacle speeds at an episode's "
+        "start, the paper's bound)",
+    )  # fmt: skip
     shared.add_argument("--d-low", type=float, default=0.03, help="closest distance (0.03)")
     shared.add_argument("--d-high", type=float, default=0.18, help="sensing range (0.18)")
     shared.add_argument(
@@ -157,26 +162,9 @@ def _check(args: argparse.Namespace) -> str | None:
     return None
 
 
-INTERNAL = 70
-"""An unexpected error (EX_SOFTWARE): never 1, which means refuted."""
-
-
-def main(argv: list[str] | None = None) -> int:
-    try:
-        return _main(argv)
-    except (SystemExit, KeyboardInterrupt):
-        raise
-    except Exception as exc:  # an error is not a verdict: exit 70, never 1 (refuted)
-        print(f"python -m verify: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return INTERNAL
-
-
-def _main(argv: list[str] | None = None) -> int:
-    parser = _parser()
-    args = parser.parse_args(argv)
-    problem = _check(args)
-    if problem is not None:
-        parser.error(problem)
+def build_claim(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    """The command line's claim: ``(system, obstacle, index, x_box, o_box, where)`` for
+    its options (``args`` as :func:`_parser` parses them; benchmarks build the same)."""
     v_max = args.v_max if args.v_max > 0 else None
     system = ControlAffineSystem.double_integrator(
         2, u_max=args.u_max, v_max=v_max, one_step=args.robot_model == "one_step"
@@ -198,6 +186,32 @@ def _main(argv: list[str] | None = None) -> int:
     if args.symmetry:  # one eighth of the region: see SYMMETRY
         o_box = ([0.0, 0.0, *o_box[0][2:]], list(o_box[1]))
         where.append(o[0] - o[1])
+    return system, obstacle, index, x_box, o_box, where
+
+
+INTERNAL = 70
+"""An unexpected error (EX_SOFTWARE): never 1, which means refuted."""
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except (SystemExit, KeyboardInterrupt):
+        raise
+    except Exception as exc:  # an error is not a verdict: exit 70, never 1 (refuted)
+        print(f"python -m verify: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return INTERNAL
+
+
+def _main(argv: list[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    problem = _check(args)
+    if problem is not None:
+        parser.error(problem)
+    system, obstacle, index, x_box, o_box, where = build_claim(args)
+    v_max = args.v_max if args.v_max > 0 else None
+    vr, vo = args.robot_speed, args.obstacle_speed
     print(
         f"claim: {args.robot_model} model, d_min={args.d_min}, k={args.k}, eta={args.eta}, "
         f"|u| <= {args.u_max}, "
@@ -304,7 +318,7 @@ def _synthesize(args, system, obstacle, x_box, o_box) -> int:  # type: ignore[no
     def where(index):  # type: ignore[no-untyped-def]
         x, o = index.system.state, index.obstacle.state
         d = ca.norm_2(x[:2] - o[:2])
-        return [d - args.d_low, args.d_high - d]
+        return [d - args.d_low, args.d_high - d] + ([o[0] - o[1]] if args.symmetry else [])
 
     def show(c):  # type: ignore[no-untyped-def]
         what = f"k={c.params['k']:g}, margin={c.params['margin']:g}"

@@ -47,7 +47,7 @@ from safefilter import SSA, SafetyIndex, StateIndex
 from safefilter.errors import CodegenError, CompilerNotFoundError, UndefinedIndexError
 from safefilter.qp import min_violation
 
-from .bounds import NumpyStep, gradient_function, obstacle_state
+from .bounds import NumpyStep, gradient_function, obstacle_state, splittable
 from .frontier import Frontier
 from .interval_c import CompiledIntervalFunction
 from .resume import check as check_resume
@@ -211,7 +211,7 @@ def certify(
     resume_from: Certificate | None = None,
     compiled: bool | None = None,
     search: str = "best",
-    tighten: bool = True,
+    tighten: bool | str = True,
     max_open: int = 2_000_000,
 ) -> Certificate:
     """Decide the claim in the module docstring over ``x_box`` x ``o_box``.
@@ -243,10 +243,12 @@ def certify(
             dives toward likely violations; see :mod:`verify.frontier`) or ``"depth"``
             (depth-first only, likeliest violation first: the search as it was, whose
             ``unknown`` leaves shallow boxes).
-        tighten: bound phi and the margin also with the centred (mean-value) form and
-            split where phi changes most, where they are built of continuous operations
-            (:mod:`verify.bounds`): far fewer boxes; False for the natural form and the
-            widest-side split only.
+        tighten: bound phi and the margin also with the centred (mean-value) form, where
+            they are built of continuous operations, and split the side with the largest
+            share of their bounds (:mod:`verify.bounds`): far fewer boxes; False for the
+            natural form and the widest-side split only; ``"phi"`` for the tightening as
+            it was before the margin's share and its kinks counted (CasADi's derivative of
+            fmin, split where phi changes most), kept to measure against.
         max_open: open boxes above which the search turns depth-first until fewer are
             open (:class:`~verify.frontier.Frontier`); memory is about 8 bytes x the
             number of dimensions x ``max_boxes`` at worst.
@@ -266,8 +268,10 @@ def certify(
     if o_box is None:
         raise ValueError("o_box is None, but a per-obstacle index needs the obstacle's bounds.")
     start = time.perf_counter()
+    if tighten not in (True, False, "phi"):
+        raise ValueError(f"tighten must be True, False or 'phi'; got {tighten!r}.")
     fn = margin_function(index, eta, where)
-    grad_fn = gradient_function(index, fn) if tighten else None
+    grad_fn = gradient_function(index, fn, kinks=tighten != "phi") if tighten else None
     ifn = interval_evaluator(fn, compiled, grad_fn)
     n_x = index.system.n_x
     lo = np.concatenate([np.asarray(x_box[0], float), np.asarray(o_box[0], float)])
@@ -312,10 +316,11 @@ def certify(
             frontier.push(slo, shi, np.full(len(slo), np.inf))
         decided = float(resume_from.proved_fraction)  # type: ignore[attr-defined]
     boxes = 0
+    stuck: list[tuple[NDArray[np.float64], NDArray[np.float64]]] = []
     while len(frontier) and boxes < max_boxes:
         blo, bhi, dived = frontier.pop(min(batch, max_boxes - boxes))
         boxes += len(blo)
-        volume, rest = ifn.step(blo, bhi, scale, free)
+        volume, rest = ifn.step(blo, bhi, scale, free, phi_only=tighten == "phi")
         decided += volume / total
         if len(rest["index"]):
             centre, vals = rest["centre"], rest["values"]
@@ -356,6 +361,16 @@ def certify(
             rest_lo, rest_hi, left_hi, right_lo = (
                 rest[k] for k in ("lo", "hi", "left_hi", "right_lo")
             )
+            # a box no side of which can be halved in doubles stays open for good: it is
+            # set aside (reported undecided) instead of being split into copies of itself
+            atomic = ~splittable(rest_lo, rest_hi).any(axis=1)
+            if atomic.any():
+                stuck += list(zip(rest_lo[atomic], rest_hi[atomic], strict=True))
+                keep = ~atomic
+                rest = {k: v[keep] for k, v in rest.items()}
+                rest_lo, rest_hi, left_hi, right_lo = (
+                    rest[k] for k in ("lo", "hi", "left_hi", "right_lo")
+                )
             deep = search == "depth" or frontier.crowded
             dive = np.flatnonzero(dived[rest["index"]] | deep)
             dive = dive[np.argsort(-rest["margin_lo"][dive], kind="stable")]
@@ -384,9 +399,9 @@ def certify(
                 }
             )
     seconds = time.perf_counter() - start
-    if not len(frontier):
+    if not len(frontier) and not stuck:
         return Certificate("proved", None, -np.inf, [], boxes, 1.0, seconds, claim)
-    left = frontier.boxes()
+    left = frontier.boxes() + stuck
     return Certificate(
         "unknown", None, np.nan, left, boxes, decided, seconds, claim, token(claim, left, decided)
     )

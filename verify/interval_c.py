@@ -179,7 +179,8 @@ class CompiledIntervalFunction:
     Raises :class:`~safefilter.errors.CompilerNotFoundError` without a C compiler and
     :class:`~safefilter.errors.CodegenError` if the cache or the build fails. With
     ``grad_fn`` (the gradients of outputs 0 and 1, :func:`verify.bounds.gradient_function`)
-    :meth:`step` tightens those two with the centred form and splits by phi's smear.
+    :meth:`step` tightens those two with the centred form and splits where the bounds of
+    phi and the margin are widest (:mod:`verify.bounds`).
     """
 
     def __init__(self, fn: ca.Function, grad_fn: ca.Function | None = None) -> None:
@@ -194,7 +195,8 @@ class CompiledIntervalFunction:
             f.restype, f.argtypes = None, [ctypes.c_int64] + [_P] * n_args
         _I = ctypes.POINTER(ctypes.c_int64)
         self._lib.iv_step.restype = ctypes.c_int64
-        self._lib.iv_step.argtypes = [ctypes.c_int64, *[_P] * 5, _I, *[_P] * 7]
+        self._lib.iv_step.argtypes = [ctypes.c_int64, *[_P] * 4, ctypes.c_int64, _P, _I,
+                                      *[_P] * 7]  # fmt: skip
 
     def __call__(self, lo: Array, hi: Array) -> tuple[Array, Array]:
         lo = np.ascontiguousarray(lo, dtype=np.float64)
@@ -217,13 +219,14 @@ class CompiledIntervalFunction:
         return out
 
     def step(
-        self, lo: Array, hi: Array, scale: Array, free: NDArray[np.bool_]
+        self, lo: Array, hi: Array, scale: Array, free: NDArray[np.bool_], phi_only: bool = False
     ) -> tuple[float, dict[str, NDArray]]:
         """One step of ``certify``'s branch and bound over (B, n_in) boxes, in C: the
         volume of the boxes it decides, and for the undecided ones (rows, in order) their
         ``index``, ``lo``/``hi``, ``centre`` and the ``values`` there, ``margin_lo`` and
         the halves' ``left_hi``/``right_lo``. The outputs must be certify's (phi, margin, gap,
-        side conditions...)."""
+        side conditions...). ``phi_only``: split by phi's smear alone (the rule before the
+        margin's share counted, kept to measure against)."""
         lo = np.ascontiguousarray(lo, dtype=np.float64)
         hi = np.ascontiguousarray(hi, dtype=np.float64)
         nb, n = lo.shape
@@ -237,7 +240,7 @@ class CompiledIntervalFunction:
         sc = np.ascontiguousarray(scale, dtype=np.float64)
         fr = np.ascontiguousarray(free, dtype=np.float64)
         m = self._lib.iv_step(
-            nb, _ptr(lo), _ptr(hi), _ptr(sc), _ptr(fr), _ptr(volume),
+            nb, _ptr(lo), _ptr(hi), _ptr(sc), _ptr(fr), int(phi_only), _ptr(volume),
             out["index"].ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
             *[_ptr(out[k]) for k in ("lo", "hi", "centre", "values", "margin_lo",
                                      "left_hi", "right_lo")],

@@ -36,6 +36,22 @@ static void iv_centred(const double *l, const double *h, const double *c, const 
 }
 #endif
 
+/* Whether [l, h] has a double strictly inside: halving a side at the resolution of
+ * doubles gives a child equal to its parent, which would be split again forever. */
+static int splittable(double l, double h) {
+    double mid = 0.5 * (l + h);
+    return l < mid && mid < h;
+}
+
+/* A side's share of an output's bounds: the largest |gradient| over the box times the
+ * side's width, over the width r of the output's bounds (0 where r is 0; NaN where the
+ * gradient is unknown or the share is inf / inf). */
+static double share(double gl, double gh, double w, double r) {
+    if (gl != gl || gh != gh) return NAN;
+    double g = fabs(gl) > fabs(gh) ? fabs(gl) : fabs(gh);
+    return r > 0 ? g * w / r : 0.0;
+}
+
 static int iv_decided(const double *ohi) {
     int done = ohi[0] < 0 || (ohi[1] <= 0 && ohi[2] <= 0);
     for (int k = 3; k < IV_NOUT; ++k) done = done || ohi[k] < 0;
@@ -48,9 +64,11 @@ static int iv_decided(const double *ohi) {
  * Each of the m undecided boxes j (returned) gets: its index, bounds, centre and the
  * values there, the lower bound of its margin, and the halves: left = [lo, left_hi],
  * right = [right_lo, hi], split at the middle of its widest side relative to scale (or,
- * with IV_MVT, of the side where phi changes most). */
+ * with IV_MVT, of the side with the largest share of phi's and the margin's bounds; with
+ * phi_only, the rule before those shares: where phi changes most). */
 int64_t iv_step(int64_t nb, const double *lo, const double *hi, const double *scale,
-                const double *free_dims, double *volume, int64_t *index, double *rest_lo,
+                const double *free_dims, int64_t phi_only, double *volume, int64_t *index,
+                double *rest_lo,
                 double *rest_hi, double *centre, double *vals, double *margin_lo,
                 double *left_hi, double *right_lo) {
     int64_t m = 0;
@@ -75,12 +93,18 @@ int64_t iv_step(int64_t nb, const double *lo, const double *hi, const double *sc
                 if (mlo > olo[k]) olo[k] = mlo;
             }
             done = iv_decided(ohi);
+            /* split by what keeps the box open: each side's share of the width of phi's
+             * bounds (where the box may straddle phi = 0) plus its share of the margin's */
+            double r0 = ohi[0] - olo[0], r1 = ohi[1] - olo[1];
+            int straddles = !(olo[0] >= 0);
             smear_ok = 1;
             double top = 0.0;
             for (int i = 0; i < IV_NIN; ++i) {
-                double g = fabs(glo[i]) > fabs(ghi[i]) ? fabs(glo[i]) : fabs(ghi[i]);
-                smear[i] = g * (h[i] - l[i]);
-                if (glo[i] != glo[i] || ghi[i] != ghi[i] || !isfinite(smear[i])) smear_ok = 0;
+                double s0 = share(glo[i], ghi[i], h[i] - l[i], r0);
+                double s1 = share(glo[IV_NIN + i], ghi[IV_NIN + i], h[i] - l[i], r1);
+                if (phi_only) s1 = 0.0, s0 = share(glo[i], ghi[i], h[i] - l[i], 1.0);
+                smear[i] = splittable(l[i], h[i]) ? (straddles || phi_only ? s0 : 0.0) + s1 : 0.0;
+                if (s0 != s0 || s1 != s1 || !isfinite(smear[i])) smear_ok = 0;
                 else if (smear[i] > top) top = smear[i];
             }
             if (!(top > 0)) smear_ok = 0;
@@ -99,7 +123,7 @@ int64_t iv_step(int64_t nb, const double *lo, const double *hi, const double *sc
         for (int i = 0; i < IV_NIN; ++i) {
             rl[i] = rr[i] = l[i];
             rh[i] = lh[i] = h[i];
-            double w = (h[i] - l[i]) / scale[i];
+            double w = splittable(l[i], h[i]) ? (h[i] - l[i]) / scale[i] : 0.0;
             if (w > widest) { widest = w; dim = i; }
             if (smear_ok && smear[i] > most) { most = smear[i]; sdim = i; }
         }
