@@ -78,6 +78,12 @@ class CPOSettings:
     normalisation, critic schedule (10 epochs of minibatches of 128, gradient clip 40, L2
     0.001) and learning-rate decay are not reproduced. Hashed only when not "ours"."""
 
+    obs_normalize: bool = False
+    """Standardise observations by their running statistics (:class:`rl.cpo.ObsNormalizer`)
+    for the policy and the value functions, as the reference library does by default
+    (``obs_normalize: True`` in its CPO.yaml); with the "omnisafe" preset, the nearest
+    this project comes to that library's defaults. Hashed only when True."""
+
     PRESETS = ("ours", "omnisafe")
 
     def __post_init__(self) -> None:
@@ -166,8 +172,11 @@ class RunConfig:
         out = asdict(self)
         if self.variant != "CPO":
             del out["cpo"]  # what a TD3 run computes does not depend on it
-        elif out["cpo"]["preset"] == "ours":
-            del out["cpo"]["preset"]  # the CPO runs before the option keep their hashes
+        else:
+            if out["cpo"]["preset"] == "ours":
+                del out["cpo"]["preset"]  # the CPO runs before the option keep their hashes
+            if not out["cpo"]["obs_normalize"]:
+                del out["cpo"]["obs_normalize"]  # and before this one
         if self.index_k == 1.0:
             del out["index_k"]  # the paper's index: the hash it always had
         for name in TD3Config.ABLATIONS:

@@ -59,6 +59,9 @@ class CPOConfig:
     standardize_cost_adv: bool = False
     """Divide the cost advantages by their standard deviation (after centring them), as
     the reward advantages are; False: centred only."""
+    obs_normalize: bool = False
+    """Feed the policy and the value functions observations standardised by their running
+    mean and standard deviation (:class:`ObsNormalizer`), as OmniSafe does by default."""
 
     @classmethod
     def preset(cls, name: str, **fields: Any) -> CPOConfig:
@@ -69,6 +72,47 @@ class CPOConfig:
         elif name != "ours":
             raise ValueError(f"unknown CPO preset {name!r}; choose 'ours' or 'omnisafe'.")
         return cls(**fields)
+
+
+class ObsNormalizer:
+    """Running standardisation of observations, updated by each one it is given.
+
+    The statistics are pooled over every observation so far (Chan, Golub and LeVeque's
+    update, in float64) and include the one being normalised; the first is returned as it
+    is; the standard deviation is floored at ``floor`` (so a nearly constant feature is
+    not blown up). These are the semantics of OmniSafe's ``Normalizer`` on one
+    environment, whose floor is 0.01.
+    """
+
+    def __init__(self, dim: int, floor: float = 1e-2) -> None:
+        self.floor = floor
+        self.count = 0
+        self.mean = np.zeros(dim)
+        self.sumsq = np.zeros(dim)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        x = np.asarray(obs, dtype=np.float64)
+        self.count += 1
+        delta = x - self.mean
+        self.mean = self.mean + delta / self.count
+        self.sumsq = self.sumsq + delta * (x - self.mean)
+        if self.count <= 1:
+            return x
+        std = np.maximum(np.sqrt(self.sumsq / (self.count - 1)), self.floor)
+        return (x - self.mean) / std
+
+    def state(self) -> dict[str, Any]:
+        """As tensors (a checkpoint loads with ``weights_only``), bit for bit."""
+        return {
+            "count": self.count,
+            "mean": torch.from_numpy(self.mean.copy()),
+            "sumsq": torch.from_numpy(self.sumsq.copy()),
+        }
+
+    def load(self, state: dict[str, Any]) -> None:
+        self.count = int(state["count"])
+        self.mean = np.asarray(state["mean"], dtype=np.float64).copy()
+        self.sumsq = np.asarray(state["sumsq"], dtype=np.float64).copy()
 
 
 def conjugate_gradient(

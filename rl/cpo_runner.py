@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from .config import RunConfig
-from .cpo import CPO, Batch, CPOConfig, collect
+from .cpo import CPO, Batch, CPOConfig, ObsNormalizer, collect
 from .trainer_base import ACT_DIM, OBS_DIM, TrainerBase
 
 
@@ -39,9 +39,11 @@ class CPOTrainer(TrainerBase):
         super().__init__(cfg)
         s = cfg.cpo
         constants = CPOConfig.preset(
-            s.preset, hidden=s.hidden, max_kl=s.max_kl, cost_limit=s.cost_limit
-        )
+            s.preset, hidden=s.hidden, max_kl=s.max_kl, cost_limit=s.cost_limit,
+            obs_normalize=s.obs_normalize,
+        )  # fmt: skip
         self.agent = CPO(OBS_DIM, ACT_DIM, constants)
+        self.norm = ObsNormalizer(OBS_DIM) if constants.obs_normalize else None
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.pending: list[Batch] = []
 
@@ -51,16 +53,18 @@ class CPOTrainer(TrainerBase):
         last: dict[str, Any] = {}
         seen = {"min_distance": np.inf}
 
+        norm = self.norm if self.norm is not None else (lambda o: o)
+
         def reset() -> np.ndarray:
             obs, info = env.reset(seed=cfg.seed if self.episode == 0 else None)
             seen["min_distance"] = float(info["min_distance"])
-            return obs
+            return norm(obs)
 
         def step(a: np.ndarray) -> tuple[np.ndarray, float, float, bool, bool]:
             obs, r, terminated, truncated, info = env.step(np.clip(a, -1.0, 1.0) * self.max_action)
             last.update(info)
             seen["min_distance"] = min(seen["min_distance"], float(info["min_distance"]))
-            return obs, float(r), float(info["cost"]), bool(terminated), bool(truncated)
+            return norm(obs), float(r), float(info["cost"]), bool(terminated), bool(truncated)
 
         batch, summary = collect(self.agent, reset, step, 1, self.gen)
         self.pending.append(batch)
@@ -94,6 +98,7 @@ class CPOTrainer(TrainerBase):
             "vf_opt": self.agent.vf_opt.state_dict(),
             "pending": [{f.name: getattr(b, f.name) for f in fields(Batch)} for b in self.pending],
             "gen": self.gen.get_state(),
+            **({"obs_norm": self.norm.state()} if self.norm is not None else {}),
         }
 
     def load(self, state: dict[str, Any]) -> None:
@@ -103,4 +108,6 @@ class CPOTrainer(TrainerBase):
         self.agent.vf_opt.load_state_dict(state["vf_opt"])
         self.pending = [Batch(**b) for b in state["pending"]]
         self.gen.set_state(state["gen"])
+        if self.norm is not None:
+            self.norm.load(state["obs_norm"])
         self.load_base(state)

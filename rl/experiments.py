@@ -344,7 +344,8 @@ def _configs(args: argparse.Namespace) -> list[RunConfig]:
     )
     base = RunConfig(
         robot_model=args.robot_model, max_episode_steps=args.max_episode_steps,
-        index_k=args.index_k, td3=td3, cpo=CPOSettings(preset=args.cpo_preset),
+        index_k=args.index_k, td3=td3,
+        cpo=CPOSettings(preset=args.cpo_preset, obs_normalize=args.cpo_obs_normalize),
     )  # fmt: skip
     from dataclasses import replace
 
@@ -498,6 +499,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="CPO's constants: ours (default) or the reference library's where they differ "
         "(initial std 1, standardised cost advantages, GAE lambda 0.95, 15 CG iterations; "
         "see rl.config.CPOSettings); own records folder and table row",
+    )
+    runs.add_argument(
+        "--cpo-obs-normalize",
+        action="store_true",
+        help="CPO standardises its observations by their running statistics, as the "
+        "reference library does by default (with --cpo-preset omnisafe: its defaults, as "
+        "near as this project comes); own records folder and table row",
     )
     runs.add_argument(
         "--allow-mixed",

@@ -231,6 +231,8 @@ class RunPaths:
                 folder += f"-{tag}"
         if cfg.variant == "CPO" and cfg.cpo.preset != "ours":
             folder += f"-{cfg.cpo.preset}"
+        if cfg.variant == "CPO" and cfg.cpo.obs_normalize:
+            folder += "-obsnorm"
         name = f"{folder}/seed{cfg.seed}"
         return cls(results / "records" / f"{name}.jsonl", checkpoints / f"{name}.pt")
 

@@ -130,6 +130,8 @@ def load_runs(
                 name += f" ({tag})"
         if cfg.get("cpo", {}).get("preset", "ours") != "ours":
             name += f" ({cfg['cpo']['preset']})"
+        if cfg.get("cpo", {}).get("obs_normalize"):
+            name += " (obs normalised)"
         runs.setdefault(name, []).append((int(cfg["seed"]), records))
     for name in runs:
         runs[name].sort(key=lambda t: t[0])

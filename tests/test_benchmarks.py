@@ -101,3 +101,18 @@ def test_stacked_compile_runs(capsys):  # (inductor itself triggers torch's jit 
     rows = stacked_compile.main(members=2, updates=2)
     assert [r[0] for r in rows] == ["float32", "bfloat16"] and all(r[1] > 0 < r[2] for r in rows)
     assert "| bfloat16 |" in capsys.readouterr().out
+
+
+def test_omnisafe_cross_check_counts_outcomes_and_says_how_to_install(capsys, monkeypatch):
+    import omnisafe_cpo
+
+    assert omnisafe_cpo._seeds("0-2") == [0, 1, 2] and omnisafe_cpo._seeds("4,7") == [4, 7]
+    runs = {0: ["collision", "success"], 1: ["failure", "failure"]}
+    got = omnisafe_cpo.summary(runs)
+    assert [got[o].mean for o in omnisafe_cpo.OUTCOMES] == [25.0, 50.0, 25.0]
+    eps = omnisafe_cpo.ours(0, 2, "omnisafe")  # our side runs here; OmniSafe's is optional
+    assert len(eps) == 2 and set(eps) <= set(omnisafe_cpo.OUTCOMES)
+    monkeypatch.setitem(sys.modules, "omnisafe", None)  # as if not installed
+    with pytest.raises(SystemExit, match="omnisafe is not installed"):
+        omnisafe_cpo.main([0], 1)
+    assert "pip install --no-deps omnisafe==0.5.0" in capsys.readouterr().err

@@ -77,7 +77,8 @@ def test_gae_terminal_and_truncated():
     assert adv_t[0] == pytest.approx(ret_t[0] - 0.5)
 
 
-def test_cpo_runs_through_the_runner_and_resumes_exactly(tmp_path):
+@pytest.mark.parametrize("obs_normalize", [False, True])
+def test_cpo_runs_through_the_runner_and_resumes_exactly(tmp_path, obs_normalize):
     import sys
     from pathlib import Path
 
@@ -89,7 +90,8 @@ def test_cpo_runs_through_the_runner_and_resumes_exactly(tmp_path):
     from rl.config import CPOSettings, StopRule
     from rl.runner import RunPaths, run
 
-    cfg = replace(tiny("CPO", steps=60), cpo=CPOSettings(episodes_per_update=2))
+    settings = CPOSettings(episodes_per_update=2, obs_normalize=obs_normalize)
+    cfg = replace(tiny("CPO", steps=60), cpo=settings)
     full = run(cfg, StopRule(min_episodes=5), RunPaths.of(cfg, tmp_path / "a", tmp_path / "ack"))
     assert len(full) == 5 and all(r["interventions"] == 0 for r in full)
     paths = RunPaths.of(cfg, tmp_path / "b", tmp_path / "bck")
@@ -153,3 +155,42 @@ def test_standardised_cost_advantages_change_the_step():
         agent.update(b)
         steps.append(agent._flat() - before)
     assert not torch.equal(steps[0], steps[1])
+
+
+def test_the_observation_normaliser_is_a_running_standardisation():
+    from rl.cpo import ObsNormalizer
+
+    rng = np.random.default_rng(0)
+    xs = rng.normal([0.5, 0.0], [0.2, 0.001], size=(300, 2))  # the second nearly constant
+    norm = ObsNormalizer(2)
+    out = [norm(x) for x in xs]
+    np.testing.assert_array_equal(out[0], xs[0])  # the first as it is
+    for n in (2, 50, 300):  # each one by the statistics of all so far, itself included
+        mean, std = xs[:n].mean(axis=0), xs[:n].std(axis=0, ddof=1)
+        want = (xs[n - 1] - mean) / np.maximum(std, 1e-2)
+        np.testing.assert_allclose(out[n - 1], want, rtol=1e-10, atol=1e-12)
+    fresh = ObsNormalizer(2)
+    fresh.load(norm.state())
+    np.testing.assert_array_equal(fresh(xs[0]), ObsNormalizer.__call__(norm, xs[0]))
+
+
+def test_observation_normalisation_is_its_own_run_row_and_keeps_the_old_hashes(tmp_path):
+    from dataclasses import replace
+
+    from rl.config import CPOSettings, RunConfig
+    from rl.cpo_runner import CPOTrainer
+    from rl.runner import RunPaths
+    from rl.tables import load_runs
+
+    ref = RunConfig(variant="CPO", seed=3, max_episode_steps=40, cpo=CPOSettings(preset="omnisafe"))
+    normed = replace(ref, cpo=CPOSettings(preset="omnisafe", obs_normalize=True))
+    assert "obs_normalize" not in ref.to_dict()["cpo"]  # the runs before it keep their hashes
+    assert normed.config_hash() != ref.config_hash()
+    assert CPOTrainer(normed).norm is not None and CPOTrainer(ref).norm is None
+    paths = RunPaths.of(normed, tmp_path, tmp_path / "ck")
+    assert paths.records.parent.name == "cpo-omnisafe-obsnorm"
+    from rl.config import StopRule
+    from rl.runner import run
+
+    run(normed, StopRule(min_episodes=1), paths)
+    assert list(load_runs(tmp_path)) == ["CPO (omnisafe) (obs normalised)"]

@@ -1,0 +1,249 @@
+"""Table III's CPO beside the reference library's: OmniSafe's CPO on the same environment.
+
+Both train on ``ClusteredDynamic-v0`` without a filter, the cost being ``info["cost"]``
+(1 on a collision step), with the same cost limit (0.1 collisions per episode), the same
+on-policy batch (5,000 steps; ours: 5 episodes of at most 1,000), the same networks
+(64-64 tanh policy and critics) and trust region (KL 0.01), the same seeds; everything
+else is each library's own (OmniSafe's ``configs/on-policy/CPO.yaml``: observation
+normalisation, initial std 1, standardised advantages, minibatched critics, ...). Four
+ways: our constants, ``--cpo-preset omnisafe`` (the reference constants this project
+copies), that with ``--cpo-obs-normalize`` (and the reference library's observation
+normalisation), and OmniSafe itself. Each run's first ``--episodes`` episodes are
+counted: success / failure (time limit) / collision %, and the mean per seed with a 95%
+bootstrap interval over seeds.
+
+OmniSafe is an optional install, kept out of the project's (it pins pandas 2.0.3 and
+pulls wandb, tensorboard and its own task suite, safety-gymnasium with MuJoCo). In a
+separate virtual environment::
+
+    python -m venv /tmp/omni && /tmp/omni/bin/pip install torch==2.13.0
+    /tmp/omni/bin/pip install --no-deps omnisafe==0.5.0
+    /tmp/omni/bin/pip install pyyaml rich tensorboard pandas matplotlib seaborn typer \\
+        moviepy wandb gdown
+    /tmp/omni/bin/pip install -e '.[all]'
+    /tmp/omni/bin/python benchmarks/omnisafe_cpo.py --seeds 0-9
+
+OmniSafe imports safety-gymnasium when it is imported, although a custom environment
+needs none of it; where it is not installed this script puts a stub in its place (its
+``make`` raises). Without OmniSafe the script says how to install it and exits 2.
+
+Run: python benchmarks/omnisafe_cpo.py [--seeds 0-9] [--episodes 50]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import sys
+import tempfile
+import time
+import types
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+
+from rl.config import CPOSettings, RunConfig
+from rl.cpo_runner import CPOTrainer
+from rl.tables import Estimate, estimate
+from rl.trainer_base import environment
+
+OUTCOMES = ("success", "failure", "collision")
+EPISODES: list[str] = []
+"""Outcomes of the OmniSafe run in progress, in episode order (its environment's log)."""
+
+
+def _stub_safety_gymnasium() -> None:
+    """A stand-in for OmniSafe's task suite where it is not installed (see the docstring)."""
+    try:
+        import safety_gymnasium  # noqa: F401
+    except ImportError:
+        stub = types.ModuleType("safety_gymnasium")
+
+        def make(*args: Any, **kwargs: Any) -> None:
+            raise RuntimeError("safety_gymnasium is a stub here: only custom tasks run")
+
+        stub.make = make  # type: ignore[attr-defined]
+        stub.vector = types.SimpleNamespace(make=make)  # type: ignore[attr-defined]
+        sys.modules["safety_gymnasium"] = stub
+
+
+def _register() -> None:
+    """OmniSafe's environment interface (a CMDP) over this project's environment."""
+    from gymnasium import spaces
+    from omnisafe.envs.core import CMDP, env_register
+
+    @env_register
+    class ClusteredCMDP(CMDP):  # type: ignore[misc]
+        _support_envs: ClassVar[list[str]] = ["ClusteredDynamic-v0"]
+        need_auto_reset_wrapper = True
+        need_time_limit_wrapper = False  # the environment truncates at 1,000 steps itself
+        _num_envs = 1
+        _metadata: ClassVar[dict[str, Any]] = {}
+
+        def __init__(self, env_id: str, **kwargs: Any) -> None:
+            self._env, self._max_action = environment(RunConfig(variant="CPO"))
+            self._observation_space = self._env.observation_space
+            self._action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+            self._seed: int | None = None
+            self.env_spec_log: dict[str, Any] = {}
+
+        def step(self, action: torch.Tensor):  # type: ignore[no-untyped-def]
+            a = np.clip(action.detach().cpu().numpy().astype(np.float64), -1.0, 1.0)
+            obs, r, terminated, truncated, info = self._env.step(a * self._max_action)
+            if terminated or truncated:
+                hit = info["collision"]
+                EPISODES.append("collision" if hit else "success" if info["success"] else "failure")
+            t = torch.as_tensor
+            return (
+                t(obs, dtype=torch.float32), t(float(r)), t(float(info["cost"])),
+                t(bool(terminated)), t(bool(truncated)), {},
+            )  # fmt: skip
+
+        def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):  # type: ignore[no-untyped-def]
+            seed = self._seed if seed is None else seed
+            self._seed = None  # the run's seed seeds the first episode only, as ours
+            obs, _ = self._env.reset(seed=seed)
+            return torch.as_tensor(obs, dtype=torch.float32), {}
+
+        def set_seed(self, seed: int) -> None:
+            self._seed = seed
+
+        def render(self) -> Any:
+            return None
+
+        def close(self) -> None:
+            self._env.close()
+
+        @property
+        def max_episode_steps(self) -> int:
+            return 1000
+
+        def spec_log(self, logger: Any) -> None:
+            pass
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out.get(k, {}), v) if isinstance(v, dict) else v
+    return out
+
+
+def _settings(pairs: list[str]) -> dict[str, Any]:
+    """``group.key=value`` pairs (values read as YAML scalars) as OmniSafe's nested config."""
+    import yaml
+
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        path, _, value = pair.partition("=")
+        keys = path.split(".")
+        d = out
+        for k in keys[:-1]:
+            d = d.setdefault(k, {})
+        d[keys[-1]] = yaml.safe_load(value)
+    return out
+
+
+def omnisafe_run(seed: int, episodes: int, extra: dict[str, Any] | None = None) -> list[str]:
+    """OmniSafe's CPO for at least ``episodes`` episodes (``extra``: more of its settings,
+    nested as its YAML); their outcomes."""
+    import omnisafe
+
+    EPISODES.clear()
+    with tempfile.TemporaryDirectory() as logs:
+        agent = omnisafe.Agent(
+            "CPO", "ClusteredDynamic-v0",
+            custom_cfgs=_merge({
+                "seed": seed,
+                "train_cfgs": {"total_steps": 1000 * episodes + 5000, "torch_threads": 1,
+                               "device": "cpu", "vector_env_nums": 1, "parallel": 1},
+                "algo_cfgs": {"steps_per_epoch": 5000, "target_kl": 0.01, "cost_limit": 0.1},
+                "model_cfgs": {"actor": {"hidden_sizes": [64, 64], "activation": "tanh"},
+                               "critic": {"hidden_sizes": [64, 64], "activation": "tanh"}},
+                "logger_cfgs": {"use_wandb": False, "use_tensorboard": False,
+                                "log_dir": logs, "save_model_freq": 10**9},
+            }, extra or {}),
+        )  # fmt: skip
+        with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
+            agent.learn()  # its own progress tables, every epoch
+    return EPISODES[:episodes]
+
+
+def ours(seed: int, episodes: int, preset: str, obs_normalize: bool = False) -> list[str]:
+    """This project's CPO (Table III's runner, no records written) for ``episodes``."""
+    settings = CPOSettings(preset=preset, obs_normalize=obs_normalize)
+    trainer = CPOTrainer(RunConfig(variant="CPO", seed=seed, cpo=settings))
+    return [trainer.run_episode()["outcome"] for _ in range(episodes)]
+
+
+def summary(runs: dict[int, list[str]]) -> dict[str, Estimate]:
+    """Per outcome: the mean over seeds of its % of the episodes, with a 95% interval."""
+    return {
+        o: estimate([100.0 * float(np.mean([e == o for e in eps])) for eps in runs.values()])
+        for o in OUTCOMES
+    }
+
+
+def _seeds(text: str) -> list[int]:
+    if "-" in text:
+        a, b = text.split("-")
+        return list(range(int(a), int(b) + 1))
+    return [int(s) for s in text.split(",")]
+
+
+def main(
+    seeds: list[int], episodes: int, only: list[str] | None = None, extra: list[str] = ()
+) -> dict[str, dict[str, Estimate]]:
+    try:
+        _stub_safety_gymnasium()
+        import omnisafe  # noqa: F401
+    except ImportError:
+        print(__doc__.split("Run:")[0].split("OmniSafe is an optional")[1], file=sys.stderr)
+        raise SystemExit("omnisafe is not installed here: see above (exit 2)") from None
+    _register()
+    torch.set_num_threads(1)
+    settings = _settings(list(extra))
+    omni = "OmniSafe 0.5 CPO" + (f" ({', '.join(extra)})" if extra else "")
+    ways = {
+        "ours (rl.cpo.CPOConfig)": lambda s: ours(s, episodes, "ours"),
+        "ours, --cpo-preset omnisafe": lambda s: ours(s, episodes, "omnisafe"),
+        "ours, --cpo-preset omnisafe --cpo-obs-normalize": lambda s: ours(
+            s, episodes, "omnisafe", obs_normalize=True
+        ),
+        omni: lambda s: omnisafe_run(s, episodes, settings),
+    }
+    keys = dict(zip(("ours", "preset", "normalised", "omnisafe"), ways, strict=True))
+    if only:
+        ways = {keys[k]: ways[keys[k]] for k in only}
+    results = {}
+    print(f"| CPO, seeds {seeds[0]}-{seeds[-1]}, first {episodes} episodes | "
+          "success % | failure % | collision % | seconds |")  # fmt: skip
+    print("| --- | ---: | ---: | ---: | ---: |")
+    for name, fn in ways.items():
+        start = time.perf_counter()
+        runs = {}
+        for s in seeds:
+            runs[s] = fn(s)
+            print(f"  {name}, seed {s}: {runs[s].count('collision')} collisions", file=sys.stderr)
+        results[name] = summary(runs)
+        cells = " | ".join(e.fmt() for e in results[name].values())
+        print(f"| {name} | {cells} | {time.perf_counter() - start:.0f} |", flush=True)
+    return results
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seeds", default="0-9", help="seeds, as 0-9 or 0,3,5 (0-9)")
+    parser.add_argument("--episodes", type=int, default=50, help="episodes counted (50)")
+    parser.add_argument(
+        "--ways", nargs="+", choices=("ours", "preset", "normalised", "omnisafe"),
+        help="which to run (default: all four)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--set", dest="extra", nargs="+", default=[], metavar="GROUP.KEY=VALUE",
+        help="more OmniSafe settings, e.g. algo_cfgs.obs_normalize=false",
+    )  # fmt: skip
+    a = parser.parse_args()
+    main(_seeds(a.seeds), a.episodes, a.ways, a.extra)
