@@ -74,9 +74,10 @@ class CPOSettings:
     its source (PKU-Alignment/omnisafe, ``GaussianLearningActor`` and
     ``configs/on-policy/CPO.yaml``): initial log std 0 (std 1) instead of -0.5, cost
     advantages standardised (divided by their std) as the reward's are, GAE lambda 0.95
-    instead of 0.97, 15 conjugate-gradient iterations instead of 10. Its reward
-    normalisation, critic schedule (10 epochs of minibatches of 128, gradient clip 40, L2
-    0.001) and learning-rate decay are not reproduced. Hashed only when not "ours"."""
+    instead of 0.97, 15 conjugate-gradient iterations instead of 10. Its observation
+    normalisation is an option of its own (``obs_normalize``); its critic schedule (10
+    epochs of minibatches of 128, gradient clip 40, L2 0.001) and learning-rate decay are
+    not reproduced. Hashed only when not "ours"."""
 
     obs_normalize: bool = False
     """Standardise observations by their running statistics (:class:`rl.cpo.ObsNormalizer`)
