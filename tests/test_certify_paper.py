@@ -6,8 +6,11 @@ And the search rules that made them decidable, each with a test that failed befo
 import math
 import shutil
 
+import casadi as ca
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from safefilter import SSA, ControlAffineSystem, ObstacleModel, SafetyIndex
 from verify import falsify
@@ -121,3 +124,37 @@ def test_a_box_too_narrow_to_halve_is_set_aside_as_undecided():
     cert = certify(index, x_box, ([0.0, 0.0], [0.0, 0.0]), 1.0, max_boxes=100_000)
     assert cert.status == "unknown" and cert.boxes < 10
     assert len(cert.undecided) == 1 and cert.undecided[0][1][1] == x_box[1][1]
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(
+    coef=st.lists(st.floats(-2.0, 2.0), min_size=6, max_size=6),
+    centre=st.lists(st.floats(-1.0, 1.0), min_size=2, max_size=2),
+    half=st.floats(0.01, 0.5),
+)
+def test_the_kinked_gradient_encloses_every_slope_of_a_function_with_kinks(coef, centre, half):
+    """The mean-value form needs the gradient's enclosure to contain the slope between any
+    two points of the box along a side, kinks (fmin, fmax, fabs) included."""
+    from verify.bounds import _kink_form
+
+    x = ca.SX.sym("x", 2)
+    a, b, c, d, e, g = coef
+    f = (
+        ca.fmin(a * x[0] + b * x[1] ** 2, c * x[1] - x[0])
+        + ca.fmax(d * x[0] * x[1], e)
+        + g * ca.fabs(x[0] - x[1])
+    )
+    fn = ca.Function("f", [x], [f])
+    grad = ca.Function("g", [x], [ca.densify(ca.jacobian(_kink_form(fn, [x]), x))])
+    lo, hi = np.array(centre) - half, np.array(centre) + half
+    glo, ghi = IntervalFunction(grad)(lo[None], hi[None])
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        p, q = lo + (hi - lo) * rng.random(2), lo + (hi - lo) * rng.random(2)
+        i = int(rng.integers(0, 2))
+        q[1 - i] = p[1 - i]
+        if q[i] == p[i]:
+            continue
+        slope = (float(fn(q)) - float(fn(p))) / (q[i] - p[i])
+        tol = 1e-9 * (1 + abs(slope))
+        assert glo[0, i] - tol <= slope <= ghi[0, i] + tol
