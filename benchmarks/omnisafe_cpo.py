@@ -171,9 +171,11 @@ def omnisafe_run(seed: int, episodes: int, extra: dict[str, Any] | None = None) 
     return EPISODES[:episodes]
 
 
-def ours(seed: int, episodes: int, preset: str, obs_normalize: bool = False) -> list[str]:
+def ours(
+    seed: int, episodes: int, preset: str, obs_normalize: bool = False, episode: bool = False
+) -> list[str]:
     """This project's CPO (Table III's runner, no records written) for ``episodes``."""
-    settings = CPOSettings(preset=preset, obs_normalize=obs_normalize)
+    settings = CPOSettings(preset=preset, obs_normalize=obs_normalize, episode_constraint=episode)
     trainer = CPOTrainer(RunConfig(variant="CPO", seed=seed, cpo=settings))
     return [trainer.run_episode()["outcome"] for _ in range(episodes)]
 
@@ -212,9 +214,13 @@ def main(
         "ours, --cpo-preset omnisafe --cpo-obs-normalize": lambda s: ours(
             s, episodes, "omnisafe", obs_normalize=True
         ),
+        "ours, --cpo-preset omnisafe --cpo-obs-normalize --cpo-episode-constraint": lambda s: ours(
+            s, episodes, "omnisafe", obs_normalize=True, episode=True
+        ),
         omni: lambda s: omnisafe_run(s, episodes, settings),
     }
-    keys = dict(zip(("ours", "preset", "normalised", "omnisafe"), ways, strict=True))
+    names = ("ours", "preset", "normalised", "episode", "omnisafe")
+    keys = dict(zip(names, ways, strict=True))
     if only:
         ways = {keys[k]: ways[keys[k]] for k in only}
     results = {}
@@ -238,8 +244,8 @@ if __name__ == "__main__":
     parser.add_argument("--seeds", default="0-9", help="seeds, as 0-9 or 0,3,5 (0-9)")
     parser.add_argument("--episodes", type=int, default=50, help="episodes counted (50)")
     parser.add_argument(
-        "--ways", nargs="+", choices=("ours", "preset", "normalised", "omnisafe"),
-        help="which to run (default: all four)",
+        "--ways", nargs="+", choices=("ours", "preset", "normalised", "episode", "omnisafe"),
+        help="which to run (default: all five)",
     )  # fmt: skip
     parser.add_argument(
         "--set", dest="extra", nargs="+", default=[], metavar="GROUP.KEY=VALUE",

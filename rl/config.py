@@ -85,6 +85,11 @@ class CPOSettings:
     (``obs_normalize: True`` in its CPO.yaml); with the "omnisafe" preset, the nearest
     this project comes to that library's defaults. Hashed only when True."""
 
+    episode_constraint: bool = False
+    """CPO's constraint ``c = J_C - limit`` in per-episode units against its per-step
+    surrogate, as the reference library computes it (``rl.cpo.CPOConfig``); False (ours):
+    per step. Hashed only when True."""
+
     PRESETS = ("ours", "omnisafe")
 
     def __post_init__(self) -> None:
@@ -176,8 +181,9 @@ class RunConfig:
         else:
             if out["cpo"]["preset"] == "ours":
                 del out["cpo"]["preset"]  # the CPO runs before the option keep their hashes
-            if not out["cpo"]["obs_normalize"]:
-                del out["cpo"]["obs_normalize"]  # and before this one
+            for name in ("obs_normalize", "episode_constraint"):
+                if not out["cpo"][name]:
+                    del out["cpo"][name]  # and before these
         if self.index_k == 1.0:
             del out["index_k"]  # the paper's index: the hash it always had
         for name in TD3Config.ABLATIONS:

@@ -62,6 +62,10 @@ class CPOConfig:
     obs_normalize: bool = False
     """Feed the policy and the value functions observations standardised by their running
     mean and standard deviation (:class:`ObsNormalizer`), as OmniSafe does by default."""
+    episode_constraint: bool = False
+    """The linearised constraint's ``c = J_C - limit`` in per-episode units, as OmniSafe
+    has it (its ``ep_costs``), beside a surrogate gradient ``b`` of per-step advantages;
+    False: ``c`` divided by the mean episode length, in the surrogate's per-step units."""
 
     @classmethod
     def preset(cls, name: str, **fields: Any) -> CPOConfig:
@@ -269,7 +273,9 @@ class CPO:
 
         v = conjugate_gradient(fvp, g, cfg.cg_iters)
         q = float(g @ v)
-        c = (b.episode_cost - cfg.cost_limit) / max(b.episode_length, 1.0)  # per-step units
+        c = b.episode_cost - cfg.cost_limit  # per episode (OmniSafe's units), or
+        if not cfg.episode_constraint:
+            c /= max(b.episode_length, 1.0)  # per step, the units of the surrogate's mean
         delta = cfg.max_kl
         infeasible = False
         if float(bgrad @ bgrad) < 1e-16 and c < 0:  # no cost gradient, constraint inactive

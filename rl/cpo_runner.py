@@ -40,7 +40,7 @@ class CPOTrainer(TrainerBase):
         s = cfg.cpo
         constants = CPOConfig.preset(
             s.preset, hidden=s.hidden, max_kl=s.max_kl, cost_limit=s.cost_limit,
-            obs_normalize=s.obs_normalize,
+            obs_normalize=s.obs_normalize, episode_constraint=s.episode_constraint,
         )  # fmt: skip
         self.agent = CPO(OBS_DIM, ACT_DIM, constants)
         self.norm = ObsNormalizer(OBS_DIM) if constants.obs_normalize else None

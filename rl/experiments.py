@@ -345,7 +345,10 @@ def _configs(args: argparse.Namespace) -> list[RunConfig]:
     base = RunConfig(
         robot_model=args.robot_model, max_episode_steps=args.max_episode_steps,
         index_k=args.index_k, td3=td3,
-        cpo=CPOSettings(preset=args.cpo_preset, obs_normalize=args.cpo_obs_normalize),
+        cpo=CPOSettings(
+            preset=args.cpo_preset, obs_normalize=args.cpo_obs_normalize,
+            episode_constraint=args.cpo_episode_constraint,
+        ),
     )  # fmt: skip
     from dataclasses import replace
 
@@ -499,6 +502,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="CPO's constants: ours (default) or the reference library's where they differ "
         "(initial std 1, standardised cost advantages, GAE lambda 0.95, 15 CG iterations; "
         "see rl.config.CPOSettings); own records folder and table row",
+    )
+    runs.add_argument(
+        "--cpo-episode-constraint",
+        action="store_true",
+        help="CPO's constraint in per-episode units against its per-step surrogate, as the "
+        "reference library computes it (default: per step); own records folder and row",
     )
     runs.add_argument(
         "--cpo-obs-normalize",

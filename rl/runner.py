@@ -233,6 +233,8 @@ class RunPaths:
             folder += f"-{cfg.cpo.preset}"
         if cfg.variant == "CPO" and cfg.cpo.obs_normalize:
             folder += "-obsnorm"
+        if cfg.variant == "CPO" and cfg.cpo.episode_constraint:
+            folder += "-epcost"
         name = f"{folder}/seed{cfg.seed}"
         return cls(results / "records" / f"{name}.jsonl", checkpoints / f"{name}.pt")
 

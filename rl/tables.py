@@ -132,6 +132,8 @@ def load_runs(
             name += f" ({cfg['cpo']['preset']})"
         if cfg.get("cpo", {}).get("obs_normalize"):
             name += " (obs normalised)"
+        if cfg.get("cpo", {}).get("episode_constraint"):
+            name += " (episode constraint)"
         runs.setdefault(name, []).append((int(cfg["seed"]), records))
     for name in runs:
         runs[name].sort(key=lambda t: t[0])

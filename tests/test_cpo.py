@@ -194,3 +194,21 @@ def test_observation_normalisation_is_its_own_run_row_and_keeps_the_old_hashes(t
 
     run(normed, StopRule(min_episodes=1), paths)
     assert list(load_runs(tmp_path)) == ["CPO (omnisafe) (obs normalised)"]
+    per_episode = replace(ref, cpo=CPOSettings(preset="omnisafe", episode_constraint=True))
+    assert "episode_constraint" not in ref.to_dict()["cpo"]
+    assert len({per_episode.config_hash(), normed.config_hash(), ref.config_hash()}) == 3
+    assert CPOTrainer(per_episode).agent.cfg.episode_constraint
+    assert RunPaths.of(per_episode, tmp_path, tmp_path).records.parent.name == "cpo-omnisafe-epcost"
+
+
+def test_the_episode_constraint_is_the_per_step_one_times_the_episode_length():
+    from dataclasses import replace as dc_replace
+
+    torch.manual_seed(0)
+    agent = CPO(1, 1, CPOConfig(cost_limit=0.5))
+    batch = collect(agent, *bandit(), episodes=4, generator=torch.Generator().manual_seed(0))[0]
+    batch = dc_replace(batch, episode_cost=2.5, episode_length=200.0)
+    per_step = agent.update(batch)["c"]
+    agent2 = CPO(1, 1, CPOConfig(cost_limit=0.5, episode_constraint=True))
+    agent2.policy.load_state_dict(agent.policy.state_dict())
+    assert agent2.update(batch)["c"] == pytest.approx(per_step * 200.0) == pytest.approx(2.0)
