@@ -51,7 +51,10 @@ from rl.trainer_base import environment
 
 OUTCOMES = ("success", "failure", "collision")
 EPISODES: list[str] = []
-"""Outcomes of the OmniSafe run in progress, in episode order (its environment's log)."""
+"""Outcomes of the OmniSafe run in progress, in episode order (its environment's log):
+an outcome, or "cut" for an episode that OmniSafe's epoch boundary ended (it resets the
+environment at the start of every epoch), which had neither reached the goal nor collided
+by then; the summary counts it as a failure, and says how many there were."""
 
 
 def _stub_safety_gymnasium() -> None:
@@ -87,6 +90,7 @@ def _register() -> None:
             self._observation_space = self._env.observation_space
             self._action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
             self._seed: int | None = None
+            self._running = False  # an episode is under way
             self.env_spec_log: dict[str, Any] = {}
 
         def step(self, action: torch.Tensor):  # type: ignore[no-untyped-def]
@@ -95,6 +99,7 @@ def _register() -> None:
             if terminated or truncated:
                 hit = info["collision"]
                 EPISODES.append("collision" if hit else "success" if info["success"] else "failure")
+                self._running = False
             t = torch.as_tensor
             return (
                 t(obs, dtype=torch.float32), t(float(r)), t(float(info["cost"])),
@@ -102,9 +107,12 @@ def _register() -> None:
             )  # fmt: skip
 
         def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):  # type: ignore[no-untyped-def]
+            if self._running:  # an epoch boundary cut the episode short
+                EPISODES.append("cut")
             seed = self._seed if seed is None else seed
             self._seed = None  # the run's seed seeds the first episode only, as ours
             obs, _ = self._env.reset(seed=seed)
+            self._running = True
             return torch.as_tensor(obs, dtype=torch.float32), {}
 
         def set_seed(self, seed: int) -> None:
@@ -181,11 +189,15 @@ def ours(
 
 
 def summary(runs: dict[int, list[str]]) -> dict[str, Estimate]:
-    """Per outcome: the mean over seeds of its % of the episodes, with a 95% interval."""
-    return {
-        o: estimate([100.0 * float(np.mean([e == o for e in eps])) for eps in runs.values()])
-        for o in OUTCOMES
-    }
+    """Per outcome: the mean over seeds of its % of the episodes, with a 95% interval (a
+    "cut" episode counts as a failure; ``"cut"``: the % of them)."""
+    out = {}
+    for o in (*OUTCOMES, "cut"):
+        hit = (o, "cut") if o == "failure" else (o,)
+        out[o] = estimate(
+            [100.0 * float(np.mean([e in hit for e in eps])) for eps in runs.values()]
+        )
+    return out
 
 
 def _seeds(text: str) -> list[int]:
@@ -225,8 +237,8 @@ def main(
         ways = {keys[k]: ways[keys[k]] for k in only}
     results = {}
     print(f"| CPO, seeds {seeds[0]}-{seeds[-1]}, first {episodes} episodes | "
-          "success % | failure % | collision % | seconds |")  # fmt: skip
-    print("| --- | ---: | ---: | ---: | ---: |")
+          "success % | failure % | collision % | of them cut % | seconds |")  # fmt: skip
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
     for name, fn in ways.items():
         start = time.perf_counter()
         runs = {}

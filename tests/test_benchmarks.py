@@ -107,9 +107,10 @@ def test_omnisafe_cross_check_counts_outcomes_and_says_how_to_install(capsys, mo
     import omnisafe_cpo
 
     assert omnisafe_cpo._seeds("0-2") == [0, 1, 2] and omnisafe_cpo._seeds("4,7") == [4, 7]
-    runs = {0: ["collision", "success"], 1: ["failure", "failure"]}
+    runs = {0: ["collision", "success"], 1: ["failure", "cut"]}  # cut: OmniSafe's epoch end
     got = omnisafe_cpo.summary(runs)
     assert [got[o].mean for o in omnisafe_cpo.OUTCOMES] == [25.0, 50.0, 25.0]
+    assert got["cut"].mean == 25.0
     eps = omnisafe_cpo.ours(0, 2, "omnisafe")  # our side runs here; OmniSafe's is optional
     assert len(eps) == 2 and set(eps) <= set(omnisafe_cpo.OUTCOMES)
     monkeypatch.setitem(sys.modules, "omnisafe", None)  # as if not installed
