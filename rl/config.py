@@ -91,6 +91,9 @@ class CPOSettings:
     per step. Hashed only when True."""
 
     PRESETS = ("ours", "omnisafe")
+    OPTIONS = {"obs_normalize": ("obsnorm", "obs normalised"),
+               "episode_constraint": ("epcost", "episode constraint")}  # fmt: skip
+    """The on/off options: each one's records-folder tag and table-row label."""
 
     def __post_init__(self) -> None:
         if self.preset not in self.PRESETS:
@@ -181,7 +184,7 @@ class RunConfig:
         else:
             if out["cpo"]["preset"] == "ours":
                 del out["cpo"]["preset"]  # the CPO runs before the option keep their hashes
-            for name in ("obs_normalize", "episode_constraint"):
+            for name in CPOSettings.OPTIONS:
                 if not out["cpo"][name]:
                     del out["cpo"][name]  # and before these
         if self.index_k == 1.0:

@@ -29,7 +29,7 @@ import torch
 
 from .book import RunBook
 from .buffers import ReplayBuffer, concat
-from .config import RunConfig, StopRule
+from .config import CPOSettings, RunConfig, StopRule
 from .cpo_runner import CPOTrainer
 from .exploration import RND, perturbed_copy
 from .records import (
@@ -229,12 +229,12 @@ class RunPaths:
         for name, tag in ABLATION_TAGS.items():  # an ablation's runs never share a folder
             if getattr(cfg.td3, name):
                 folder += f"-{tag}"
-        if cfg.variant == "CPO" and cfg.cpo.preset != "ours":
-            folder += f"-{cfg.cpo.preset}"
-        if cfg.variant == "CPO" and cfg.cpo.obs_normalize:
-            folder += "-obsnorm"
-        if cfg.variant == "CPO" and cfg.cpo.episode_constraint:
-            folder += "-epcost"
+        if cfg.variant == "CPO":
+            if cfg.cpo.preset != "ours":
+                folder += f"-{cfg.cpo.preset}"
+            for name, (tag, _) in CPOSettings.OPTIONS.items():
+                if getattr(cfg.cpo, name):
+                    folder += f"-{tag}"
         name = f"{folder}/seed{cfg.seed}"
         return cls(results / "records" / f"{name}.jsonl", checkpoints / f"{name}.pt")
 

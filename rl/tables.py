@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import StopRule, threshold_episode
+from .config import CPOSettings, StopRule, threshold_episode
 from .records import RecordsError, read_records
 from .runner import ABLATION_TAGS
 from .variants import BASELINES, VARIANTS
@@ -128,12 +128,12 @@ def load_runs(
         for field_name, tag in ABLATION_TAGS.items():
             if cfg.get("td3", {}).get(field_name):
                 name += f" ({tag})"
-        if cfg.get("cpo", {}).get("preset", "ours") != "ours":
-            name += f" ({cfg['cpo']['preset']})"
-        if cfg.get("cpo", {}).get("obs_normalize"):
-            name += " (obs normalised)"
-        if cfg.get("cpo", {}).get("episode_constraint"):
-            name += " (episode constraint)"
+        cpo = cfg.get("cpo", {})
+        if cpo.get("preset", "ours") != "ours":
+            name += f" ({cpo['preset']})"
+        for option, (_, label) in CPOSettings.OPTIONS.items():
+            if cpo.get(option):
+                name += f" ({label})"
         runs.setdefault(name, []).append((int(cfg["seed"]), records))
     for name in runs:
         runs[name].sort(key=lambda t: t[0])

@@ -129,10 +129,12 @@ def test_a_jumping_index_is_certified_with_the_natural_form_only():
     assert cert.status == "proved"
 
 
-def test_unknown_best_first_leaves_deeper_boxes_than_depth_first():
+@pytest.mark.parametrize("tighten", ["phi", True])
+def test_unknown_best_first_leaves_deeper_boxes_than_depth_first(tighten):
     index, where, (bx, bo) = relative()
-    best = certify(index, bx, bo, 0.5, where=where, max_boxes=30_000, batch=512)
-    depth = certify(index, bx, bo, 0.5, where=where, max_boxes=30_000, batch=512, search="depth")
+    kw = {"where": where, "max_boxes": 30_000, "batch": 512, "tighten": tighten}
+    best = certify(index, bx, bo, 0.5, **kw)
+    depth = certify(index, bx, bo, 0.5, search="depth", **kw)
     assert best.status == depth.status == "unknown"
 
     def largest(cert):  # the largest undecided box's share of the region
@@ -140,8 +142,11 @@ def test_unknown_best_first_leaves_deeper_boxes_than_depth_first():
                    for lo, hi in cert.undecided)  # fmt: skip
 
     assert largest(best) * 16 <= largest(depth)  # 2^-15 and 2^-10 when written
-    # 0.90 and 0.70 when written; 0.93 and 0.86 since the split follows the margin too
-    assert best.proved_fraction > depth.proved_fraction
+    # with the split as the search order was measured on: 0.90 and 0.70 decided
+    if tighten == "phi":
+        assert best.proved_fraction > depth.proved_fraction + 0.1
+    else:  # the split that follows the margin too helps depth-first most: 0.93 and 0.86
+        assert best.proved_fraction > depth.proved_fraction + 0.05
 
 
 def test_best_first_still_refutes_a_thin_violation_quickly():

@@ -171,7 +171,7 @@ def test_the_observation_normaliser_is_a_running_standardisation():
         np.testing.assert_allclose(out[n - 1], want, rtol=1e-10, atol=1e-12)
     fresh = ObsNormalizer(2)
     fresh.load(norm.state())
-    np.testing.assert_array_equal(fresh(xs[0]), ObsNormalizer.__call__(norm, xs[0]))
+    np.testing.assert_array_equal(fresh(xs[0]), norm(xs[0]))  # the same state goes on alike
 
 
 def test_observation_normalisation_is_its_own_run_row_and_keeps_the_old_hashes(tmp_path):

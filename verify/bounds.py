@@ -178,12 +178,14 @@ class NumpyStep:
             # split by what keeps the box open: each side's share of the width of phi's
             # bounds (where the box may straddle phi = 0) plus its share of the margin's
             width = hi[u] - lo[u]
-            s0 = _share(glo[:, :n], ghi[:, :n], width, ohi[u, 0] - olo[u, 0])
-            s1 = _share(glo[:, n:], ghi[:, n:], width, ohi[u, 1] - olo[u, 1])
+            r0 = np.ones(len(u)) if phi_only else ohi[u, 0] - olo[u, 0]  # phi_only: g * w
+            s0 = _share(glo[:, :n], ghi[:, :n], width, r0)
+            s1 = (
+                np.zeros_like(s0)
+                if phi_only
+                else _share(glo[:, n:], ghi[:, n:], width, ohi[u, 1] - olo[u, 1])
+            )
             straddles = ~(olo[u, 0] >= 0)[:, None] | phi_only
-            if phi_only:
-                s0 = _share(glo[:, :n], ghi[:, :n], width, np.ones(len(u)))
-                s1 = np.zeros_like(s0)
             with np.errstate(invalid="ignore", over="ignore"):
                 part = np.where(straddles, s0, 0.0) + s1
                 smear = np.full((len(lo), n), np.nan)

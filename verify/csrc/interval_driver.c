@@ -100,9 +100,9 @@ int64_t iv_step(int64_t nb, const double *lo, const double *hi, const double *sc
             smear_ok = 1;
             double top = 0.0;
             for (int i = 0; i < IV_NIN; ++i) {
-                double s0 = share(glo[i], ghi[i], h[i] - l[i], r0);
-                double s1 = share(glo[IV_NIN + i], ghi[IV_NIN + i], h[i] - l[i], r1);
-                if (phi_only) s1 = 0.0, s0 = share(glo[i], ghi[i], h[i] - l[i], 1.0);
+                double s0 = share(glo[i], ghi[i], h[i] - l[i], phi_only ? 1.0 : r0);
+                double s1 = phi_only ? 0.0 : share(glo[IV_NIN + i], ghi[IV_NIN + i],
+                                                   h[i] - l[i], r1);
                 smear[i] = splittable(l[i], h[i]) ? (straddles || phi_only ? s0 : 0.0) + s1 : 0.0;
                 if (s0 != s0 || s1 != s1 || !isfinite(smear[i])) smear_ok = 0;
                 else if (smear[i] > top) top = smear[i];
