@@ -24,6 +24,7 @@ import torch
 
 from rl.config import RunConfig, TD3Config
 from rl.population import Population
+from rl.processes import keep_freed_memory
 from rl.runner import Trainer
 
 WARMUP = 1024
@@ -145,6 +146,7 @@ def main(
     steps: int = 3000, repeats: int = 2, sizes: tuple[int, ...] = (2, 8, 16)
 ) -> list[tuple[str, float, float]]:
     torch.set_num_threads(1)
+    keep_freed_memory()  # as rl.population.run_population does (the single run: no effect)
     torch.set_flush_denormal(True)  # as the sweep workers run; undone below
     try:
         return _measure(steps, repeats, sizes)

@@ -26,6 +26,7 @@ import torch
 
 from .book import RunBook
 from .config import RunConfig, StopRule
+from .processes import keep_freed_memory
 from .records import RecordsError, run_lock
 from .runner import RunPaths, Trainer
 from .stacked import StackedTD3
@@ -141,6 +142,7 @@ def run_population(
         torch.set_num_threads(threads)
     if flush_denormal:
         torch.set_flush_denormal(True)
+    keep_freed_memory()
     queue = list(range(len(configs)))
     done: dict[int, list[dict[str, Any]]] = {}
     failed: dict[int, str] = {}

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 PR_SET_PDEATHSIG = 1
+M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD = -1, -2, -3  # glibc's mallopt parameters
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,32 @@ def die_with_parent(parent: int) -> None:
                 os._exit(1)
 
     threading.Thread(target=watch, daemon=True, name="parent-watchdog").start()
+
+
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep the memory a process frees for its next allocations
+    instead of handing it back to the kernel; returns whether it could (glibc only).
+
+    A stacked update allocates and frees activations of a few MB each, many times per
+    step; by default glibc serves those from fresh ``mmap`` pages and unmaps them on
+    free, so every update page-faults each page in again (about 1,900 faults per update
+    of a population of 8, 20% of its time: ``benchmarks/train_speed.py``). It changes no
+    number, only where memory comes from; the process keeps its peak memory.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None)
+        return all(
+            libc.mallopt(param, value) == 1
+            for param, value in (
+                (M_MMAP_THRESHOLD, 1 << 30),  # no allocation below 1 GiB gets its own map
+                (M_TRIM_THRESHOLD, 1 << 31),  # never give the top of the heap back
+                (M_TOP_PAD, 256 << 20),  # and grow it in steps of 256 MiB
+            )
+        )
+    except (OSError, AttributeError):  # pragma: no cover - not glibc
+        return False
 
 
 def _child(job: Callable[..., Any], args: tuple, parent: int, conn: Any) -> None:

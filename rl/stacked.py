@@ -16,23 +16,25 @@ checks that a member's run is the same alone and among others, bit for bit. The 
 are not those of :meth:`rl.td3.TD3.update` (another kernel, another summation order): a
 population run is its own computation, and its records say ``"trainer": "population"``.
 
-Precision: ``"float32"`` (the default) or ``"bfloat16"``: the hidden layers' weights are
-cast to bfloat16 once per network and update (the targets' once per target change) and
-their matmuls, ReLUs and activations are bfloat16 (AMX where the CPU has it); the output
-layers' forward and everything after them (Q values, TD targets, losses, Adam, the master
-weights) stay float32, since a bfloat16 Q value of 1000 is only resolved to 4.
+Precision: ``"float32"`` (the default) or ``"bfloat16"``. In bfloat16 each network is
+one :func:`rl.fused.mlp` (its first and output layers in C, the hidden 256x256 layer a
+bfloat16 matmul, AMX where the CPU has it, on a bfloat16 copy of that layer's weight that
+Adam and the target update write whenever they write the float32 master), and Adam with
+the target update is one C pass per parameter (:func:`rl.fused.adam`); Q values, TD
+targets, losses, Adam's state and the master weights stay float32, since a bfloat16 Q
+value of 1000 is only resolved to 4.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import nn
 from torch.optim.adam import adam as adam_step
 
+from . import fused
 from .td3 import TD3, Batch
 
 PRECISIONS = ("float32", "bfloat16")
@@ -44,23 +46,24 @@ class _Net:
     """One network of every slot: one tensor per parameter, ``(slots, heads, *shape)``,
     and its Adam moments and step counts."""
 
-    params: list[torch.Tensor]  # leaves the update differentiates
+    params: list[torch.Tensor]  # leaves the update differentiates (float32 masters)
     exp_avg: list[torch.Tensor] | None = None
     exp_avg_sq: list[torch.Tensor] | None = None
-    steps: list[list[torch.Tensor]] | None = None  # per parameter, per slot: 0-d float32
+    steps: list[int] | None = None  # Adam steps taken, per slot
+    low: torch.Tensor | None = None  # bfloat16: the hidden layer's weight, kept by Adam
 
-    def cast(self, low: bool, detach: bool = False) -> list[torch.Tensor]:
-        """The parameters for a forward pass: the hidden layers' in bfloat16 if ``low``
-        (one cast per call: make one per update and net), the output layer's float32;
-        ``detach``: no gradient flows back to them."""
-        ts = [t.detach() for t in self.params] if detach else list(self.params)
-        if low:
-            ts = [t.to(torch.bfloat16) for t in ts[:-2]] + ts[-2:]
-        return ts
+    def weights(self, detach: bool = False) -> Weights:
+        """The parameters for a forward pass; ``detach``: no gradient flows back."""
+        if not detach:
+            return list(self.params), self.low
+        low = None if self.low is None else self.low.detach()
+        return [t.detach() for t in self.params], low
 
     def requires_grad_(self, flag: bool) -> None:
         for t in self.params:
             t.requires_grad_(flag)
+        if self.low is not None:
+            self.low.requires_grad_(flag)
 
 
 def _modules(agent: TD3) -> dict[str, list[nn.Module]]:
@@ -84,37 +87,23 @@ def as_layers(
     return [(w, b.unsqueeze(1)) for w, b in zip(flat[::2], flat[1::2], strict=True)]
 
 
-def mlp_forward(layers: list, x: torch.Tensor) -> torch.Tensor:
-    """The stacked two-hidden-layer ReLU MLP (hidden layers in the dtype of their weights,
-    the output layer's forward in float32)."""
-    x = x.to(layers[0][0].dtype)
-    for w, b in layers[:-1]:
-        x = torch.relu(torch.baddbmm(b, x, w))
-    w, b = layers[-1]
-    if x.dtype == torch.bfloat16:
-        return _OutputLayer.apply(x, w, b)
-    return torch.baddbmm(b, x, w)
+Weights = tuple[list[torch.Tensor], torch.Tensor | None]
+"""A network's forward parameters: float32 ``(slots, heads, ...)`` tensors, and in
+bfloat16 the hidden layer's weight as a bfloat16 copy (the leaf its gradient goes to)."""
 
 
-class _OutputLayer(torch.autograd.Function):
-    """``x @ w + b`` for bfloat16 activations and float32 weights: the forward in float32
-    (so Q values keep float32's resolution), the backward's products in bfloat16 (the
-    gradient the hidden layers take, and the weight's), as their own matmuls are."""
-
-    @staticmethod
-    def forward(ctx: Any, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        ctx.save_for_backward(x, w)
-        return torch.baddbmm(b, x.float(), w)
-
-    @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        x, w = ctx.saved_tensors
-        g16 = grad.to(torch.bfloat16)
-        w16 = w.transpose(1, 2).to(torch.bfloat16)
-        # one output (a Q head): an outer product, which a K = 1 matmul does slowly
-        grad_x = g16 * w16 if w.shape[-1] == 1 else torch.bmm(g16, w16)
-        grad_w = torch.bmm(x.transpose(1, 2), g16).float()
-        return grad_x, grad_w, grad.sum(dim=1, keepdim=True)
+def mlp_forward(weights: Weights, x: torch.Tensor, head: int | None = None) -> torch.Tensor:
+    """The stacked two-hidden-layer ReLU MLP on ``x`` (slots*heads, B, in): float32
+    ``torch.baddbmm`` per layer, or in bfloat16 :func:`rl.fused.mlp`."""
+    ts, low = weights
+    layers = as_layers(ts, head)
+    if low is None:
+        for w, b in layers[:-1]:
+            x = torch.relu(torch.baddbmm(b, x, w))
+        w, b = layers[-1]
+        return torch.baddbmm(b, x, w)
+    w16 = low if head is None else low[:, head : head + 1]
+    return fused.mlp(layers, w16.flatten(0, 1), x)
 
 
 class StackedTD3:
@@ -138,15 +127,16 @@ class StackedTD3:
             net = self.nets[name]
             net.exp_avg = [torch.zeros_like(t) for t in net.params]
             net.exp_avg_sq = [torch.zeros_like(t) for t in net.params]
-            net.steps = [[torch.tensor(0.0) for _ in range(self.slots)] for _ in net.params]
+            net.steps = [0] * self.slots
         for slot, agent in enumerate(self.agents):
             self._adopt(slot, agent)
         for net in self.nets.values():
             for t in net.params:  # an idle slot holds a copy of the first, never stepped
                 t[len(self.agents) :] = t[:1]
+            if self.low:  # from now on Adam (or the target update) writes it
+                net.low = net.params[2].detach().to(torch.bfloat16)
         self.nets["actor"].requires_grad_(True)
         self.nets["critic"].requires_grad_(True)
-        self._targets: dict[str, list[torch.Tensor]] | None = None
 
     # -- members in and out ---------------------------------------------------------
     def _adopt(self, slot: int, agent: TD3) -> None:
@@ -164,7 +154,7 @@ class StackedTD3:
                     if st:
                         _row(net.exp_avg[j], slot, h).copy_(st["exp_avg"])  # type: ignore[index]
                         _row(net.exp_avg_sq[j], slot, h).copy_(st["exp_avg_sq"])  # type: ignore[index]
-                        net.steps[j][slot] = st["step"].detach().clone().float()  # type: ignore[index]
+                        net.steps[slot] = int(st["step"])  # type: ignore[index]
                     _set_param(module, pname, view)
         # the member's optimisers are emptied: the stack holds their state until export
         for opt, module in ((agent.actor_opt, agent.actor), (agent.critic_opt, agent.critic)):
@@ -180,12 +170,13 @@ class StackedTD3:
         for name, opt in (("actor", agent.actor_opt), ("critic", agent.critic_opt)):
             net = self.nets[name]
             opt.state.clear()
-            if float(net.steps[0][slot]) == 0:  # type: ignore[index]
+            assert net.steps is not None
+            if net.steps[slot] == 0:
                 continue  # never stepped: torch's Adam has no state yet either
             for h, module in enumerate(_modules(agent)[name]):
                 for j, p in enumerate(module.parameters()):
                     opt.state[p] = {
-                        "step": net.steps[j][slot].clone(),  # type: ignore[index]
+                        "step": torch.tensor(float(net.steps[slot])),
                         "exp_avg": _row(net.exp_avg[j], slot, h).clone(),  # type: ignore[index]
                         "exp_avg_sq": _row(net.exp_avg_sq[j], slot, h).clone(),  # type: ignore[index]
                     }
@@ -202,45 +193,30 @@ class StackedTD3:
             self.agents[i].updates += 1
         due = [i for i in learn if self.agents[i].updates % cfg.policy_delay == 0]
         target = self._td_target(b, learn)
-        critic, low = self.nets["critic"], self.low
-        q = self._critic(critic.cast(low), b.obs, b.act)  # (slots, 2, B, 1)
+        critic = self.nets["critic"]
+        q = self._critic(critic.weights(), b.obs, b.act)  # (slots, 2, B, 1)
         per_member = (q - target.unsqueeze(1)).square().mean(dim=(2, 3)).sum(dim=1)
         (per_member * _mask(learn, s)).sum().backward()
-        self._adam("critic", learn, cfg.critic_lr)
+        # the targets of the due members move after their critic's and actor's steps
+        # (target <- (1 - tau) target + tau online); nothing in between reads them
+        self._adam("critic", learn, cfg.critic_lr, due)
         if due:  # the actor's step, through the stepped critic (no gradient to it)
-            act = torch.tanh(mlp_forward(as_layers(self.nets["actor"].cast(low)), b.obs))
-            q1 = self._critic(critic.cast(low, detach=True), b.obs, act, head=0)[:, 0]
+            act = torch.tanh(mlp_forward(self.nets["actor"].weights(), b.obs))
+            q1 = self._critic(critic.weights(detach=True), b.obs, act, head=0)[:, 0]
             (-(q1.mean(dim=(1, 2)) * _mask(due, s)).sum()).backward()
-            self._adam("actor", due, cfg.actor_lr)
-            self._targets = None
-            with torch.no_grad():  # target <- (1 - tau) target + tau online
-                for online, tgt in (("critic", "critic_target"), ("actor", "actor_target")):
-                    src, dst = self.nets[online].params, self.nets[tgt].params
-                    if len(due) == s:
-                        torch._foreach_lerp_(dst, src, cfg.tau)
-                    else:
-                        rows = [(d[i], c[i]) for d, c in zip(dst, src, strict=True) for i in due]
-                        torch._foreach_lerp_([d for d, _ in rows], [c for _, c in rows], cfg.tau)
+            self._adam("actor", due, cfg.actor_lr, due)
 
     @staticmethod
     def _critic(
-        ts: list[torch.Tensor], obs: torch.Tensor, act: torch.Tensor, head: int | None = None
+        weights: Weights, obs: torch.Tensor, act: torch.Tensor, head: int | None = None
     ) -> torch.Tensor:
-        """Q of every slot (both heads, or one) with critic parameters ``ts``, shape
-        (slots, heads, B, 1)."""
+        """Q of every slot (both heads, or one) with critic parameters ``weights``,
+        shape (slots, heads, B, 1)."""
         s, batch = obs.shape[0], obs.shape[1]
         heads = 2 if head is None else 1
         sa = torch.cat([obs, act], dim=2).unsqueeze(1).expand(s, heads, batch, -1)
-        out = mlp_forward(as_layers(ts, head), sa.reshape(s * heads, batch, -1))
+        out = mlp_forward(weights, sa.reshape(s * heads, batch, -1), head)
         return out.view(s, heads, batch, 1)
-
-    def _target_params(self) -> dict[str, list[torch.Tensor]]:
-        """The target networks' forward parameters, cast once per target change."""
-        if self._targets is None:
-            self._targets = {
-                n: self.nets[n].cast(self.low) for n in ("actor_target", "critic_target")
-            }
-        return self._targets
 
     @torch.no_grad()
     def _td_target(self, b: Batch, learn: list[int]) -> torch.Tensor:
@@ -253,17 +229,38 @@ class StackedTD3:
                 std, clip = std / agent.action_scale, clip / agent.action_scale
             draw = torch.randn(b.act.shape[1:], generator=self.generators[i])
             noise[i] = (draw * std).clamp(-clip, clip)
-        targets = self._target_params()
-        next_act = torch.tanh(mlp_forward(as_layers(targets["actor_target"]), b.next_obs))
+        next_act = torch.tanh(mlp_forward(self.nets["actor_target"].weights(), b.next_obs))
         next_act = (next_act + noise).clamp(-1.0, 1.0)
-        q_t = self._critic(targets["critic_target"], b.next_obs, next_act)
+        q_t = self._critic(self.nets["critic_target"].weights(), b.next_obs, next_act)
         go_on = 1.0 if cfg.bootstrap_terminal else (1.0 - b.terminated)
         return b.reward + cfg.discount * go_on * torch.min(q_t[:, 0], q_t[:, 1])
 
-    def _adam(self, name: str, slots: list[int], lr: float) -> None:
-        """torch's fused Adam on the given slots' rows (each with its own step counts, as
-        torch keeps one per parameter); clears the gradients."""
-        net = self.nets[name]
+    def _adam(self, name: str, slots: list[int], lr: float, due: list[int]) -> None:
+        """Adam on the given slots' rows (each slot with its own step count), then the
+        target update of the ``due`` ones; clears the gradients. float32: torch's fused
+        Adam; bfloat16: :func:`rl.fused.adam`, which also writes the bfloat16 copies."""
+        net, target = self.nets[name], self.nets[f"{name}_target"]
+        assert net.exp_avg is not None and net.exp_avg_sq is not None and net.steps is not None
+        if self.low:
+            fused.adam(net, target, slots, due, lr, self.cfg.tau, BETAS, EPS)
+        else:
+            self._torch_adam(net, slots, lr)
+            with torch.no_grad():
+                src, dst = net.params, target.params
+                if len(due) == self.slots:
+                    torch._foreach_lerp_(dst, src, self.cfg.tau)
+                elif due:
+                    rows = [(d[i], c[i]) for d, c in zip(dst, src, strict=True) for i in due]
+                    torch._foreach_lerp_([d for d, _ in rows], [c for _, c in rows], self.cfg.tau)
+        for i in slots:
+            net.steps[i] += 1
+        for t in net.params:
+            t.grad = None
+        if net.low is not None:
+            net.low.grad = None
+
+    @staticmethod
+    def _torch_adam(net: _Net, slots: list[int], lr: float) -> None:
         assert net.exp_avg is not None and net.exp_avg_sq is not None and net.steps is not None
         rows = [(j, i) for j in range(len(net.params)) for i in slots]
         grads = [t.grad for t in net.params]
@@ -274,7 +271,7 @@ class StackedTD3:
                 [net.exp_avg[j][i] for j, i in rows],
                 [net.exp_avg_sq[j][i] for j, i in rows],
                 [],
-                [net.steps[j][i] for j, i in rows],
+                [torch.tensor(float(net.steps[i])) for _, i in rows],  # torch counts them up
                 fused=True,
                 amsgrad=False,
                 beta1=BETAS[0],
@@ -284,8 +281,6 @@ class StackedTD3:
                 eps=EPS,
                 maximize=False,
             )
-        for t in net.params:
-            t.grad = None
 
 
 def _row(t: torch.Tensor, slot: int, head: int) -> torch.Tensor:

@@ -95,12 +95,12 @@ def test_population_memory_runs(capsys):
 
 
 @pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
-def test_stacked_compile_runs(capsys):  # (inductor itself triggers torch's jit deprecation)
-    import stacked_compile
+def test_stacked_mlp_runs(capsys):  # (inductor itself triggers torch's jit deprecation)
+    import stacked_mlp
 
-    rows = stacked_compile.main(members=2, updates=2)
-    assert [r[0] for r in rows] == ["float32", "bfloat16"] and all(r[1] > 0 < r[2] for r in rows)
-    assert "| bfloat16 |" in capsys.readouterr().out
+    rows = stacked_mlp.main(members=2, passes=2)
+    assert len(rows) == 5 and all(ms > 0 < speed for _, ms, speed in rows)
+    assert "| bfloat16, rl.fused (C glue) |" in capsys.readouterr().out
 
 
 def test_omnisafe_cross_check_counts_outcomes_and_says_how_to_install(capsys, monkeypatch):
