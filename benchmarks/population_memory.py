@@ -19,11 +19,13 @@ import torch
 
 from rl.config import RunConfig
 from rl.population import Population
+from rl.processes import keep_freed_memory
 from rl.runner import Trainer
 
 
 def main(size: int = 16, dtype: str = "float32", steps: int = 20) -> dict[str, float]:
     torch.set_num_threads(1)
+    keep_freed_memory()  # as rl.population.run_population does: freed memory is kept
     trainers = []
     for seed in range(size):
         cfg = RunConfig(variant="LfD+SSA+RL", seed=seed, trainer="population", dtype=dtype)

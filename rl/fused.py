@@ -1,23 +1,25 @@
-"""The population's bfloat16 MLP with its glue in C: three passes over memory where
-autograd made ten.
+"""The population's bfloat16 MLP and Adam with their glue in C: four passes over the
+activations where autograd made about a dozen, and no weight cast per update.
 
 A stacked two-hidden-layer ReLU MLP (``S`` independent slots) is one
-:class:`torch.autograd.Function`: the first layer (inputs of 6 to 8 numbers, float32
-weights) and the output layer with the ReLU before it run in C
-(``csrc/stacked.c``), forward and backward, and only the hidden 256x256 layer is a
-torch matmul in bfloat16 (AMX on CPUs that have it). What autograd did in separate passes
-over the ``(S, B, 256)`` activations (a bias copy per layer, each ReLU, its mask in the
-backward, the cast of the last activation to float32, a slow matrix-vector product, an
-outer product, the bias gradients' sums) is done inside the C loops, and the ReLU
-between the second layer and the output is never stored.
+:class:`torch.autograd.Function` (:func:`mlp`): the first layer (a few inputs, float32
+weights) and the output layer with the ReLU before it run in C (``csrc/stacked.c``),
+forward and backward, and only the hidden 256x256 layer is a torch matmul in bfloat16
+(AMX on CPUs that have it). What autograd did in separate passes over the ``(S, B, 256)``
+activations (a bias copy per layer, each ReLU, its mask in the backward, the cast of the
+last activation to float32, a slow matrix-vector product, an outer product, the bias
+gradients' sums) is done inside the C loops, and the second layer's ReLU output is never
+stored. :func:`adam` is Adam and the target update in one C pass per parameter, which
+also writes the bfloat16 copy of the hidden weight that the next forward uses.
 
 Precision: the first layer's products and sums are float32 and its output is rounded
-once to bfloat16; the second layer is bfloat16 in, float32 accumulation (oneDNN),
-bfloat16 out; the output layer reads the bfloat16 activations and multiplies and sums in
-float32, so Q values keep float32's resolution. Gradients to the float32 master weights
-are float32 except the hidden layer's weight gradient (a bfloat16 matmul's output, as
-autograd's was). Every sum runs in an order fixed by the slot's own data, so a slot's
-numbers do not depend on the other slots (``tests/test_fused.py``).
+once to bfloat16; the hidden layer is bfloat16 in, float32 accumulation (oneDNN),
+bfloat16 out, and its bias is added in float32 by the output layer's kernel, which
+multiplies and sums in float32, so Q values keep float32's resolution. The gradients are
+float32 except the hidden layer's activations' and weight's (bfloat16 matmuls, as
+autograd's were; Adam reads the weight's as it is). Every sum runs in an order fixed by
+the slot's own data, so a slot's numbers do not depend on the other slots
+(``tests/test_fused.py``).
 """
 
 from __future__ import annotations
