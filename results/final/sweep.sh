@@ -7,7 +7,7 @@
 # two at a time on this 2-core machine; CPO one run per process).
 set -u
 cd "$(dirname "$0")/../.."
-PIN=ea845d3a21f4e1423efdd0dae8cc5fe108a9c40d
+PIN=66247b07764e7cd8ca456e21d282706d30a47820
 PY=${PYTHON:-.venv/bin/python}
 COMMON=(--pin "$PIN" --out results/final --dtype bfloat16 --workers 2 --no-progress)
 # Table I: the nine variants, 30 seeds, 50 episodes each
