@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from safefilter.cache import build_library, fingerprint, open_library
+from safefilter.errors import CompilerNotFoundError
 
 if TYPE_CHECKING:
     from .stacked import _Net
@@ -83,7 +84,14 @@ def library() -> ctypes.CDLL:
     body = resources.files("rl").joinpath("csrc/stacked.c").read_text()
     fp = fingerprint("rl-stacked/1", {}, body)
     source = f'{body}\nconst char *stacked_fingerprint(void) {{ return "{fp}"; }}\n'
-    path, _ = build_library(source, flags=CFLAGS)
+    try:
+        path, _ = build_library(source, flags=CFLAGS)
+    except CompilerNotFoundError as exc:
+        raise CompilerNotFoundError(
+            "a bfloat16 population runs its kernels in C (rl/csrc/stacked.c) and no C "
+            "compiler was found (looked for $CC, cc, gcc and clang on PATH): install one "
+            "(e.g. `apt-get install gcc`) or set CC, or train in float32 (--dtype float32)."
+        ) from exc
     lib = open_library(path, "stacked_fingerprint", fp)
     for name, args in _SIGNATURES.items():
         fn = getattr(lib, name)

@@ -118,6 +118,8 @@ class StackedTD3:
             raise ValueError("StackedTD3 needs one generator per agent, and some agents.")
         self.agents, self.generators = list(agents), list(generators)
         self.cfg, self.low = agents[0].cfg, dtype == "bfloat16"
+        if self.low:
+            fused.library()  # built (or found) now: no compiler stops a run before it starts
         self.slots = max(2, len(agents))  # a single slot would take another matmul kernel
         self.nets: dict[str, _Net] = {}
         for name, heads in _modules(agents[0]).items():

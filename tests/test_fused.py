@@ -184,6 +184,23 @@ def test_fused_adam_is_torchs_adam_on_the_listed_slots_and_moves_their_targets()
     assert torch.equal(target.low[2], target.params[2][2].to(torch.bfloat16))
 
 
+def test_no_compiler_stops_a_bfloat16_population_before_it_starts(monkeypatch):
+    from safefilter.errors import CompilerNotFoundError
+
+    def no_compiler(*args, **kwargs):
+        raise CompilerNotFoundError("no C compiler found")
+
+    fused.library.cache_clear()
+    monkeypatch.setattr(fused, "build_library", no_compiler)
+    try:
+        agents = [TD3(6, 2, replace(TD3Config(), hidden=16), action_scale=0.005)]
+        with pytest.raises(CompilerNotFoundError, match="--dtype float32"):
+            StackedTD3(agents, [torch.Generator()], "bfloat16")
+        StackedTD3(agents, [torch.Generator()], "float32")  # float32 needs none
+    finally:
+        fused.library.cache_clear()  # the next caller builds (finds) the real one
+
+
 def test_a_bfloat16_population_learns_what_float32_learns():
     """The whole bfloat16 update (C kernels, C Adam, bfloat16 copies, targets, the delayed
     actor step) moves the weights as the float32 one does, to bfloat16's accuracy."""
