@@ -5,8 +5,9 @@ holds each network's parameters as tensors ``(slots, heads, *shape)``, weights a
 ``(in, out)`` so that the forward and backward matmuls need no transposed copy; the
 members' own modules become views of those rows, so acting, parameter noise and
 checkpoints go through the member's TD3 as in a single run. One :meth:`StackedTD3.update`
-does the TD3 step of every member that has a batch, with ``torch.baddbmm`` per layer and
-one fused Adam call (the members' own step counts, the members' own moments).
+does the TD3 step of every member that has a batch: batched matmuls per layer and one
+Adam call per network (the members' own step counts, the members' own moments), the
+targets of the members due moved with it.
 
 Members never share data, and what a member computes does not depend on the others: every
 op is either elementwise or a per-slot matmul, and a matmul over ``s >= 2`` slots gives
