@@ -43,38 +43,22 @@ CFLAGS = (
     "-shared", "-fPIC", "-std=c99",
 )  # fmt: skip
 """-march=native: the vector width of the machine the library is built (and cached) on;
--fno-math-errno lets sqrtf vectorise (it changes no result: it is never given < 0)."""
+-ffp-contract=fast: fused multiply-adds (the numbers are this build's on this machine, as
+the matmuls' are oneDNN's for this CPU); -fno-math-errno lets sqrtf vectorise (it changes
+no result: it is never given < 0)."""
 
 _P = ctypes.c_void_p
 _I = ctypes.c_int
 _F = ctypes.c_float
+# adam_rows: n, slots, step sizes, bias corrections, lerp flags, row length; p, g32, g16,
+# m, v; beta1, beta2, eps, 1 - beta1, 1 - beta2; p16, target, target16; tau
+_ADAM = [_I, _P, _P, _P, _P, ctypes.c_int64, *[_P] * 5, *[_F] * 5, *[_P] * 3, _F]
 _SIGNATURES = {
     "l1_forward": [_I, _I, _I, _I, _P, _P, _P, _P],
     "l1_backward": [_I, _I, _I, _I, _P, _P, _P, _P, _P, _P, _P],
     "out_forward": [_I, _I, _I, _I, _P, _P, _P, _P, _P],
     "out_backward": [_I, _I, _I, _I, _P, _P, _P, _P, _P, _P, _P],
-    "adam_rows": [
-        _I,
-        _P,
-        _P,
-        _P,
-        _P,
-        ctypes.c_int64,
-        _P,
-        _P,
-        _P,
-        _P,
-        _P,
-        _F,
-        _F,
-        _F,
-        _F,
-        _F,
-        _P,
-        _P,
-        _P,
-        _F,
-    ],
+    "adam_rows": _ADAM,
 }
 
 

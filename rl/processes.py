@@ -59,9 +59,9 @@ def keep_freed_memory() -> bool:
 
     A stacked update allocates and frees activations of a few MB each, many times per
     step; by default glibc serves those from fresh ``mmap`` pages and unmaps them on
-    free, so every update page-faults each page in again (about 1,900 faults per update
-    of a population of 8, 20% of its time: ``benchmarks/train_speed.py``). It changes no
-    number, only where memory comes from; the process keeps its peak memory.
+    free, so every update page-faults each page in again (measured: about 1,900 faults
+    per update of a bfloat16 population of 8, 20% of its time). It changes no number,
+    only where memory comes from; the process keeps its peak memory.
     """
     if not sys.platform.startswith("linux"):
         return False
