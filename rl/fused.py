@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import hashlib
+import platform
 from importlib import resources
 from typing import TYPE_CHECKING, Any
 
@@ -62,11 +64,24 @@ _SIGNATURES = {
 }
 
 
+def _cpu() -> str:
+    """What -march=native builds for: the CPU's model and feature flags (Linux), so that a
+    compile cache shared between machines (a cluster's home directory) keeps one library
+    per kind of CPU instead of loading one built for another."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            lines = [ln for ln in f if ln.startswith(("model name", "flags"))][:2]
+    except OSError:
+        lines = []
+    ident = "".join(lines) or f"{platform.machine()} {platform.processor()}"
+    return hashlib.sha256(ident.encode()).hexdigest()[:16]
+
+
 @functools.cache
 def library() -> ctypes.CDLL:
-    """The compiled kernels (built once per machine into the compile cache)."""
+    """The compiled kernels (built once per kind of CPU into the compile cache)."""
     body = resources.files("rl").joinpath("csrc/stacked.c").read_text()
-    fp = fingerprint("rl-stacked/1", {}, body)
+    fp = fingerprint("rl-stacked/1", {"cpu": _cpu()}, body)
     source = f'{body}\nconst char *stacked_fingerprint(void) {{ return "{fp}"; }}\n'
     try:
         path, _ = build_library(source, flags=CFLAGS)

@@ -201,6 +201,21 @@ def test_no_compiler_stops_a_bfloat16_population_before_it_starts(monkeypatch):
         fused.library.cache_clear()  # the next caller builds (finds) the real one
 
 
+def test_each_kind_of_cpu_gets_its_own_library(monkeypatch, tmp_path):
+    """-march=native: a cache shared by machines (a cluster's home) must not hand one
+    CPU's build to another."""
+    monkeypatch.setenv("SAFEFILTER_CACHE", str(tmp_path))
+    fused.library.cache_clear()
+    try:
+        here = fused.library()._name
+        monkeypatch.setattr(fused, "_cpu", lambda: "another-cpu")
+        fused.library.cache_clear()
+        there = fused.library()._name
+        assert here != there and {p.suffix for p in tmp_path.iterdir()} >= {".so"}
+    finally:
+        fused.library.cache_clear()
+
+
 def test_a_bfloat16_population_learns_what_float32_learns():
     """The whole bfloat16 update (C kernels, C Adam, bfloat16 copies, targets, the delayed
     actor step) moves the weights as the float32 one does, to bfloat16's accuracy."""
