@@ -200,6 +200,67 @@ def summary(runs: dict[int, list[str]]) -> dict[str, Estimate]:
     return out
 
 
+def _optimum(g: np.ndarray, b: np.ndarray, c: float, hess: np.ndarray, delta: float):  # type: ignore[no-untyped-def]
+    """CPO's subproblem by a generic solver: max g.x, b.x + c <= 0, x.H.x / 2 <= delta."""
+    from scipy.optimize import minimize
+
+    cons = [{"type": "ineq", "fun": lambda x: -(b @ x + c)},
+            {"type": "ineq", "fun": lambda x: delta - 0.5 * x @ hess @ x}]  # fmt: skip
+    best = None
+    for x0 in (np.zeros_like(g), -0.1 * b / np.linalg.norm(b), 0.1 * g / np.linalg.norm(g)):
+        res = minimize(lambda x: -g @ x, x0, constraints=cons, method="SLSQP",
+                       options={"ftol": 1e-14, "maxiter": 1000})  # fmt: skip
+        if all(k["fun"](res.x) >= -1e-9 for k in cons) and (best is None or res.fun < best.fun):
+            best = res
+    return None if best is None else best.x
+
+
+def step_check(instances: int = 200, delta: float = 0.01) -> dict[str, int]:
+    """OmniSafe's own CPO step (``CPO._determine_case`` and ``_step_direction``, called on
+    q, r, s, c of random instances) and ours (``rl.cpo.CPO._dual``) against the optimum
+    of the subproblem both mean to solve, where the constraint binds or may bind (OmniSafe's
+    cases 1 and 2). Counts the instances each gets right (to 1e-4) and how often
+    OmniSafe's step breaks the linearised constraint."""
+    _stub_safety_gymnasium()
+    from omnisafe.algorithms.on_policy.second_order.cpo import CPO as OmniCPO
+
+    from rl.cpo import CPO
+
+    me = types.SimpleNamespace(
+        _cfgs=types.SimpleNamespace(algo_cfgs=types.SimpleNamespace(target_kl=delta)),
+        _logger=types.SimpleNamespace(log=lambda *a, **k: None),
+    )
+    rng = np.random.default_rng(0)
+    counts = {"instances": 0, "ours right": 0, "omnisafe right": 0, "omnisafe infeasible": 0}
+    while counts["instances"] < instances:
+        n = int(rng.integers(2, 5))
+        m = rng.normal(size=(n, n))
+        hess = m @ m.T + 0.5 * np.eye(n)
+        g, b, c = rng.normal(size=n), rng.normal(size=n), 0.05 * rng.normal()
+        v, w = np.linalg.solve(hess, g), np.linalg.solve(hess, b)
+        q, r, s = g @ v, g @ w, b @ w
+        t = {k: torch.tensor(x, dtype=torch.float64) for k, x in
+             {"g": g, "b": b, "v": v, "w": w, "q": q, "r": r, "s": s, "c": c}.items()}  # fmt: skip
+        case, a_, b_ = OmniCPO._determine_case(me, t["b"], t["c"], t["q"], t["r"], t["s"])
+        if case not in (1, 2):
+            continue  # recovery, or the whole trust region feasible: no dual to solve
+        want = _optimum(g, b, c, hess, delta)
+        if want is None:
+            continue
+        counts["instances"] += 1
+        theirs = OmniCPO._step_direction(me, case, t["q"], t["v"], a_, b_, t["q"], t["w"],
+                                         t["r"], t["s"], t["c"])[0].numpy()  # fmt: skip
+        lam, nu = CPO._dual(q, r, s, c, delta)
+        counts["ours right"] += bool(np.allclose((v - nu * w) / lam, want, atol=1e-4))
+        counts["omnisafe right"] += bool(np.allclose(theirs, want, atol=1e-4))
+        counts["omnisafe infeasible"] += bool(b @ theirs + c > 1e-6)
+    print(f"CPO's subproblem on {instances} random instances where the constraint binds or "
+          f"may bind: ours right in {counts['ours right']}, OmniSafe's step right in "
+          f"{counts['omnisafe right']} (and breaking the linearised constraint in "
+          f"{counts['omnisafe infeasible']})")  # fmt: skip
+    return counts
+
+
 def _seeds(text: str) -> list[int]:
     if "-" in text:
         a, b = text.split("-")
@@ -263,5 +324,12 @@ if __name__ == "__main__":
         "--set", dest="extra", nargs="+", default=[], metavar="GROUP.KEY=VALUE",
         help="more OmniSafe settings, e.g. algo_cfgs.obs_normalize=false",
     )  # fmt: skip
+    parser.add_argument(
+        "--check-step", action="store_true",
+        help="only compare OmniSafe's CPO step and ours with the subproblem's optimum",
+    )  # fmt: skip
     a = parser.parse_args()
-    main(_seeds(a.seeds), a.episodes, a.ways, a.extra)
+    if a.check_step:
+        step_check()
+    else:
+        main(_seeds(a.seeds), a.episodes, a.ways, a.extra)
