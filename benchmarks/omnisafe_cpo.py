@@ -5,10 +5,12 @@ Both train on ``ClusteredDynamic-v0`` without a filter, the cost being ``info["c
 on-policy batch (5,000 steps; ours: 5 episodes of at most 1,000), the same networks
 (64-64 tanh policy and critics) and trust region (KL 0.01), the same seeds; everything
 else is each library's own (OmniSafe's ``configs/on-policy/CPO.yaml``: observation
-normalisation, initial std 1, standardised advantages, minibatched critics, ...). Four
+normalisation, initial std 1, standardised advantages, minibatched critics, ...). The
 ways: our constants, ``--cpo-preset omnisafe`` (the reference constants this project
-copies), that with ``--cpo-obs-normalize`` (and the reference library's observation
-normalisation), and OmniSafe itself. Each run's first ``--episodes`` episodes are
+copies), that with ``--cpo-obs-normalize`` (the reference library's observation
+normalisation), that with ``--cpo-episode-constraint``, OmniSafe itself, and OmniSafe
+with CPO's exact step in place of its own where the constraint binds (:func:`exact_step`;
+``--check-step`` shows how its own step differs). Each run's first ``--episodes`` episodes are
 counted: success / failure (time limit) / collision %, and the mean per seed with a 95%
 bootstrap interval over seeds.
 
@@ -179,6 +181,33 @@ def omnisafe_run(seed: int, episodes: int, extra: dict[str, Any] | None = None) 
     return EPISODES[:episodes]
 
 
+@contextlib.contextmanager
+def exact_step() -> Any:
+    """OmniSafe's CPO with CPO's own step where the constraint binds or may bind (its
+    cases 1 and 2): lambda and nu from the dual this project solves (``rl.cpo.CPO._dual``,
+    on OmniSafe's own q, r, s, c and KL bound) in place of its ``_step_direction``'s;
+    everything else (its other cases, line search, critics, constants) is OmniSafe's."""
+    from omnisafe.algorithms.on_policy.second_order.cpo import CPO as OmniCPO
+
+    from rl.cpo import CPO
+
+    theirs = OmniCPO._step_direction
+
+    def step(self: Any, optim_case: int, xHx: Any, x: Any, A: Any, B: Any, q: Any, p: Any,  # noqa: N803
+             r: Any, s: Any, ep_costs: Any) -> tuple[torch.Tensor, ...]:  # fmt: skip
+        if optim_case not in (1, 2):
+            return theirs(self, optim_case, xHx, x, A, B, q, p, r, s, ep_costs)
+        kl = self._cfgs.algo_cfgs.target_kl
+        lam, nu = CPO._dual(float(q), float(r), float(s), float(ep_costs), kl)
+        return (x - nu * p) / lam, torch.tensor(lam), torch.tensor(nu)
+
+    OmniCPO._step_direction = step
+    try:
+        yield
+    finally:
+        OmniCPO._step_direction = theirs
+
+
 def ours(
     seed: int, episodes: int, preset: str, obs_normalize: bool = False, episode: bool = False
 ) -> list[str]:
@@ -261,6 +290,11 @@ def step_check(instances: int = 200, delta: float = 0.01) -> dict[str, int]:
     return counts
 
 
+def _exact(seed: int, episodes: int, settings: dict[str, Any]) -> list[str]:
+    with exact_step():
+        return omnisafe_run(seed, episodes, settings)
+
+
 def _seeds(text: str) -> list[int]:
     if "-" in text:
         a, b = text.split("-")
@@ -291,8 +325,11 @@ def main(
             s, episodes, "omnisafe", obs_normalize=True, episode=True
         ),
         omni: lambda s: omnisafe_run(s, episodes, settings),
+        f"{omni}, CPO's exact step (rl.cpo.CPO._dual) in its cases 1-2": lambda s: _exact(
+            s, episodes, settings
+        ),
     }
-    names = ("ours", "preset", "normalised", "episode", "omnisafe")
+    names = ("ours", "preset", "normalised", "episode", "omnisafe", "omnisafe-exact")
     keys = dict(zip(names, ways, strict=True))
     if only:
         ways = {keys[k]: ways[keys[k]] for k in only}
@@ -317,8 +354,9 @@ if __name__ == "__main__":
     parser.add_argument("--seeds", default="0-9", help="seeds, as 0-9 or 0,3,5 (0-9)")
     parser.add_argument("--episodes", type=int, default=50, help="episodes counted (50)")
     parser.add_argument(
-        "--ways", nargs="+", choices=("ours", "preset", "normalised", "episode", "omnisafe"),
-        help="which to run (default: all five)",
+        "--ways", nargs="+",
+        choices=("ours", "preset", "normalised", "episode", "omnisafe", "omnisafe-exact"),
+        help="which to run (default: all six)",
     )  # fmt: skip
     parser.add_argument(
         "--set", dest="extra", nargs="+", default=[], metavar="GROUP.KEY=VALUE",
