@@ -200,8 +200,9 @@ class StackedTD3:
         q = self._critic(critic.weights(), b.obs, b.act)  # (slots, 2, B, 1)
         per_member = (q - target.unsqueeze(1)).square().mean(dim=(2, 3)).sum(dim=1)
         (per_member * _mask(learn, s)).sum().backward()
-        # the targets of the due members move after their critic's and actor's steps
-        # (target <- (1 - tau) target + tau online); nothing in between reads them
+        # each target of the due members moves (target <- (1 - tau) target + tau online)
+        # right after its own network's step; TD3 moves both after the actor's step, and
+        # nothing in between reads the critic's target, so the numbers are the same
         self._adam("critic", learn, cfg.critic_lr, due)
         if due:  # the actor's step, through the stepped critic (no gradient to it)
             act = torch.tanh(mlp_forward(self.nets["actor"].weights(), b.obs))
