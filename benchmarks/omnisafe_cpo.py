@@ -229,21 +229,6 @@ def summary(runs: dict[int, list[str]]) -> dict[str, Estimate]:
     return out
 
 
-def _optimum(g: np.ndarray, b: np.ndarray, c: float, hess: np.ndarray, delta: float):  # type: ignore[no-untyped-def]
-    """CPO's subproblem by a generic solver: max g.x, b.x + c <= 0, x.H.x / 2 <= delta."""
-    from scipy.optimize import minimize
-
-    cons = [{"type": "ineq", "fun": lambda x: -(b @ x + c)},
-            {"type": "ineq", "fun": lambda x: delta - 0.5 * x @ hess @ x}]  # fmt: skip
-    best = None
-    for x0 in (np.zeros_like(g), -0.1 * b / np.linalg.norm(b), 0.1 * g / np.linalg.norm(g)):
-        res = minimize(lambda x: -g @ x, x0, constraints=cons, method="SLSQP",
-                       options={"ftol": 1e-14, "maxiter": 1000})  # fmt: skip
-        if all(k["fun"](res.x) >= -1e-9 for k in cons) and (best is None or res.fun < best.fun):
-            best = res
-    return None if best is None else best.x
-
-
 def step_check(instances: int = 200, delta: float = 0.01) -> dict[str, int]:
     """OmniSafe's own CPO step (``CPO._determine_case`` and ``_step_direction``, called on
     q, r, s, c of random instances) and ours (``rl.cpo.CPO._dual``) against the optimum
@@ -253,7 +238,7 @@ def step_check(instances: int = 200, delta: float = 0.01) -> dict[str, int]:
     _stub_safety_gymnasium()
     from omnisafe.algorithms.on_policy.second_order.cpo import CPO as OmniCPO
 
-    from rl.cpo import CPO
+    from rl.cpo import CPO, random_subproblem, subproblem_optimum
 
     me = types.SimpleNamespace(
         _cfgs=types.SimpleNamespace(algo_cfgs=types.SimpleNamespace(target_kl=delta)),
@@ -262,18 +247,15 @@ def step_check(instances: int = 200, delta: float = 0.01) -> dict[str, int]:
     rng = np.random.default_rng(0)
     counts = {"instances": 0, "ours right": 0, "omnisafe right": 0, "omnisafe infeasible": 0}
     while counts["instances"] < instances:
-        n = int(rng.integers(2, 5))
-        m = rng.normal(size=(n, n))
-        hess = m @ m.T + 0.5 * np.eye(n)
-        g, b, c = rng.normal(size=n), rng.normal(size=n), 0.05 * rng.normal()
-        v, w = np.linalg.solve(hess, g), np.linalg.solve(hess, b)
-        q, r, s = g @ v, g @ w, b @ w
+        p = random_subproblem(rng)
+        g, b, c, hess, v, w = (p[k] for k in ("g", "b", "c", "hess", "v", "w"))
+        q, r, s = p["q"], p["r"], p["s"]
         t = {k: torch.tensor(x, dtype=torch.float64) for k, x in
              {"g": g, "b": b, "v": v, "w": w, "q": q, "r": r, "s": s, "c": c}.items()}  # fmt: skip
         case, a_, b_ = OmniCPO._determine_case(me, t["b"], t["c"], t["q"], t["r"], t["s"])
         if case not in (1, 2):
             continue  # recovery, or the whole trust region feasible: no dual to solve
-        want = _optimum(g, b, c, hess, delta)
+        want = subproblem_optimum(g, b, c, hess, delta)
         if want is None:
             continue
         counts["instances"] += 1

@@ -340,6 +340,40 @@ class CPO:
         return float(lam), nu_of(lam)
 
 
+def subproblem_optimum(
+    g: np.ndarray, b: np.ndarray, c: float, hess: np.ndarray, delta: float
+) -> np.ndarray | None:
+    """CPO's subproblem by a generic solver, as a reference for the dual's step: max g.x
+    subject to b.x + c <= 0 and x.H.x / 2 <= delta (SLSQP from three starts, the best
+    feasible end); None if no start ends feasible."""
+    from scipy.optimize import minimize
+
+    cons: list[dict[str, Any]] = [
+        {"type": "ineq", "fun": lambda x: -(b @ x + c)},
+        {"type": "ineq", "fun": lambda x: delta - 0.5 * x @ hess @ x},
+    ]
+    best = None
+    for x0 in (np.zeros_like(g), -0.1 * b / np.linalg.norm(b), 0.1 * g / np.linalg.norm(g)):
+        res = minimize(lambda x: -g @ x, x0, constraints=cons, method="SLSQP",
+                       options={"ftol": 1e-14, "maxiter": 1000})  # fmt: skip
+        if all(k["fun"](res.x) >= -1e-9 for k in cons) and (best is None or res.fun < best.fun):
+            best = res
+    return None if best is None else best.x
+
+
+def random_subproblem(rng: np.random.Generator) -> dict[str, Any]:
+    """A random instance of CPO's subproblem in 2 to 4 dimensions (g, b, c, a curvature H
+    and what the step is made of: v = H^-1 g, w = H^-1 b, q, r, s), for checking a step
+    against :func:`subproblem_optimum`."""
+    n = int(rng.integers(2, 5))
+    m = rng.normal(size=(n, n))
+    hess = m @ m.T + 0.5 * np.eye(n)
+    g, b, c = rng.normal(size=n), rng.normal(size=n), 0.05 * float(rng.normal())
+    v, w = np.linalg.solve(hess, g), np.linalg.solve(hess, b)
+    return {"g": g, "b": b, "c": c, "hess": hess, "v": v, "w": w,
+            "q": float(g @ v), "r": float(g @ w), "s": float(b @ w)}  # fmt: skip
+
+
 def collect(
     agent: CPO,
     reset: Callable[[], np.ndarray],

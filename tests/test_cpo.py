@@ -4,7 +4,16 @@ import numpy as np
 import pytest
 import torch
 
-from rl.cpo import CPO, CPOConfig, collect, conjugate_gradient, discounted, gae
+from rl.cpo import (
+    CPO,
+    CPOConfig,
+    collect,
+    conjugate_gradient,
+    discounted,
+    gae,
+    random_subproblem,
+    subproblem_optimum,
+)
 
 
 def bandit(generator_seed: int = 0):
@@ -59,22 +68,6 @@ def test_recovery_step_from_an_infeasible_start():
     assert info["step"] > 0 and info["surr_cost_change"] < 0  # the cost surrogate went down
 
 
-def _subproblem_optimum(g, b, c, hess, delta):
-    """max g.x subject to b.x + c <= 0 and x.H.x / 2 <= delta, by SLSQP from three starts."""
-    from scipy.optimize import minimize
-
-    cons = [{"type": "ineq", "fun": lambda x: -(b @ x + c)},
-            {"type": "ineq", "fun": lambda x: delta - 0.5 * x @ hess @ x}]  # fmt: skip
-    best = None
-    for x0 in (np.zeros_like(g), -0.1 * b / np.linalg.norm(b), 0.1 * g / np.linalg.norm(g)):
-        res = minimize(lambda x: -g @ x, x0, constraints=cons, method="SLSQP",
-                       options={"ftol": 1e-14, "maxiter": 1000})  # fmt: skip
-        feasible = all(con["fun"](res.x) >= -1e-9 for con in cons)
-        if feasible and (best is None or res.fun < best.fun):
-            best = res
-    return None if best is None else best.x
-
-
 def test_the_dual_step_solves_cpos_subproblem():
     """Where the linearised constraint binds or may bind (the cases a trust-region step
     has to get right), (v - nu w) / lam with CPO._dual's (lam, nu) is the subproblem's
@@ -82,17 +75,14 @@ def test_the_dual_step_solves_cpos_subproblem():
     rng = np.random.default_rng(0)
     delta, checked = 0.01, 0
     for _ in range(150):
-        n = int(rng.integers(2, 5))
-        m = rng.normal(size=(n, n))
-        hess = m @ m.T + 0.5 * np.eye(n)
-        g, b, c = rng.normal(size=n), rng.normal(size=n), 0.05 * rng.normal()
-        v, w = np.linalg.solve(hess, g), np.linalg.solve(hess, b)
-        q, r, s = g @ v, g @ w, b @ w
+        p = random_subproblem(rng)
+        g, b, c, hess, v, w = (p[k] for k in ("g", "b", "c", "hess", "v", "w"))
+        q, r, s = p["q"], p["r"], p["s"]
         if (c > 0 and c * c / s > 2 * delta) or (c < 0 and 2 * delta - c * c / s < 0):
             continue  # recovery, or the whole trust region feasible: no dual to solve
         lam, nu = CPO._dual(q, r, s, c, delta)
         step = (v - nu * w) / lam
-        want = _subproblem_optimum(g, b, c, hess, delta)
+        want = subproblem_optimum(g, b, c, hess, delta)
         if want is None:
             continue  # the generic solver found no feasible point: nothing to compare
         assert np.allclose(step, want, atol=1e-6), (q, r, s, c)
