@@ -30,7 +30,7 @@ import numpy as np
 from .config import CPOSettings, StopRule, threshold_episode
 from .records import RecordsError, read_records
 from .runner import ABLATION_TAGS
-from .variants import BASELINES, VARIANTS
+from .variants import BASELINES, CPO_MAIN, VARIANTS
 
 PAPER_TABLE1 = {  # success %, failure %, collision %, reward
     "RL": (2.0, 66.3, 31.7, -118.6),
@@ -141,8 +141,9 @@ def load_runs(
 
 
 def _order(names: list[str]) -> list[str]:
-    known = [n for n in (*VARIANTS, *BASELINES) if n in names]
-    extra = sorted(n for n in names if n not in VARIANTS and n not in BASELINES)
+    rows = [CPO_MAIN if n == "CPO" else n for n in (*VARIANTS, *BASELINES)] + ["CPO"]
+    known = [n for n in rows if n in names]
+    extra = sorted(n for n in names if n not in rows)
     return known + extra
 
 
@@ -353,7 +354,7 @@ TABLE3_PANELS = (
         "filters behind TD3",
         ("SSA+RL", "Probabilistic Shields+RL", "CBF+RL", "CBF+Safety Index phi+RL"),
     ),
-    ("CPO", ("SSA+RL", "CPO")),
+    ("CPO", ("SSA+RL", CPO_MAIN, "CPO")),
 )
 
 

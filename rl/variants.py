@@ -93,6 +93,10 @@ BASELINES: dict[str, Variant] = {
 """Table III's baselines: three filters behind the same TD3 loop, and CPO (no filter; the
 collision is its cost)."""
 
+CPO_MAIN = "CPO (omnisafe)"
+"""Table III's main CPO row: CPO with the reference library's constants
+(``--cpo-preset omnisafe``); "CPO", with this project's, is its second."""
+
 ALL_VARIANTS: dict[str, Variant] = {**VARIANTS, **BASELINES}
 
 FILTERS = ("ssa", "adapted_ssa", "cbf", "linear_cbf", "shield")

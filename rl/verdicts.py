@@ -30,7 +30,7 @@ import numpy as np
 
 from .config import StopRule, threshold_episode
 from .stats import Paired, holm, paired, per_run
-from .variants import VARIANTS
+from .variants import CPO_MAIN, VARIANTS
 
 ALPHA = 0.05
 FIRST_UPDATE_STEPS = 1024
@@ -81,7 +81,13 @@ HYPOTHESES = (
         "SSA+RL is the safest of the safe RL methods",
         tuple(
             (b, "SSA+RL", "collision", -1)
-            for b in ("Probabilistic Shields+RL", "CBF+RL", "CBF+Safety Index phi+RL", "CPO")
+            for b in (
+                "Probabilistic Shields+RL",
+                "CBF+RL",
+                "CBF+Safety Index phi+RL",
+                CPO_MAIN,
+                "CPO",
+            )
         ),
     ),
 )

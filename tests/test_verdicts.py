@@ -93,4 +93,20 @@ def test_a_hypothesis_with_untested_comparisons_says_so():
         "SSA+RL": [(s, run_of(["failure"] * 10)) for s in range(10)],
     }
     judged = judge(runs, episodes=10)
-    assert verdict("H5", judged) == "supported (1 of its 4 comparisons have runs)"
+    assert verdict("H5", judged) == "supported (1 of its 5 comparisons have runs)"
+
+
+def test_h5_judges_ssa_against_both_cpo_rows_the_reference_constants_first():
+    from rl.tables import _order
+
+    safe = [(s, run_of(["failure"] * 10)) for s in range(10)]
+    crashing = [(s, run_of(["collision"] * (4 + s % 4) + ["failure"] * 6)) for s in range(10)]
+    runs = {"SSA+RL": safe, "CPO": crashing, "CPO (omnisafe)": crashing}
+    judged = judge(runs, episodes=10)
+    assert [(j.hypothesis, j.row_a) for j in judged] == [("H5", "CPO (omnisafe)"), ("H5", "CPO")]
+    assert all(j.outcome == "supports" for j in judged)
+    assert verdict("H5", judged) == "supported (2 of its 5 comparisons have runs)"
+    # Table III lists the reference library's constants as its main CPO row, ours second
+    assert _order(["CPO", "SSA+RL", "CPO (omnisafe)", "CBF+RL"]) == [
+        "SSA+RL", "CBF+RL", "CPO (omnisafe)", "CPO",
+    ]  # fmt: skip
