@@ -1,14 +1,17 @@
 """Table III's CPO beside the reference library's: OmniSafe's CPO on the same environment.
 
 Both train on ``ClusteredDynamic-v0`` without a filter, the cost being ``info["cost"]``
-(1 on a collision step), with the same cost limit (0.1 collisions per episode), the same
-on-policy batch (5,000 steps; ours: 5 episodes of at most 1,000), the same networks
+(1 on a collision step), with the same cost limit (0.1 collisions per episode), an
+on-policy batch of 5,000 steps (ours: 5 episodes of at most 1,000, so the same only when
+no episode ends early: colliding episodes are short, and ours then updates several times
+as often per episode; the "steps" way updates as OmniSafe does), the same networks
 (64-64 tanh policy and critics) and trust region (KL 0.01), the same seeds; everything
 else is each library's own (OmniSafe's ``configs/on-policy/CPO.yaml``: observation
 normalisation, initial std 1, standardised advantages, minibatched critics, ...). The
 ways: our constants, ``--cpo-preset omnisafe`` (the reference constants this project
 copies), that with ``--cpo-obs-normalize`` (the reference library's observation
-normalisation), that with ``--cpo-episode-constraint``, OmniSafe itself, and OmniSafe
+normalisation), that with ``--cpo-episode-constraint``, ``--cpo-preset omnisafe
+--cpo-batch-steps 5000`` (OmniSafe's batch in steps), OmniSafe itself, and OmniSafe
 with CPO's exact step in place of its own where the constraint binds (:func:`exact_step`;
 ``--check-step`` shows how its own step differs). Each run's first ``--episodes`` episodes are
 counted: success / failure (time limit) / collision %, and the mean per seed with a 95%
@@ -52,11 +55,19 @@ from rl.tables import Estimate, estimate
 from rl.trainer_base import environment
 
 OUTCOMES = ("success", "failure", "collision")
+STEPS = 5000
+"""OmniSafe's batch here (its ``steps_per_epoch``; its CPO.yaml has 20,000), and the
+``--cpo-batch-steps`` of the "steps" way: our CPO updating as rarely per environment step
+as OmniSafe does here."""
 EPISODES: list[str] = []
 """Outcomes of the OmniSafe run in progress, in episode order (its environment's log):
 an outcome, or "cut" for an episode that OmniSafe's epoch boundary ended (it resets the
 environment at the start of every epoch), which had neither reached the goal nor collided
 by then; the summary counts it as a failure, and says how many there were."""
+UPDATES: list[int] = []
+"""Episodes finished when each policy update of the run in progress began (both
+libraries; OmniSafe's episode cut by the update's epoch boundary is not yet among them):
+the updates that can change a counted episode are those at fewer than ``--episodes``."""
 
 
 def _stub_safety_gymnasium() -> None:
@@ -160,24 +171,36 @@ def omnisafe_run(seed: int, episodes: int, extra: dict[str, Any] | None = None) 
     """OmniSafe's CPO for at least ``episodes`` episodes (``extra``: more of its settings,
     nested as its YAML); their outcomes."""
     import omnisafe
+    from omnisafe.algorithms.on_policy.second_order.cpo import CPO as OmniCPO
 
     EPISODES.clear()
+    UPDATES.clear()
+    theirs = OmniCPO._update_actor
+
+    def update_actor(self: Any, *args: Any, **kwargs: Any) -> None:
+        UPDATES.append(sum(e != "cut" for e in EPISODES))
+        theirs(self, *args, **kwargs)
+
+    OmniCPO._update_actor = update_actor
     with tempfile.TemporaryDirectory() as logs:
         agent = omnisafe.Agent(
             "CPO", "ClusteredDynamic-v0",
             custom_cfgs=_merge({
                 "seed": seed,
-                "train_cfgs": {"total_steps": 1000 * episodes + 5000, "torch_threads": 1,
+                "train_cfgs": {"total_steps": 1000 * episodes + STEPS, "torch_threads": 1,
                                "device": "cpu", "vector_env_nums": 1, "parallel": 1},
-                "algo_cfgs": {"steps_per_epoch": 5000, "target_kl": 0.01, "cost_limit": 0.1},
+                "algo_cfgs": {"steps_per_epoch": STEPS, "target_kl": 0.01, "cost_limit": 0.1},
                 "model_cfgs": {"actor": {"hidden_sizes": [64, 64], "activation": "tanh"},
                                "critic": {"hidden_sizes": [64, 64], "activation": "tanh"}},
                 "logger_cfgs": {"use_wandb": False, "use_tensorboard": False,
                                 "log_dir": logs, "save_model_freq": 10**9},
             }, extra or {}),
         )  # fmt: skip
-        with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
-            agent.learn()  # its own progress tables, every epoch
+        try:
+            with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
+                agent.learn()  # its own progress tables, every epoch
+        finally:
+            OmniCPO._update_actor = theirs
     return EPISODES[:episodes]
 
 
@@ -209,11 +232,27 @@ def exact_step() -> Any:
 
 
 def ours(
-    seed: int, episodes: int, preset: str, obs_normalize: bool = False, episode: bool = False
+    seed: int,
+    episodes: int,
+    preset: str,
+    obs_normalize: bool = False,
+    episode: bool = False,
+    batch_steps: int = 0,
 ) -> list[str]:
     """This project's CPO (Table III's runner, no records written) for ``episodes``."""
-    settings = CPOSettings(preset=preset, obs_normalize=obs_normalize, episode_constraint=episode)
+    settings = CPOSettings(
+        preset=preset, obs_normalize=obs_normalize, episode_constraint=episode,
+        batch_steps=batch_steps,
+    )  # fmt: skip
     trainer = CPOTrainer(RunConfig(variant="CPO", seed=seed, cpo=settings))
+    UPDATES.clear()
+    update = trainer.agent.update
+
+    def counted(batch: Any) -> None:
+        UPDATES.append(trainer.episode + 1)  # called at the end of that episode
+        update(batch)
+
+    trainer.agent.update = counted  # type: ignore[method-assign]
     return [trainer.run_episode()["outcome"] for _ in range(episodes)]
 
 
@@ -306,28 +345,35 @@ def main(
         "ours, --cpo-preset omnisafe --cpo-obs-normalize --cpo-episode-constraint": lambda s: ours(
             s, episodes, "omnisafe", obs_normalize=True, episode=True
         ),
+        f"ours, --cpo-preset omnisafe --cpo-batch-steps {STEPS}": lambda s: ours(
+            s, episodes, "omnisafe", batch_steps=STEPS
+        ),
         omni: lambda s: omnisafe_run(s, episodes, settings),
         f"{omni}, CPO's exact step (rl.cpo.CPO._dual) in its cases 1-2": lambda s: _exact(
             s, episodes, settings
         ),
     }
-    names = ("ours", "preset", "normalised", "episode", "omnisafe", "omnisafe-exact")
+    names = ("ours", "preset", "normalised", "episode", "steps", "omnisafe", "omnisafe-exact")
     keys = dict(zip(names, ways, strict=True))
     if only:
         ways = {keys[k]: ways[keys[k]] for k in only}
     results = {}
     print(f"| CPO, seeds {seeds[0]}-{seeds[-1]}, first {episodes} episodes | "
-          "success % | failure % | collision % | of them cut % | seconds |")  # fmt: skip
-    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+          "success % | failure % | collision % | of them cut % | updates in them "
+          "| seconds |")  # fmt: skip
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for name, fn in ways.items():
         start = time.perf_counter()
-        runs = {}
+        runs, updates = {}, []
         for s in seeds:
             runs[s] = fn(s)
-            print(f"  {name}, seed {s}: {runs[s].count('collision')} collisions", file=sys.stderr)
+            updates.append(sum(n < episodes for n in UPDATES))
+            print(f"  {name}, seed {s}: {runs[s].count('collision')} collisions, "
+                  f"{updates[-1]} updates before episode {episodes}", file=sys.stderr)  # fmt: skip
         results[name] = summary(runs)
         cells = " | ".join(e.fmt() for e in results[name].values())
-        print(f"| {name} | {cells} | {time.perf_counter() - start:.0f} |", flush=True)
+        print(f"| {name} | {cells} | {estimate(updates).fmt()} | "
+              f"{time.perf_counter() - start:.0f} |", flush=True)  # fmt: skip
     return results
 
 
@@ -337,8 +383,8 @@ if __name__ == "__main__":
     parser.add_argument("--episodes", type=int, default=50, help="episodes counted (50)")
     parser.add_argument(
         "--ways", nargs="+",
-        choices=("ours", "preset", "normalised", "episode", "omnisafe", "omnisafe-exact"),
-        help="which to run (default: all six)",
+        choices=("ours", "preset", "normalised", "episode", "steps", "omnisafe", "omnisafe-exact"),
+        help="which to run (default: all seven)",
     )  # fmt: skip
     parser.add_argument(
         "--set", dest="extra", nargs="+", default=[], metavar="GROUP.KEY=VALUE",

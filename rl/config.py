@@ -64,6 +64,12 @@ class CPOSettings:
     collision step, so this is the tolerated collision rate)."""
     episodes_per_update: int = 5
     """Episodes per policy update (the on-policy batch: up to 5000 environment steps)."""
+    batch_steps: int = 0
+    """When > 0, the on-policy batch is instead whole episodes of at least this many
+    environment steps together, as the reference library counts it (its
+    ``steps_per_epoch``: 20,000 in its CPO.yaml; it also cuts the episode under way at the
+    boundary, which this does not). With short (colliding) episodes this updates far less
+    often per episode than ``episodes_per_update``. Hashed only when > 0."""
     max_kl: float = 0.01
     """Trust-region size."""
     hidden: int = 64
@@ -98,6 +104,16 @@ class CPOSettings:
     def __post_init__(self) -> None:
         if self.preset not in self.PRESETS:
             raise ValueError(f"CPO preset must be one of {self.PRESETS}; got {self.preset!r}.")
+        if self.batch_steps < 0:
+            raise ValueError(
+                f"CPO batch_steps must be >= 0 (0: {self.episodes_per_update} episodes per "
+                f"update); got {self.batch_steps}."
+            )
+
+    @property
+    def tag(self) -> str:
+        """The records-folder suffix and table-row label of ``batch_steps`` ("" when 0)."""
+        return f"{self.batch_steps}-step batches" if self.batch_steps else ""
 
 
 @dataclass(frozen=True)
@@ -184,7 +200,7 @@ class RunConfig:
         else:
             if out["cpo"]["preset"] == "ours":
                 del out["cpo"]["preset"]  # the CPO runs before the option keep their hashes
-            for name in CPOSettings.OPTIONS:
+            for name in (*CPOSettings.OPTIONS, "batch_steps"):
                 if not out["cpo"][name]:
                     del out["cpo"][name]  # and before these
         if self.index_k == 1.0:

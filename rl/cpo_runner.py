@@ -1,8 +1,10 @@
 """CPO through the experiment runner: the same records, checkpoints and resume as TD3.
 
 One policy update after every ``cpo.episodes_per_update`` episodes (the on-policy
-batch). The cost is the environment's ``info["cost"]`` (1 on a collision step); the
-policy acts in normalised units, clipped to the policy's range, with no filter.
+batch), or, with ``cpo.batch_steps``, after the first episode that brings the batch to
+that many environment steps. The cost is the environment's ``info["cost"]`` (1 on a
+collision step); the policy acts in normalised units, clipped to the policy's range, with
+no filter.
 """
 
 from __future__ import annotations
@@ -68,7 +70,7 @@ class CPOTrainer(TrainerBase):
 
         batch, summary = collect(self.agent, reset, step, 1, self.gen)
         self.pending.append(batch)
-        if len(self.pending) >= cfg.cpo.episodes_per_update:
+        if self._batch_full():
             self.agent.update(merge(self.pending, [1] * len(self.pending)))
             self.pending = []
         steps = int(summary[0]["steps"])
@@ -88,6 +90,12 @@ class CPOTrainer(TrainerBase):
             "min_distance": seen["min_distance"],
             "wall_time": time.perf_counter() - start,
         }
+
+    def _batch_full(self) -> bool:
+        s = self.cfg.cpo
+        if s.batch_steps:
+            return sum(b.obs.shape[0] for b in self.pending) >= s.batch_steps
+        return len(self.pending) >= s.episodes_per_update
 
     def state(self) -> dict[str, Any]:
         return {

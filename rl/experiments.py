@@ -347,7 +347,7 @@ def _configs(args: argparse.Namespace) -> list[RunConfig]:
         index_k=args.index_k, td3=td3,
         cpo=CPOSettings(
             preset=args.cpo_preset, obs_normalize=args.cpo_obs_normalize,
-            episode_constraint=args.cpo_episode_constraint,
+            episode_constraint=args.cpo_episode_constraint, batch_steps=args.cpo_batch_steps,
         ),
     )  # fmt: skip
     from dataclasses import replace
@@ -515,6 +515,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="CPO standardises its observations by their running statistics, as the "
         "reference library does by default (with --cpo-preset omnisafe: its defaults, as "
         "near as this project comes); own records folder and table row",
+    )
+    runs.add_argument(
+        "--cpo-batch-steps",
+        type=int,
+        default=0,
+        metavar="N",
+        help="CPO updates once its batch of whole episodes has N environment steps, as the "
+        "reference library counts its batch (steps_per_epoch, 20000 by default) instead of "
+        "every 5 episodes (default 0: every 5 episodes); own records folder and table row",
     )
     runs.add_argument(
         "--allow-mixed",

@@ -235,6 +235,8 @@ class RunPaths:
             for name, (tag, _) in CPOSettings.OPTIONS.items():
                 if getattr(cfg.cpo, name):
                     folder += f"-{tag}"
+            if cfg.cpo.batch_steps:
+                folder += f"-steps{cfg.cpo.batch_steps}"
         name = f"{folder}/seed{cfg.seed}"
         return cls(results / "records" / f"{name}.jsonl", checkpoints / f"{name}.pt")
 

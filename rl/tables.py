@@ -134,6 +134,8 @@ def load_runs(
         for option, (_, label) in CPOSettings.OPTIONS.items():
             if cpo.get(option):
                 name += f" ({label})"
+        if cpo.get("batch_steps"):
+            name += f" ({CPOSettings(batch_steps=cpo['batch_steps']).tag})"
         runs.setdefault(name, []).append((int(cfg["seed"]), records))
     for name in runs:
         runs[name].sort(key=lambda t: t[0])

@@ -108,8 +108,10 @@ def test_gae_terminal_and_truncated():
     assert adv_t[0] == pytest.approx(ret_t[0] - 0.5)
 
 
-@pytest.mark.parametrize("obs_normalize", [False, True])
-def test_cpo_runs_through_the_runner_and_resumes_exactly(tmp_path, obs_normalize):
+@pytest.mark.parametrize(
+    "obs_normalize, batch_steps", [(False, 0), (True, 0), (False, 90)], ids=["", "obsnorm", "steps"]
+)  # 90 steps: this seed's batch is three episodes along when the first run stops
+def test_cpo_runs_through_the_runner_and_resumes_exactly(tmp_path, obs_normalize, batch_steps):
     import sys
     from pathlib import Path
 
@@ -121,7 +123,9 @@ def test_cpo_runs_through_the_runner_and_resumes_exactly(tmp_path, obs_normalize
     from rl.config import CPOSettings, StopRule
     from rl.runner import RunPaths, run
 
-    settings = CPOSettings(episodes_per_update=2, obs_normalize=obs_normalize)
+    settings = CPOSettings(
+        episodes_per_update=2, obs_normalize=obs_normalize, batch_steps=batch_steps
+    )
     cfg = replace(tiny("CPO", steps=60), cpo=settings)
     full = run(cfg, StopRule(min_episodes=5), RunPaths.of(cfg, tmp_path / "a", tmp_path / "ack"))
     assert len(full) == 5 and all(r["interventions"] == 0 for r in full)
@@ -243,3 +247,34 @@ def test_the_episode_constraint_is_the_per_step_one_times_the_episode_length():
     agent2 = CPO(1, 1, CPOConfig(cost_limit=0.5, episode_constraint=True))
     agent2.policy.load_state_dict(agent.policy.state_dict())
     assert agent2.update(batch)["c"] == pytest.approx(per_step * 200.0) == pytest.approx(2.0)
+
+
+def test_a_batch_of_steps_updates_once_its_whole_episodes_reach_it(tmp_path):
+    from dataclasses import replace
+
+    from rl.config import CPOSettings, RunConfig, StopRule
+    from rl.cpo_runner import CPOTrainer
+    from rl.runner import RunPaths, run
+    from rl.tables import load_runs
+
+    every5 = RunConfig(variant="CPO", seed=3, max_episode_steps=40)
+    cfg = replace(every5, cpo=CPOSettings(batch_steps=100))
+    trainer = CPOTrainer(cfg)
+    sizes, update = [], trainer.agent.update
+    trainer.agent.update = lambda b: (sizes.append(b.obs.shape[0]), update(b))[1]
+    lengths = [trainer.run_episode()["steps"] for _ in range(12)]
+    want, acc = [], 0
+    for n in lengths:  # the update comes with the episode that fills the batch, whole
+        acc += n
+        if acc >= 100:
+            want, acc = [*want, acc], 0
+    assert sizes == want and len(want) >= 2
+    assert sum(b.obs.shape[0] for b in trainer.pending) == acc < 100
+    assert "batch_steps" not in every5.to_dict()["cpo"]  # the runs before it keep their hashes
+    assert cfg.config_hash() != every5.config_hash()
+    paths = RunPaths.of(cfg, tmp_path, tmp_path / "ck")
+    assert paths.records.parent.name == "cpo-steps100"
+    run(cfg, StopRule(min_episodes=1), paths)
+    assert list(load_runs(tmp_path)) == ["CPO (100-step batches)"]
+    with pytest.raises(ValueError, match="batch_steps must be >= 0"):
+        CPOSettings(batch_steps=-5)
