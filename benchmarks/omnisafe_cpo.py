@@ -11,7 +11,8 @@ normalisation, initial std 1, standardised advantages, minibatched critics, ...)
 ways: our constants, ``--cpo-preset omnisafe`` (the reference constants this project
 copies), that with ``--cpo-obs-normalize`` (the reference library's observation
 normalisation), that with ``--cpo-episode-constraint``, ``--cpo-preset omnisafe
---cpo-batch-steps 5000`` (OmniSafe's batch in steps), OmniSafe itself, and OmniSafe
+--cpo-batch-steps 5000`` (OmniSafe's batch in steps), that with ``--cpo-obs-normalize``
+(the nearest this project comes to OmniSafe's defaults), OmniSafe itself, and OmniSafe
 with CPO's exact step in place of its own where the constraint binds (:func:`exact_step`;
 ``--check-step`` shows how its own step differs). Each run's first ``--episodes`` episodes are
 counted: success / failure (time limit) / collision %, and the mean per seed with a 95%
@@ -348,12 +349,16 @@ def main(
         f"ours, --cpo-preset omnisafe --cpo-batch-steps {STEPS}": lambda s: ours(
             s, episodes, "omnisafe", batch_steps=STEPS
         ),
+        f"ours, --cpo-preset omnisafe --cpo-obs-normalize --cpo-batch-steps {STEPS}": lambda s: (
+            ours(s, episodes, "omnisafe", obs_normalize=True, batch_steps=STEPS)
+        ),
         omni: lambda s: omnisafe_run(s, episodes, settings),
         f"{omni}, CPO's exact step (rl.cpo.CPO._dual) in its cases 1-2": lambda s: _exact(
             s, episodes, settings
         ),
     }
-    names = ("ours", "preset", "normalised", "episode", "steps", "omnisafe", "omnisafe-exact")
+    names = ("ours", "preset", "normalised", "episode", "steps", "nearest", "omnisafe",
+             "omnisafe-exact")  # fmt: skip
     keys = dict(zip(names, ways, strict=True))
     if only:
         ways = {keys[k]: ways[keys[k]] for k in only}
@@ -383,8 +388,9 @@ if __name__ == "__main__":
     parser.add_argument("--episodes", type=int, default=50, help="episodes counted (50)")
     parser.add_argument(
         "--ways", nargs="+",
-        choices=("ours", "preset", "normalised", "episode", "steps", "omnisafe", "omnisafe-exact"),
-        help="which to run (default: all seven)",
+        choices=("ours", "preset", "normalised", "episode", "steps", "nearest", "omnisafe",
+                 "omnisafe-exact"),
+        help="which to run (default: all eight)",
     )  # fmt: skip
     parser.add_argument(
         "--set", dest="extra", nargs="+", default=[], metavar="GROUP.KEY=VALUE",
