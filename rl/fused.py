@@ -5,16 +5,17 @@ A stacked two-hidden-layer ReLU MLP (``S`` independent slots) is one
 :class:`torch.autograd.Function` (:func:`mlp`): the first layer (a few inputs, float32
 weights) and the output layer with the ReLU before it run in C (``csrc/stacked.c``),
 forward and backward, and only the hidden 256x256 layer is a torch matmul in bfloat16
-(AMX on CPUs that have it). What autograd did in separate passes over the ``(S, B, 256)``
-activations (a bias copy per layer, each ReLU, its mask in the backward, the cast of the
-last activation to float32, a slow matrix-vector product, an outer product, the bias
-gradients' sums) is done inside the C loops, and the second layer's ReLU output is never
+(oneDNN's: AMX or AVX-512 on CPUs that have them; :func:`bmm16` on CPUs without). What
+autograd did in separate passes over the ``(S, B, 256)`` activations (a bias copy per
+layer, each ReLU, its mask in the backward, the cast of the last activation to float32, a
+slow matrix-vector product, an outer product, the bias gradients' sums) is done inside the
+C loops, and the second layer's ReLU output is never
 stored. :func:`adam` is Adam and the target update in one C pass per parameter, which
 also writes the bfloat16 copy of the hidden weight that the next forward uses.
 
 Precision: the first layer's products and sums are float32 and its output is rounded
-once to bfloat16; the hidden layer is bfloat16 in, float32 accumulation (oneDNN),
-bfloat16 out, and its bias is added in float32 by the output layer's kernel, which
+once to bfloat16; the hidden layer is bfloat16 in, float32 accumulation (oneDNN, or
+:func:`bmm16`), bfloat16 out, and its bias is added in float32 by the output layer's kernel, which
 multiplies and sums in float32, so Q values keep float32's resolution. The gradients are
 float32 except the hidden layer's activations' and weight's (bfloat16 matmuls, as
 autograd's were; Adam reads the weight's as it is). Every sum runs in an order fixed by
@@ -78,6 +79,36 @@ def _cpu() -> str:
 
 
 @functools.cache
+def native_bf16() -> bool:
+    """Whether torch multiplies bfloat16 matrices with oneDNN on this CPU (x86 with AVX-512
+    or AMX, ARM with BF16; ``torch.ops.mkldnn._is_mkldnn_bf16_supported``). Where it does
+    not (x86 with AVX2 only), torch's own bfloat16 bmm is some 40x slower than float32's
+    (``benchmarks/stacked_mlp.py`` prints both), so :func:`bmm16` takes another way there.
+    Decided by the CPU's features, never by a timing, so that a machine always takes the
+    same way."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # no such op in this torch: read the flags
+        try:
+            with open("/proc/cpuinfo") as f:
+                flags = next((ln.split() for ln in f if ln.startswith("flags")), [])
+        except OSError:
+            return True
+        return bool({"avx512bw", "avx512_bf16", "amx_bf16"} & set(flags))
+
+
+def bmm16(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``torch.bmm`` of two bfloat16 stacks, bfloat16 out. oneDNN multiplies in float32
+    (a product of two bfloat16 numbers is exact in float32), sums in float32 and rounds the
+    result to bfloat16 (to nearest even); without it (:func:`native_bf16`) the same numbers
+    go through float32's matmul and are rounded alike: the same arithmetic but for the
+    order of the sums (as between any two matmul kernels), at float32's speed."""
+    if native_bf16():
+        return torch.bmm(a, b)
+    return torch.bmm(a.float(), b.float()).to(torch.bfloat16)
+
+
+@functools.cache
 def library() -> ctypes.CDLL:
     """The compiled kernels (built once per kind of CPU into the compile cache)."""
     body = resources.files("rl").joinpath("csrc/stacked.c").read_text()
@@ -120,7 +151,7 @@ class _MLP(torch.autograd.Function):
         x, w1, b1 = x.float().contiguous(), w1.contiguous(), b1.contiguous()
         h1 = torch.empty(s, batch, hidden, dtype=torch.bfloat16)
         lib.l1_forward(s, batch, inputs, hidden, _ptr(x), _ptr(w1), _ptr(b1), _ptr(h1))
-        z2 = torch.bmm(h1, w2_16)  # its bias is added in C, in float32
+        z2 = bmm16(h1, w2_16)  # its bias is added in C, in float32
         b2, w3t, b3 = b2.contiguous(), w3.transpose(1, 2).contiguous(), b3.contiguous()
         q = torch.empty(s, batch, outputs)
         lib.out_forward(s, batch, hidden, outputs, _ptr(z2), _ptr(b2), _ptr(w3t), _ptr(b3), _ptr(q))
@@ -143,7 +174,7 @@ class _MLP(torch.autograd.Function):
             s, batch, hidden, outputs, _ptr(z2), _ptr(b2), _ptr(w3t), _ptr(gq), _ptr(gz2),
             _ptr(gw3t), _ptr(gb2),
         )  # fmt: skip
-        gh1 = torch.bmm(gz2, w2_16.transpose(1, 2))
+        gh1 = bmm16(gz2, w2_16.transpose(1, 2))
         gw1 = torch.empty_like(w1) if params else None
         gb1 = torch.empty(s, 1, hidden) if params else None
         gx = torch.empty_like(x) if need_x else None
@@ -153,7 +184,7 @@ class _MLP(torch.autograd.Function):
         )  # fmt: skip
         if not params:
             return gx, None, None, None, None, None, None
-        gw2 = torch.bmm(h1.transpose(1, 2), gz2)  # bfloat16: Adam reads it as it is
+        gw2 = bmm16(h1.transpose(1, 2), gz2)  # bfloat16: Adam reads it as it is
         gb3 = gq.sum(dim=1, keepdim=True)
         assert gw3t is not None
         return gx, gw1, gb1, gw2, gb2, gw3t.transpose(1, 2), gb3

@@ -19,7 +19,7 @@ population run is its own computation, and its records say ``"trainer": "populat
 
 Precision: ``"float32"`` (the default) or ``"bfloat16"``. In bfloat16 each network is
 one :func:`rl.fused.mlp` (its first and output layers in C, the hidden 256x256 layer a
-bfloat16 matmul, AMX where the CPU has it, on a bfloat16 copy of that layer's weight that
+bfloat16 matmul (:func:`rl.fused.bmm16`) on a bfloat16 copy of that layer's weight that
 Adam and the target update write whenever they write the float32 master), and Adam with
 the target update is one C pass per parameter (:func:`rl.fused.adam`); Q values, TD
 targets, losses, Adam's state and the master weights stay float32, since a bfloat16 Q

@@ -248,3 +248,21 @@ def test_a_bfloat16_population_learns_what_float32_learns():
         cos = float(moved32 @ moved16 / (moved32.norm() * moved16.norm()))
         assert cos > 0.99, (net, cos)  # measured 0.998 and up: the same steps
         assert _rel(moved32, moved16) < 0.1, net  # of the same length
+
+
+@pytest.mark.parametrize("native", [True, False], ids=["onednn", "float32-matmul"])
+def test_both_ways_of_the_hidden_matmul_round_its_float32_sums_once(monkeypatch, native):
+    """oneDNN's bfloat16 bmm and the float32 way taken on CPUs without it: the exact
+    result rounded to bfloat16, but where float32's sums sit on a rounding edge."""
+    monkeypatch.setattr(fused, "native_bf16", lambda: native)
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(3, 37, 64, generator=g).bfloat16()
+    b = torch.randn(3, 40, 64, generator=g).bfloat16().transpose(1, 2)  # as the backward's
+    for x, y in ((a, b), (a.transpose(1, 2).contiguous().transpose(1, 2), b)):
+        got = fused.bmm16(x, y)
+        exact = torch.bmm(x.double(), y.double())
+        assert got.dtype == torch.bfloat16 and got.shape == exact.shape
+        assert (got == exact.to(torch.bfloat16)).float().mean() > 0.99
+        ulp = 2.0 ** (torch.floor(torch.log2(exact.abs().clamp_min(1e-30))) - 7)
+        assert bool(((got.double() - exact).abs() <= ulp).all())  # never off by more
+    assert fused.native_bf16() is native
