@@ -9,8 +9,10 @@ end. The single-run loop (:func:`rl.runner.run`) keeps one book, a population
 (:mod:`rl.population`) one per member.
 
 The header (written once, when the run starts) holds the config and its hash, the trainer
-and precision, the commit the run started on and a digest of the sources it executes
-(:func:`source_digest`): a run is resumed only by the code that started it.
+and precision, the commit the run started on, a digest of the sources it executes
+(:func:`source_digest`): a run is resumed only by the code that started it, and the
+machine that computes it (:func:`machine`), since matmul kernels differ between kinds of
+CPU: a run recomputes bit for bit only on the kind of CPU it was computed on.
 """
 
 from __future__ import annotations
@@ -71,6 +73,47 @@ def source_digest() -> str:
                 h.update(str(path.relative_to(root.parent)).encode())
                 h.update(path.read_bytes())
     return h.hexdigest()[:16]
+
+
+@functools.cache
+def machine() -> dict[str, str]:
+    """What besides the sources decides a run's bits: the CPU (its model name, and
+    ``kind``, a digest of its model and feature flags: the key of the C kernels' cache),
+    the vector instructions torch dispatches to, the bfloat16 matmul's way
+    (:func:`rl.fused.native_bf16`) and torch's version."""
+    import platform
+
+    import torch
+
+    from .fused import _cpu, native_bf16
+
+    model = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = (ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
+            model = next(names, "")
+    except OSError:
+        pass
+    return {
+        "cpu": model or platform.processor() or platform.machine(),
+        "kind": _cpu(),
+        "isa": torch.backends.cpu.get_cpu_capability(),
+        "bf16_matmul": "onednn" if native_bf16() else "float32",
+        "torch": torch.__version__,
+    }
+
+
+def machine_note(header: dict[str, Any]) -> str:
+    """Empty where ``header``'s run was computed on this kind of CPU (or the header does
+    not say), else a sentence saying that it was not and what follows."""
+    theirs = header.get("machine")
+    if not theirs or theirs.get("kind") == machine()["kind"]:
+        return ""
+    return (
+        f" It was computed on another kind of CPU ({theirs.get('cpu')}, {theirs.get('isa')}; "
+        f"this one is {machine()['cpu']}, {machine()['isa']}), whose matmul kernels round "
+        "differently: it recomputes bit for bit only on its own kind of machine."
+    )
 
 
 def resume_log(records: Path) -> Path:
@@ -158,6 +201,7 @@ class RunBook:
                 "dtype": cfg.dtype,
                 "commit": git_commit(),
                 "source_digest": source_digest(),
+                "machine": machine(),
             }
             write_atomic(paths.records, (json.dumps({"header": self.header}) + "\n").encode())
         elif self._torn:
@@ -170,11 +214,17 @@ class RunBook:
         """A run is resumed by the sources that started it (older headers have no digest),
         unless ``allow_mixed``: then the resume is noted in ``RECORDS.mixed`` too, and the
         tables leave the run out unless asked to keep it. Every resume is logged in
-        ``RECORDS.resumes`` (one JSON line: the episode it resumed at, the commit and the
-        digest of the code that resumed it), the header being written once."""
+        ``RECORDS.resumes`` (one JSON line: the episode it resumed at, the commit, the
+        digest of the code that resumed it and the machine), the header being written
+        once."""
         assert self.header is not None
         theirs = self.header.get("source_digest")
-        note = {"episode": episode, "commit": git_commit(), "source_digest": source_digest()}
+        note = {
+            "episode": episode,
+            "commit": git_commit(),
+            "source_digest": source_digest(),
+            "machine": machine(),
+        }
         mixed = theirs is not None and theirs != source_digest()
         if mixed and not self.allow_mixed:
             raise RecordsError(
@@ -201,7 +251,7 @@ class RunBook:
                     f"{self.paths.records}: episode {i} recomputed from the checkpoint "
                     f"differs from its record ({self.recorded[i]} vs {rec}): the code or the "
                     "machine changed since it was written. Resume it where it was written, "
-                    "or move the file aside to restart the run."
+                    "or move the file aside to restart the run." + machine_note(self.header or {})
                 )
             rec = self.recorded[i]
         else:

@@ -61,6 +61,8 @@ class Reproduction:
     run: Path
     episodes: int
     mismatches: list[tuple[int, dict[str, Any], dict[str, Any]]]
+    machine_note: str = ""
+    """Where the run was computed on another kind of CPU (:func:`rl.book.machine_note`)."""
 
     @property
     def exact(self) -> bool:
@@ -69,6 +71,9 @@ class Reproduction:
     def report(self) -> str:
         if self.exact:
             return f"{self.run}: episodes 0-{self.episodes - 1} reproduce bit for bit"
+        return self._differences() + self.machine_note
+
+    def _differences(self) -> str:
         i, want, got = self.mismatches[0]
         diffs = ", ".join(
             f"{k}: recorded {want[k]!r}, now {got.get(k)!r}"
@@ -152,4 +157,6 @@ def reproduce(records: Path, episodes: int) -> Reproduction:
         g = {k: v for k, v in now.items() if k != "wall_time"}
         if w != g:
             bad.append((i, w, g))
-    return Reproduction(records, episodes, bad)
+    from .book import machine_note
+
+    return Reproduction(records, episodes, bad, machine_note(header))

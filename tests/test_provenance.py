@@ -8,7 +8,7 @@ from dataclasses import replace
 import pytest
 from rl_helpers import tiny
 
-from rl.book import source_digest
+from rl.book import machine, machine_note, source_digest
 from rl.config import StopRule
 from rl.experiments import main
 from rl.provenance import REPO, ProvenanceError, reproduce, snapshot
@@ -115,3 +115,23 @@ def test_every_resume_is_logged_with_its_commit_and_digest(tmp_path):
     notes = [json.loads(x) for x in resume_log(paths.records).read_text().splitlines()]
     assert [n["episode"] for n in notes] == [2, 3]
     assert all(n["source_digest"] == source_digest() and n["commit"] for n in notes)
+    assert all(n["machine"] == machine() for n in notes)
+
+
+def test_the_header_names_the_machine_and_a_mismatch_elsewhere_says_so(tmp_path):
+    import torch
+
+    _, paths = _recorded(tmp_path, n=2)
+    header, _ = read_records(paths.records)
+    here = machine()
+    assert header["machine"] == here and here["torch"] == torch.__version__
+    assert here["isa"] == torch.backends.cpu.get_cpu_capability() and len(here["kind"]) == 16
+    assert machine_note(header) == "" and machine_note({}) == ""  # older headers: silent
+    lines = paths.records.read_text().splitlines()
+    elsewhere = dict(header, machine=dict(here, kind="0" * 16, cpu="Other CPU", isa="AMX"))
+    rec = json.loads(lines[2])
+    rec["reward"] += 1.0
+    paths.records.write_text("\n".join([json.dumps({"header": elsewhere}), lines[1],
+                                        json.dumps(rec)]) + "\n")  # fmt: skip
+    report = reproduce(paths.records, 2).report()
+    assert "1 of 2 episodes differ" in report and "another kind of CPU (Other CPU, AMX" in report

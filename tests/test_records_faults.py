@@ -73,6 +73,12 @@ def test_a_recomputed_episode_that_differs_is_refused(reference, tmp_path):
     mine.records.write_text("\n".join(lines) + "\n")
     with pytest.raises(RecordsError, match="episode 3 recomputed from the checkpoint differs"):
         run(cfg, StopRule(min_episodes=5), mine)
+    header = json.loads(lines[0])["header"]  # written on another kind of CPU: said so
+    header["machine"] = dict(header["machine"], kind="0" * 16, cpu="Other CPU")
+    lines[0] = json.dumps({"header": header})
+    mine.records.write_text("\n".join(lines) + "\n")
+    with pytest.raises(RecordsError, match="computed on another kind of CPU .Other CPU"):
+        run(cfg, StopRule(min_episodes=5), mine)
 
 
 def test_a_second_out_folder_sharing_the_checkpoints_is_refused(reference, tmp_path):
