@@ -634,9 +634,29 @@ def _pinned(parser: argparse.ArgumentParser, args: argparse.Namespace, argv: lis
     if args.checkpoints is not None:
         rest += ["--checkpoints", str(args.checkpoints.resolve())]
     print(f"pinned: running the code of {where.name[:12]} from {where}", file=sys.stderr)
+    if getattr(args, "dtype", None) == "bfloat16":
+        _warn_slow_bfloat16(where)
     env = {**os.environ, "PYTHONPATH": str(where)}
     cmd = [sys.executable, "-m", "rl.experiments", *rest]
     return subprocess.run(cmd, cwd=where, env=env, check=False).returncode
+
+
+def _warn_slow_bfloat16(code: Path) -> None:
+    """Say so where pinned code older than :func:`rl.fused.bmm16` would run its bfloat16
+    matmuls in torch's own kernel, on a CPU where torch has no oneDNN bfloat16."""
+    from .fused import native_bf16
+
+    fused = code / "rl" / "fused.py"
+    if native_bf16() or not fused.exists() or "def bmm16" in fused.read_text():
+        return
+    print(
+        f"warning: the pinned code ({code.name[:12]}) multiplies bfloat16 matrices with "
+        "torch's own kernel, and this CPU has no oneDNN bfloat16 (no AVX-512 or AMX): about "
+        "40x slower than float32's, so its bfloat16 populations crawl here. Run it on a CPU "
+        "with AVX-512 or AMX, or pin a commit that has rl.fused.bmm16 (other bits than "
+        "this pin's).",
+        file=sys.stderr,
+    )
 
 
 def _reproduce(args: argparse.Namespace) -> int:

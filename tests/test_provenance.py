@@ -135,3 +135,22 @@ def test_the_header_names_the_machine_and_a_mismatch_elsewhere_says_so(tmp_path)
                                         json.dumps(rec)]) + "\n")  # fmt: skip
     report = reproduce(paths.records, 2).report()
     assert "1 of 2 episodes differ" in report and "another kind of CPU (Other CPU, AMX" in report
+
+
+def test_pinned_code_without_bmm16_is_said_to_crawl_on_a_cpu_without_onednn_bf16(
+    tmp_path, monkeypatch, capsys
+):
+    import rl.fused
+    from rl.experiments import _warn_slow_bfloat16
+
+    old, new = tmp_path / "old", tmp_path / "new"
+    for code, body in ((old, "z2 = torch.bmm(h1, w2_16)\n"), (new, "def bmm16(a, b): ...\n")):
+        (code / "rl").mkdir(parents=True)
+        (code / "rl" / "fused.py").write_text(body)
+    for native in (True, False):
+        monkeypatch.setattr(rl.fused, "native_bf16", lambda native=native: native)
+        _warn_slow_bfloat16(new)
+        _warn_slow_bfloat16(old)
+        said = capsys.readouterr().err
+        assert ("about 40x slower than float32's" in said) is not native
+        assert said.count("warning") == (0 if native else 1)  # the old pin only
