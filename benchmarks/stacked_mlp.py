@@ -7,7 +7,9 @@ then the gradients of every parameter (and of the input). Rows: float32 autograd
 (``torch.baddbmm`` per layer, as ``rl.stacked`` runs float32); bfloat16 autograd (the
 hidden layers' weights and activations cast to bfloat16, the output layer float32: what
 ``rl.stacked`` did before ``rl.fused``); each of those under ``torch.compile`` (inductor,
-CPU; compilation not counted: three warm-up passes); and ``rl.fused.mlp``. One thread;
+CPU; compilation not counted: three warm-up passes); and ``rl.fused.mlp``, and on a CPU
+where torch has no oneDNN bfloat16 (``rl.fused.native_bf16``) also ``rl.fused.mlp`` with
+torch's own bfloat16 bmm in place of ``rl.fused.bmm16``'s float32 way. One thread;
 prints the median milliseconds per member and the ratio to float32 eager.
 
 Run: python benchmarks/stacked_mlp.py [--members 8] [--passes 20]
@@ -94,10 +96,19 @@ def main(members: int = 8, passes: int = 20) -> list[tuple[str, float, float]]:
          _time(autograd_step(torch.compile(bfloat16_mlp, dynamic=False)), passes)),
         ("bfloat16, rl.fused (C glue)", _time(fused_step, passes)),
     ]  # fmt: skip
+    if not fused.native_bf16():  # bmm16 takes float32's matmul here: and torch's own?
+        real = fused.native_bf16
+        fused.native_bf16 = lambda: True  # type: ignore[assignment]
+        try:
+            rows.append(("bfloat16, rl.fused, torch's own bfloat16 bmm", _time(fused_step, passes)))
+        finally:
+            fused.native_bf16 = real
     base = rows[0][1]
     out = [(name, 1e3 * t / members, base / t) for name, t in rows]
+    way = "oneDNN" if fused.native_bf16() else "float32's matmul (rl.fused.bmm16)"
     print(f"\nStacked critic of P = {members} (S = {2 * members} slots), forward and "
-          f"backward, ms per member (median of {passes})\n")  # fmt: skip
+          f"backward, ms per member (median of {passes}); this CPU: "
+          f"{torch.backends.cpu.get_cpu_capability()}, bfloat16 matmuls by {way}\n")  # fmt: skip
     print("| MLP | ms per member | speed vs float32 autograd |")
     print("| --- | ---: | ---: |")
     for name, ms, speed in out:

@@ -484,8 +484,9 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("float32", "bfloat16"),
         default="bfloat16",
         help="the population's matmul precision (default: bfloat16, the hidden layers' "
-        "matmuls in bfloat16, see rl.stacked: 1.9x float32's speed, and no difference "
-        "from float32 in a paired 10-seed comparison, results/README.md)",
+        "matmuls in bfloat16, see rl.stacked: 3x float32's speed on CPUs with AVX-512 or "
+        "AMX, but 0.7x on CPUs with AVX2 only (a warning says so), and no difference from "
+        "float32 in a paired 10-seed comparison, results/README.md)",
     )
     runs.add_argument(
         "--pin",
@@ -641,6 +642,20 @@ def _pinned(parser: argparse.ArgumentParser, args: argparse.Namespace, argv: lis
     return subprocess.run(cmd, cwd=where, env=env, check=False).returncode
 
 
+def _warn_bfloat16_here() -> None:
+    """Say so where bfloat16 populations are slower than float32's (no oneDNN bfloat16)."""
+    from .fused import native_bf16
+
+    if not native_bf16():
+        print(
+            "warning: this CPU has no oneDNN bfloat16 (no AVX-512 or AMX), so bfloat16 "
+            "populations run slower than float32 ones here (benchmarks/train_speed.py on an "
+            "AVX2 CPU: 0.72x the single trainer against float32's 1.05x); --dtype float32 "
+            "is faster (its runs are other runs, with their own hashes).",
+            file=sys.stderr,
+        )
+
+
 def _warn_slow_bfloat16(code: Path) -> None:
     """Say so where pinned code older than :func:`rl.fused.bmm16` would run its bfloat16
     matmuls in torch's own kernel, on a CPU where torch has no oneDNN bfloat16."""
@@ -692,6 +707,8 @@ def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
             problem = _writable(folder, what)
             if problem:
                 parser.error(problem)
+        if args.dtype == "bfloat16" and args.trainer == "population":
+            _warn_bfloat16_here()
         if args.command in ("safety", "compare"):
             stop = StopRule(min_episodes=3 if args.quick else args.episodes)
         else:

@@ -154,3 +154,16 @@ def test_pinned_code_without_bmm16_is_said_to_crawl_on_a_cpu_without_onednn_bf16
         said = capsys.readouterr().err
         assert ("about 40x slower than float32's" in said) is not native
         assert said.count("warning") == (0 if native else 1)  # the old pin only
+
+
+def test_bfloat16_populations_are_said_to_be_slower_on_a_cpu_without_onednn_bf16(
+    monkeypatch, capsys
+):
+    import rl.fused
+    from rl.experiments import _warn_bfloat16_here
+
+    for native in (True, False):
+        monkeypatch.setattr(rl.fused, "native_bf16", lambda native=native: native)
+        _warn_bfloat16_here()
+        said = capsys.readouterr().err
+        assert ("--dtype float32 is faster" in said) is not native
