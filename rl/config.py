@@ -112,7 +112,7 @@ class CPOSettings:
 
     @property
     def tag(self) -> str:
-        """The records-folder suffix and table-row label of ``batch_steps`` ("" when 0)."""
+        """The table-row label of ``batch_steps`` ("" when 0)."""
         return f"{self.batch_steps}-step batches" if self.batch_steps else ""
 
 

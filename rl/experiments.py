@@ -90,6 +90,7 @@ def _checked(convert: Any, ok: Any, what: str) -> Any:
 
 
 _positive_int = _checked(int, lambda v: v >= 1, "a positive integer")
+_nonnegative_int = _checked(int, lambda v: v >= 0, "an integer >= 0")
 _nonnegative_float = _checked(float, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
 _finite_float = _checked(float, math.isfinite, "a finite number")
 _positive_float = _checked(float, lambda v: math.isfinite(v) and v > 0, "a positive number")
@@ -519,7 +520,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     runs.add_argument(
         "--cpo-batch-steps",
-        type=int,
+        type=_nonnegative_int,
         default=0,
         metavar="N",
         help="CPO updates once its batch of whole episodes has N environment steps, as the "

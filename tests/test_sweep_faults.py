@@ -95,6 +95,7 @@ def test_a_sweep_reports_failed_runs_and_keeps_the_others(tmp_path, trainer):
         ["--variants", "XYZ"],
         ["--variants", "RL", "RL"],
         ["--out", "/dev/null/x"],
+        ["--cpo-batch-steps", "-5000"],
     ],
 )
 def test_bad_values_are_one_line_and_exit_2(args, tmp_path, capsys):
