@@ -708,8 +708,6 @@ def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
             problem = _writable(folder, what)
             if problem:
                 parser.error(problem)
-        if args.dtype == "bfloat16" and args.trainer == "population":
-            _warn_bfloat16_here()
         if args.command in ("safety", "compare"):
             stop = StopRule(min_episodes=3 if args.quick else args.episodes)
         else:
@@ -719,8 +717,11 @@ def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
                 threshold=args.threshold,
                 max_episodes=5 if args.quick else args.cap,
             )
+        configs = _configs(args)  # bad values stop here, before anything else is said
+        if any(c.dtype == "bfloat16" for c in configs):
+            _warn_bfloat16_here()
         failures = sweep(
-            _configs(args),
+            configs,
             stop,
             args.out,
             args.checkpoints,
