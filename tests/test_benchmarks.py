@@ -98,9 +98,16 @@ def test_population_memory_runs(capsys):
 def test_stacked_mlp_runs(capsys):  # (inductor itself triggers torch's jit deprecation)
     import stacked_mlp
 
+    import rl.fused
+
+    native_bf16_before = rl.fused.native_bf16
     rows = stacked_mlp.main(members=2, passes=2)
-    assert len(rows) == 5 and all(ms > 0 < speed for _, ms, speed in rows)
-    assert "| bfloat16, rl.fused (C glue) |" in capsys.readouterr().out
+    native = rl.fused.native_bf16()  # without oneDNN bfloat16: torch's own bmm, a row more
+    assert len(rows) == 5 + (not native) and all(ms > 0 < speed for _, ms, speed in rows)
+    out = capsys.readouterr().out
+    assert "| bfloat16, rl.fused (C glue) |" in out
+    assert ("| bfloat16, rl.fused, torch's own bfloat16 bmm |" in out) is not native
+    assert rl.fused.native_bf16 is native_bf16_before  # the benchmark puts it back
 
 
 def test_omnisafe_cross_check_counts_outcomes_and_says_how_to_install(capsys, monkeypatch):
