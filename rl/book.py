@@ -117,7 +117,8 @@ def machine_note(header: dict[str, Any]) -> str:
 
 
 def resume_log(records: Path) -> Path:
-    """The file that logs every resume of a run (its episode, commit and source digest)."""
+    """The file that logs every resume of a run (its episode, commit, source digest and
+    machine)."""
     return records.with_name(records.name + ".resumes")
 
 

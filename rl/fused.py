@@ -9,17 +9,17 @@ forward and backward, and only the hidden 256x256 layer is a torch matmul in bfl
 autograd did in separate passes over the ``(S, B, 256)`` activations (a bias copy per
 layer, each ReLU, its mask in the backward, the cast of the last activation to float32, a
 slow matrix-vector product, an outer product, the bias gradients' sums) is done inside the
-C loops, and the second layer's ReLU output is never
-stored. :func:`adam` is Adam and the target update in one C pass per parameter, which
-also writes the bfloat16 copy of the hidden weight that the next forward uses.
+C loops, and the second layer's ReLU output is never stored. :func:`adam` is Adam and the
+target update in one C pass per parameter, which also writes the bfloat16 copy of the
+hidden weight that the next forward uses.
 
 Precision: the first layer's products and sums are float32 and its output is rounded
 once to bfloat16; the hidden layer is bfloat16 in, float32 accumulation (oneDNN, or
-:func:`bmm16`), bfloat16 out, and its bias is added in float32 by the output layer's kernel, which
-multiplies and sums in float32, so Q values keep float32's resolution. The gradients are
-float32 except the hidden layer's activations' and weight's (bfloat16 matmuls, as
-autograd's were; Adam reads the weight's as it is). Every sum runs in an order fixed by
-the slot's own data, so a slot's numbers do not depend on the other slots
+:func:`bmm16`), bfloat16 out, and its bias is added in float32 by the output layer's
+kernel, which multiplies and sums in float32, so Q values keep float32's resolution. The
+gradients are float32 except the hidden layer's activations' and weight's (bfloat16
+matmuls, as autograd's were; Adam reads the weight's as it is). Every sum runs in an order
+fixed by the slot's own data, so a slot's numbers do not depend on the other slots
 (``tests/test_fused.py``).
 """
 
