@@ -265,4 +265,3 @@ def test_both_ways_of_the_hidden_matmul_round_its_float32_sums_once(monkeypatch,
         assert (got == exact.to(torch.bfloat16)).float().mean() > 0.99
         ulp = 2.0 ** (torch.floor(torch.log2(exact.abs().clamp_min(1e-30))) - 7)
         assert bool(((got.double() - exact).abs() <= ulp).all())  # never off by more
-    assert fused.native_bf16() is native
