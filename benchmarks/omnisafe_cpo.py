@@ -56,6 +56,9 @@ from rl.tables import Estimate, estimate
 from rl.trainer_base import environment
 
 OUTCOMES = ("success", "failure", "collision")
+WAYS = ("ours", "preset", "normalised", "episode", "steps", "nearest", "omnisafe",
+        "omnisafe-exact")  # fmt: skip
+"""The ways' short names (``--ways``), in the order :func:`main` runs them."""
 STEPS = 5000
 """OmniSafe's batch here (its ``steps_per_epoch``; its CPO.yaml has 20,000), and the
 ``--cpo-batch-steps`` of the "steps" way: our CPO updating as rarely per environment step
@@ -357,9 +360,7 @@ def main(
             s, episodes, settings
         ),
     }
-    names = ("ours", "preset", "normalised", "episode", "steps", "nearest", "omnisafe",
-             "omnisafe-exact")  # fmt: skip
-    keys = dict(zip(names, ways, strict=True))
+    keys = dict(zip(WAYS, ways, strict=True))
     if only:
         ways = {keys[k]: ways[keys[k]] for k in only}
     results = {}
@@ -388,9 +389,7 @@ if __name__ == "__main__":
     parser.add_argument("--episodes", type=int, default=50, help="episodes counted (50)")
     parser.add_argument(
         "--ways", nargs="+",
-        choices=("ours", "preset", "normalised", "episode", "steps", "nearest", "omnisafe",
-                 "omnisafe-exact"),
-        help="which to run (default: all eight)",
+        choices=WAYS, help=f"which to run (default: all {len(WAYS)})",
     )  # fmt: skip
     parser.add_argument(
         "--set", dest="extra", nargs="+", default=[], metavar="GROUP.KEY=VALUE",

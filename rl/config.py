@@ -110,11 +110,6 @@ class CPOSettings:
                 f"update); got {self.batch_steps}."
             )
 
-    @property
-    def tag(self) -> str:
-        """The table-row label of ``batch_steps`` ("" when 0)."""
-        return f"{self.batch_steps}-step batches" if self.batch_steps else ""
-
 
 @dataclass(frozen=True)
 class RunConfig:

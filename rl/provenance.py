@@ -124,14 +124,29 @@ def code_for(header: dict[str, Any]) -> Path:
     return snapshot(commit)
 
 
-def reproduce(records: Path, episodes: int) -> Reproduction:
-    """Re-run the first ``episodes`` episodes of the run recorded in ``records`` with the
-    code that wrote it (:func:`code_for`; its trainer, its config, in a fresh process)
-    and compare them with the record, bit for bit (the episode's wall time aside)."""
+def rerun(code: Path, config: dict[str, Any], episodes: int, what: str = "the run") -> list[Any]:
+    """The records of the first ``episodes`` episodes of ``config`` (a header's config)
+    computed by the code in ``code`` (a checkout or a snapshot), in a fresh process as the
+    sweep workers run (:data:`RERUN`)."""
     import json
     import os
     import sys
 
+    env = {**os.environ, "PYTHONPATH": str(code)}
+    out = subprocess.run(
+        [sys.executable, "-c", RERUN, json.dumps(config), str(episodes)],
+        cwd=code, env=env, capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    if out.returncode != 0:
+        tail = out.stderr.strip().splitlines()[-1:] or ["no output"]
+        raise ProvenanceError(f"re-running {what} at {code} failed: {tail[0]}")
+    return list(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+def reproduce(records: Path, episodes: int) -> Reproduction:
+    """Re-run the first ``episodes`` episodes of the run recorded in ``records`` with the
+    code that wrote it (:func:`code_for`; its trainer, its config, in a fresh process)
+    and compare them with the record, bit for bit (the episode's wall time aside)."""
     from .records import read_records
 
     header, recorded = read_records(records)
@@ -141,16 +156,7 @@ def reproduce(records: Path, episodes: int) -> Reproduction:
         raise ProvenanceError(
             f"{records} holds {len(recorded)} episodes; ask for 1 to {len(recorded)}."
         )
-    code = code_for(header)
-    env = {**os.environ, "PYTHONPATH": str(code)}
-    out = subprocess.run(
-        [sys.executable, "-c", RERUN, json.dumps(header["config"]), str(episodes)],
-        cwd=code, env=env, capture_output=True, text=True, check=False,
-    )  # fmt: skip
-    if out.returncode != 0:
-        tail = out.stderr.strip().splitlines()[-1:] or ["no output"]
-        raise ProvenanceError(f"re-running {records} at {code} failed: {tail[0]}")
-    got = json.loads(out.stdout.strip().splitlines()[-1])
+    got = rerun(code_for(header), header["config"], episodes, what=str(records))
     bad = []
     for i, (want, now) in enumerate(zip(recorded[:episodes], got, strict=True)):
         w = {k: v for k, v in want.items() if k != "wall_time"}

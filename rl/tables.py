@@ -135,7 +135,7 @@ def load_runs(
             if cpo.get(option):
                 name += f" ({label})"
         if cpo.get("batch_steps"):
-            name += f" ({CPOSettings(batch_steps=cpo['batch_steps']).tag})"
+            name += f" ({cpo['batch_steps']}-step batches)"
         runs.setdefault(name, []).append((int(cfg["seed"]), records))
     for name in runs:
         runs[name].sort(key=lambda t: t[0])

@@ -3,7 +3,6 @@ observations, checkers without warnings, a base install that imports it."""
 
 import contextlib
 import json
-import os
 import subprocess
 import sys
 import warnings
@@ -167,31 +166,6 @@ except ImportError as exc:
     assert "[all]" in out.stdout
 
 
-RUN = """
-import json, sys, tempfile, torch
-from pathlib import Path
-from rl.config import RunConfig, StopRule
-from rl.runner import RunPaths, run
-torch.set_num_threads(1)
-cfg = RunConfig.from_dict(json.loads(sys.argv[1]))
-with tempfile.TemporaryDirectory() as tmp:
-    paths = RunPaths.of(cfg, Path(tmp), Path(tmp) / "ck")
-    records = run(cfg, StopRule(min_episodes=int(sys.argv[2])), paths)
-print(json.dumps([{k: v for k, v in r.items() if k != "wall_time"} for r in records]))
-"""
-"""A run's records (wall time aside) from the code in the current directory."""
-
-
-def _records_at(code, config, episodes):
-    env = {**os.environ, "PYTHONPATH": str(code)}
-    out = subprocess.run(
-        [sys.executable, "-c", RUN, json.dumps(config), str(episodes)],
-        cwd=code, env=env, capture_output=True, text=True, check=False,
-    )  # fmt: skip
-    assert out.returncode == 0, out.stderr[-2000:]
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
 @pytest.mark.skipif(not (ROOT / ".git").exists(), reason="needs a git checkout")
 @pytest.mark.parametrize("variant, name", [("RL", "rl"), ("SSA+RL", "ssa-rl")])
 def test_runner_records_are_what_they_were_before_the_api_change(variant, name):
@@ -199,14 +173,18 @@ def test_runner_records_are_what_they_were_before_the_api_change(variant, name):
     float32 observations (commit 2a858de, run from a snapshot of it on this machine: the
     fixture's numbers were written on another kind of CPU, whose matmuls round
     otherwise): the same numbers, episode by episode."""
-    from rl.provenance import snapshot
+    from rl.provenance import REPO, rerun, snapshot
 
     fixture = ROOT / "tests" / "data" / "records_before_env_api" / f"{name}-seed0.jsonl"
     header = json.loads(fixture.read_text().splitlines()[0])["header"]
     assert header["config"]["variant"] == variant and header["commit"].startswith("2a858de")
-    old = _records_at(snapshot(header["commit"]), header["config"], 4)
-    now = _records_at(ROOT, header["config"], 4)
-    assert now == old
+
+    def records(code):
+        got = rerun(code, header["config"], 4)
+        return [{k: v for k, v in r.items() if k != "wall_time"} for r in got]
+
+    now = records(REPO)
+    assert now == records(snapshot(header["commit"]))
     if variant == "SSA+RL":  # past the warm-up: TD3 updates are in these records
         assert sum(r["steps"] for r in now) > 1024
 
