@@ -3,22 +3,28 @@
 # on where it stopped; finished runs are skipped). From the repository root:
 #   bash results/final/sweep.sh
 # The pinned commit's code runs from a git worktree of it (.snapshots/COMMIT); each step
-# is one `python -m rl.experiments` command (populations of 8, bfloat16 hidden layers,
-# two at a time on this 2-core machine; CPO one run per process).
+# is one `python -m rl.experiments` command (populations of 8 in float32, two at a time
+# on a 2-core machine; CPO one run per process). float32 because it runs at full speed on
+# every x86 CPU, where bfloat16 needs AVX-512 or AMX (results/README.md, "The final
+# sweep"). Tables I and III go in blocks of ten seeds, so that a partial sweep holds every
+# variant and baseline on the same seeds.
 set -u
 cd "$(dirname "$0")/../.."
-PIN=66247b07764e7cd8ca456e21d282706d30a47820
+PIN=1187f9cd3ce6905dbe163a264d8c87fb1cffc60f
 PY=${PYTHON:-.venv/bin/python}
-COMMON=(--pin "$PIN" --out results/final --dtype bfloat16 --workers 2 --no-progress)
-# Table I: the nine variants, 30 seeds, 50 episodes each
-$PY -m rl.experiments safety --seeds 0-29 "${COMMON[@]}"
-# Table III: the filter baselines and CPO, 30 seeds (SSA+RL's runs are Table I's)
-$PY -m rl.experiments compare --seeds 0-29 "${COMMON[@]}"
-# and CPO with the reference library's constants (OmniSafe's), Table III's second CPO row
-$PY -m rl.experiments compare --variants CPO --cpo-preset omnisafe --seeds 0-29 "${COMMON[@]}"
-# Table II: seeds 0-9 of every variant continue to the threshold, at most 300 episodes
-$PY -m rl.experiments efficiency --seeds 0-9 --cap 300 "${COMMON[@]}"
-# Ablations of the authors' TD target and target noise; the continuous robot model
+COMMON=(--pin "$PIN" --out results/final --dtype float32 --workers 2 --no-progress)
+for SEEDS in 0-9 10-19 20-29; do
+  # Table I: the nine variants, 50 episodes each
+  $PY -m rl.experiments safety --seeds "$SEEDS" "${COMMON[@]}"
+  # Table III: the filter baselines and CPO (SSA+RL's runs are Table I's)
+  $PY -m rl.experiments compare --seeds "$SEEDS" "${COMMON[@]}"
+  # and CPO with the reference library's constants (OmniSafe's), Table III's main CPO row
+  $PY -m rl.experiments compare --variants CPO --cpo-preset omnisafe --seeds "$SEEDS" "${COMMON[@]}"
+done
+# The ablations of the authors' TD target and target noise; the continuous robot model
 $PY -m rl.experiments safety --variants SSA+RL LfD+SSA+RL --bootstrap-terminal --seeds 0-29 "${COMMON[@]}"
 $PY -m rl.experiments safety --variants SSA+RL LfD+SSA+RL --absolute-target-noise --seeds 0-29 "${COMMON[@]}"
 $PY -m rl.experiments safety --variants SSA+RL --robot-model continuous --seeds 0-29 "${COMMON[@]}"
+# Table II, last (the longest step): seeds 0-9 of every variant continue from their
+# Table I checkpoints to the threshold, at most 300 episodes
+$PY -m rl.experiments efficiency --seeds 0-9 --cap 300 "${COMMON[@]}"
