@@ -5,7 +5,8 @@ stream, so their difference per seed is the comparison to make (not two overlapp
 intervals). For each metric of Table I (success, collision and failure rates and the mean
 reward over a run's first N episodes): the mean paired difference, a percentile bootstrap
 interval over seeds, and Wilcoxon's signed-rank test (scipy; exact for small samples);
-:func:`holm` corrects a family of p-values.
+:func:`holm` corrects a family of p-values. :func:`aggregate` adds rliable's measures
+(the interquartile mean and the probability of improvement), computed with scipy.
 
     python -m rl.stats OUT "SSA+RL" "SSA+RL (bootstrap-terminal)" [--episodes 50]
     python -m rl.stats results/final "SSA+RL" "SSA+RL" --out-b results/precision-float32
@@ -71,6 +72,80 @@ def paired(
     p = 1.0 if np.all(d == 0) else float(wilcoxon(d, zero_method="wilcox").pvalue)
     return Paired(metric, len(seeds), float(x.mean()), float(y.mean()), float(d.mean()),
                   (float(lo), float(hi)), p, int((d > 0).sum()), int((d < 0).sum()))  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Aggregate:
+    """rliable's aggregate view of two rows (Agarwal et al., "Deep RL at the edge of the
+    statistical precipice", 2021) on one metric: each row's interquartile mean and the
+    probability of improvement, each with a 95% percentile bootstrap interval."""
+
+    metric: str
+    n: int
+    iqm_a: float
+    ci_a: tuple[float, float]
+    iqm_b: float
+    ci_b: tuple[float, float]
+    improvement: float
+    """P(a run of b is better than a run of a in the claimed direction), ties half."""
+    ci_improvement: tuple[float, float]
+
+
+def iqm(values: np.ndarray, axis: int = -1) -> np.ndarray:
+    """The interquartile mean: the mean of the middle half (rliable's ``aggregate_iqm``)."""
+    from scipy.stats import trim_mean
+
+    return np.asarray(trim_mean(values, proportiontocut=0.25, axis=axis))
+
+
+def improvement(better: np.ndarray, worse: np.ndarray, axis: int = -1) -> np.ndarray:
+    """P(X > Y) + P(X = Y) / 2 for X drawn from ``better`` and Y from ``worse``: the
+    Mann-Whitney U statistic over n m, rliable's ``probability_of_improvement`` on one task."""
+    x = np.moveaxis(np.asarray(better, dtype=float), axis, -1)[..., :, None]
+    y = np.moveaxis(np.asarray(worse, dtype=float), axis, -1)[..., None, :]
+    return np.asarray(((x > y) + 0.5 * (x == y)).mean(axis=(-2, -1)))
+
+
+def aggregate(
+    a: dict[int, dict[str, float]],
+    b: dict[int, dict[str, float]],
+    metric: str,
+    sign: int,
+    resamples: int = 10_000,
+    seed: int = 0,
+) -> Aggregate:
+    """IQMs of a and b over the seeds both have (the runs the paired test compares), and
+    the probability that b improves on a where ``sign`` says which way is better (+1:
+    higher, -1: lower). The intervals resample each row's runs independently, as
+    rliable's stratified bootstrap does with one task; they ignore the pairing."""
+    from scipy.stats import bootstrap
+
+    if sign not in (-1, 1):
+        raise ValueError(f"sign must be +1 (higher is better) or -1 (lower is), not {sign!r}")
+    seeds = sorted(set(a) & set(b))
+    if not seeds:
+        raise ValueError("the two rows share no seed: compare them over the same seeds")
+    x = np.array([a[s][metric] for s in seeds])
+    y = np.array([b[s][metric] for s in seeds])
+
+    def interval(samples: tuple[np.ndarray, ...], stat: Any, k: int) -> tuple[float, float]:
+        if all(np.all(v == v[0]) for v in samples):  # one value: the interval is a point
+            value = float(stat(*samples))
+            return value, value
+        rng = np.random.default_rng([seed, k])
+        res = bootstrap(samples, stat, paired=False, vectorized=True, n_resamples=resamples,
+                        method="percentile", random_state=rng)  # fmt: skip
+        return float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+    def better(yb: np.ndarray, xa: np.ndarray, axis: int = -1) -> np.ndarray:
+        return improvement(sign * yb, sign * xa, axis)
+
+    return Aggregate(
+        metric, len(seeds),
+        float(iqm(x)), interval((x,), iqm, 0),
+        float(iqm(y)), interval((y,), iqm, 1),
+        float(better(y, x)), interval((y, x), better, 2),
+    )  # fmt: skip
 
 
 def holm(p_values: list[float]) -> list[float]:

@@ -4,11 +4,12 @@ Each hypothesis H1-H5 is a set of paired comparisons of two table rows on one Ta
 metric (runs of two variants with the same seed share the seed's initial actor and
 environment stream, so the difference per seed is the comparison; :mod:`rl.stats`):
 the mean difference with a paired bootstrap interval, Wilcoxon's signed-rank test, and
-Holm's correction over every comparison of every hypothesis together. A comparison
-*supports* its claim when its Holm-adjusted p is below 0.05 and its difference has the
-claimed sign, *contradicts* it when significant the other way, and *shows nothing*
-otherwise; a hypothesis is supported when all its comparisons are, contradicted when
-one is, "partly" when some are, and "not shown" when none are.
+Holm's correction over every comparison of every hypothesis together (and beside them
+rliable's interquartile means and probabilities of improvement, :func:`rl.stats.aggregate`).
+A comparison *supports* its claim when its Holm-adjusted p is below 0.05 and its
+difference has the claimed sign, *contradicts* it when significant the other way, and
+*shows nothing* otherwise; a hypothesis is supported when all its comparisons are,
+contradicted when one is, "partly" when some are, and "not shown" when none are.
 
 Table II: a run's "episodes to the threshold" is an event time, censored at the cap when
 the run did not reach it (or at its last episode while it is still running). Per
@@ -29,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from .config import StopRule, threshold_episode
-from .stats import Paired, holm, paired, per_run
+from .stats import Paired, aggregate, holm, paired, per_run
 from .variants import CPO_MAIN, VARIANTS
 
 ALPHA = 0.05
@@ -109,14 +110,21 @@ class Judged:
         return "supports" if np.sign(self.result.diff) == self.sign else "contradicts"
 
 
-def judge(
-    runs: dict[str, list[tuple[int, list[dict[str, Any]]]]], episodes: int = 50
-) -> list[Judged]:
-    """Every comparison of every hypothesis whose two rows have runs, Holm-corrected."""
-    table = {
+Runs = dict[str, list[tuple[int, list[dict[str, Any]]]]]
+Table = dict[str, dict[int, dict[str, float]]]
+
+
+def per_row(runs: Runs, episodes: int) -> Table:
+    """Each row's finished runs by seed: their Table I numbers over ``episodes``."""
+    return {
         name: {s: per_run(r, episodes) for s, r in seeds if len(r) >= episodes}
         for name, seeds in runs.items()
     }
+
+
+def judge(runs: Runs, episodes: int = 50) -> list[Judged]:
+    """Every comparison of every hypothesis whose two rows have runs, Holm-corrected."""
+    table = per_row(runs, episodes)
     todo = []
     for h in HYPOTHESES:
         for a, b, metric, sign in h.comparisons:
@@ -142,6 +150,31 @@ def verdict(name: str, judged: list[Judged]) -> str:
     return (
         text if len(mine) == total else f"{text} ({len(mine)} of its {total} comparisons have runs)"
     )
+
+
+def aggregates_table(judged: list[Judged], table: Table) -> list[str]:
+    """rliable's measures (:func:`rl.stats.aggregate`) for the same comparisons, as
+    markdown lines: robust to a few outlying seeds, and blind to the pairing."""
+    lines = [
+        "The same comparisons in rliable's measures (Agarwal et al. 2021; computed with "
+        "scipy): each row's interquartile mean over the same seeds, and the probability "
+        "that a run of b differs from a run of a the way the claim says (ties count "
+        "half; 0.5 is no difference), with 95% percentile bootstrap intervals that "
+        "resample each row's runs on their own.",
+        "",
+        "| hypothesis | a | b | metric | n | IQM a [95% CI] | IQM b [95% CI] "
+        "| P(b beats a as claimed) [95% CI] |",
+        "|" + " --- |" * 8,
+    ]
+    for j in judged:
+        g = aggregate(table[j.row_a], table[j.row_b], j.result.metric, j.sign)
+        lines.append(
+            f"| {j.hypothesis} | {j.row_a} | {j.row_b} | {g.metric} | {g.n} "
+            f"| {g.iqm_a:.1f} [{g.ci_a[0]:.1f}, {g.ci_a[1]:.1f}] "
+            f"| {g.iqm_b:.1f} [{g.ci_b[0]:.1f}, {g.ci_b[1]:.1f}] "
+            f"| {g.improvement:.2f} [{g.ci_improvement[0]:.2f}, {g.ci_improvement[1]:.2f}] |"
+        )
+    return lines
 
 
 # -- Table II as survival data ------------------------------------------------------------
@@ -232,6 +265,8 @@ def report(
     lines.append("")
     for h in HYPOTHESES:
         lines.append(f"- **{h.name} ({h.claim}): {verdict(h.name, judged)}.**")
+    if judged:
+        lines += ["", *aggregates_table(judged, per_row(runs, episodes))]
     lines += [
         "",
         f"Table II as time to the threshold (cap {cap}; a run that has not reached it is "

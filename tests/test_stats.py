@@ -43,3 +43,45 @@ def test_rows_from_two_results_directories_pair_by_seed(tmp_path):
     shutil.copytree(data, tmp_path / "b")
     same = compare_rows(data, "SSA+RL", "SSA+RL", episodes=3, out_b=tmp_path / "b")
     assert all(r.diff == 0 and r.p_value == 1.0 and r.n >= 1 for r in same)
+
+
+def test_iqm_is_the_mean_of_the_middle_half():
+    from rl.stats import iqm
+
+    assert iqm(np.arange(8.0)) == pytest.approx(3.5)  # mean of 2, 3, 4, 5
+    assert iqm(np.array([0.0, 1.0, 1.0, 100.0])) == pytest.approx(1.0)  # the outlier is cut
+    np.testing.assert_allclose(iqm(np.array([np.arange(8.0), np.zeros(8)])), [3.5, 0.0])
+
+
+def test_probability_of_improvement_counts_pairs_and_ties_half():
+    from scipy.stats import mannwhitneyu
+
+    from rl.stats import improvement
+
+    # 1>0; 2>0, 2=2; 3>0, 3>2: 4.5 of 9 pairs
+    assert improvement([1, 2, 3], [0, 2, 5]) == pytest.approx(4.5 / 9)
+    assert improvement([5, 6], [1, 2]) == 1.0 and improvement([1, 2], [5, 6]) == 0.0
+    rng = np.random.default_rng(3)
+    x, y = rng.integers(0, 5, 12), rng.integers(0, 5, 9)
+    u = mannwhitneyu(x, y).statistic  # rliable's definition: U / (n m)
+    assert improvement(x, y) == pytest.approx(u / (12 * 9))
+
+
+def test_aggregate_follows_the_claimed_direction_over_shared_seeds():
+    from rl.stats import aggregate
+
+    a = {s: {"collision": 40.0 + s} for s in range(10)}
+    b = {s: {"collision": float(s % 2)} for s in range(10)}
+    b[99] = {"collision": 100.0}  # not shared: left out
+    lower = aggregate(a, b, "collision", -1, resamples=500)
+    assert lower.n == 10 and lower.improvement == 1.0
+    assert lower.iqm_a == pytest.approx(44.5) and lower.ci_a[0] <= 44.5 <= lower.ci_a[1]
+    assert lower.ci_improvement == (1.0, 1.0)
+    higher = aggregate(a, b, "collision", +1, resamples=500)
+    assert higher.improvement == 0.0 and higher.iqm_b == lower.iqm_b
+    same = aggregate(a, a, "collision", +1, resamples=2000)
+    assert same.improvement == 0.5 and same.ci_improvement[0] < 0.5 < same.ci_improvement[1]
+    with pytest.raises(ValueError, match="sign must be"):
+        aggregate(a, b, "collision", 0)
+    with pytest.raises(ValueError, match="share no seed"):
+        aggregate(a, {100: {"collision": 1.0}}, "collision", -1)

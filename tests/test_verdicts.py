@@ -81,6 +81,7 @@ def test_report_and_plot_from_records(tmp_path):
     text = report(DATA, episodes=3, cap=5)
     assert "| hypothesis | a | b | metric |" in text and "KM median" in text
     assert "**H1 (SSA+RL collides less than RL):" in text
+    assert "| IQM a [95% CI] | IQM b [95% CI] | P(b beats a as claimed) [95% CI] |" in text
     import shutil
 
     shutil.copytree(DATA, tmp_path / "r")
