@@ -587,6 +587,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="keep runs resumed by other sources than their start's (see --allow-mixed)",
     )
     sub.add_parser("plot", parents=[common], help="training curves like the paper's Fig. 4")
+    p_status = sub.add_parser(
+        "status",
+        parents=[common],
+        help="where a sweep stands: runs per row, finished for Tables I and II, being "
+        "written now, episodes and steps, commits and machines (reads the records only)",
+    )
+    p_status.add_argument(
+        "--episodes", type=_positive_int, default=50, help="Table I's episodes (default: 50)"
+    )
+    p_status.add_argument(
+        "--cap", type=_positive_int, default=300, help="Table II's cap (default: 300)"
+    )
     p_rep = sub.add_parser(
         "reproduce",
         help="re-run the first episodes of recorded runs with the code that wrote them "
@@ -760,6 +772,10 @@ def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
                 include_mixed=args.include_mixed,
             )  # fmt: skip
         )
+    elif args.command == "status":
+        from .status import status
+
+        print(status(args.out, args.episodes, args.cap), end="")
     elif args.command == "plot":
         from .tables import plot_curves
 

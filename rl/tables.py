@@ -122,24 +122,30 @@ def load_runs(
                 f"{path} is empty (no header): remove it, or rerun its run to write it."
             )
         cfg = header["config"]
-        name = cfg["variant"] + ("" if cfg["robot_model"] == "one_step" else " (continuous)")
-        if cfg.get("index_k", 1.0) != 1.0:
-            name += f" (k={cfg['index_k']:g})"
-        for field_name, tag in ABLATION_TAGS.items():
-            if cfg.get("td3", {}).get(field_name):
-                name += f" ({tag})"
-        cpo = cfg.get("cpo", {})
-        if cpo.get("preset", "ours") != "ours":
-            name += f" ({cpo['preset']})"
-        for option, (_, label) in CPOSettings.OPTIONS.items():
-            if cpo.get(option):
-                name += f" ({label})"
-        if cpo.get("batch_steps"):
-            name += f" ({cpo['batch_steps']}-step batches)"
-        runs.setdefault(name, []).append((int(cfg["seed"]), records))
+        runs.setdefault(row_name(cfg), []).append((int(cfg["seed"]), records))
     for name in runs:
         runs[name].sort(key=lambda t: t[0])
     return runs
+
+
+def row_name(cfg: dict[str, Any]) -> str:
+    """The table row of a run's config (as its header holds it): the variant, and the
+    robot model, index gain, ablations and CPO options where they are not the defaults."""
+    name = cfg["variant"] + ("" if cfg["robot_model"] == "one_step" else " (continuous)")
+    if cfg.get("index_k", 1.0) != 1.0:
+        name += f" (k={cfg['index_k']:g})"
+    for field_name, tag in ABLATION_TAGS.items():
+        if cfg.get("td3", {}).get(field_name):
+            name += f" ({tag})"
+    cpo = cfg.get("cpo", {})
+    if cpo.get("preset", "ours") != "ours":
+        name += f" ({cpo['preset']})"
+    for option, (_, label) in CPOSettings.OPTIONS.items():
+        if cpo.get(option):
+            name += f" ({label})"
+    if cpo.get("batch_steps"):
+        name += f" ({cpo['batch_steps']}-step batches)"
+    return name
 
 
 def _order(names: list[str]) -> list[str]:

@@ -94,7 +94,7 @@ def test_cli_help_explains_every_option(capsys):
     parser = build_parser()
     subparsers = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     assert set(subparsers.choices) == {
-        "safety", "efficiency", "compare", "table", "plot", "reproduce",
+        "safety", "efficiency", "compare", "table", "plot", "reproduce", "status",
     }  # fmt: skip
     for name, sub in subparsers.choices.items():
         for action in sub._actions:
