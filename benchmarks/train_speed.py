@@ -8,8 +8,10 @@ on the same environment: ``ClusteredDynamic-v0`` behind the compiled SSA filter
 (``envs.SafetyFilterWrapper``), in the same process, one torch thread each, float32.
 The rate counts the learning phase only (after the 1024 warm-up steps). For ours, the
 share of each step spent in the filter, the environment and the update is measured by
-timing those calls. The population (``rl.population``) trains P SSA+RL runs (seeds
-0..P-1) in one process on one core; its rate counts every member's steps.
+timing those calls, and the update's matmul FLOPs (torch's ``FlopCounterMode``) over its
+time give its rate beside a lone 256x256 float32 matmul's: how far a faster kernel could
+take it. The population (``rl.population``) trains P SSA+RL runs (seeds 0..P-1) in one
+process on one core; its rate counts every member's steps.
 
 Run: python benchmarks/train_speed.py [--steps 3000] [--repeats 2] [--sizes 2 8 16]
 """
@@ -34,9 +36,10 @@ class Timer:
     """Wraps a callable and adds its wall time to ``total``."""
 
     def __init__(self, fn):  # type: ignore[no-untyped-def]
-        self.fn, self.total = fn, 0.0
+        self.fn, self.total, self.calls = fn, 0.0, 0
 
     def __call__(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        self.calls += 1
         start = time.perf_counter()
         try:
             return self.fn(*args, **kwargs)
@@ -44,11 +47,36 @@ class Timer:
             self.total += time.perf_counter() - start
 
 
+def update_flops(trainer: Trainer) -> float:
+    """Matmul FLOPs of one TD3 update, forward and backward, as torch's FlopCounterMode
+    counts them (the actor's step at its share, 1 / policy_delay)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    delay = trainer.cfg.td3.policy_delay
+    with FlopCounterMode(display=False) as counter:
+        for _ in range(delay):
+            trainer.update()
+    return counter.get_total_flops() / delay
+
+
+def matmul_gflops(n: int = 256, repeats: int = 200) -> float:
+    """GFLOP/s of a lone n x n by n x n float32 matmul on this thread (median of 5)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    rates = []
+    for _ in range(5):
+        start = time.perf_counter()
+        for _ in range(repeats):
+            a @ b
+        rates.append(2 * n**3 * repeats / (time.perf_counter() - start) / 1e9)
+    return float(np.median(rates))
+
+
 def ours(steps: int, seed: int = 0) -> dict[str, float]:
     cfg = RunConfig(variant="SSA+RL", seed=seed, td3=TD3Config(learning_starts=WARMUP))
     trainer = Trainer(cfg)
     while trainer.total_steps < WARMUP:
         trainer.run_episode()
+    flops = update_flops(trainer)
     wrapper = trainer.env
     filt = Timer(wrapper.filter)
     wrapper.filter = filt
@@ -68,6 +96,8 @@ def ours(steps: int, seed: int = 0) -> dict[str, float]:
         "env": env_step.total / elapsed,
         "update": update.total / elapsed,
         "steps": n,
+        "update_mflop": flops / 1e6,
+        "update_gflops": flops * update.calls / update.total / 1e9,
     }
 
 
@@ -193,6 +223,11 @@ def _measure(steps: int, repeats: int, sizes: tuple[int, ...]) -> list[tuple[str
     print("\nShare of the single run's step: "
           + ", ".join(f"{k} {100 * v:.1f}%" for k, v in shares.items())
           + f", the rest (policy, buffers, Python) {100 * rest:.1f}%")  # fmt: skip
+    mflop, gflops = (float(np.median([x[k] for x in runs["ours"]]))
+                     for k in ("update_mflop", "update_gflops"))  # fmt: skip
+    print(f"The single run's update: {mflop:.0f} MFLOP of matmuls (torch's FlopCounterMode), "
+          f"done at {gflops:.1f} GFLOP/s; a lone 256x256 by 256x256 float32 matmul runs at "
+          f"{matmul_gflops():.1f} GFLOP/s on this core")  # fmt: skip
     return rows
 
 

@@ -36,6 +36,7 @@ def test_train_speed_runs(capsys):
     assert len(rows) >= 3 and all(r[1] > 0 for r in rows)
     out = capsys.readouterr().out
     assert "| population P=2, bfloat16 |" in out and "Share of the single run's step" in out
+    assert "The single run's update: " in out and "MFLOP of matmuls" in out
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
