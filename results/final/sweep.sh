@@ -13,18 +13,29 @@ cd "$(dirname "$0")/../.."
 PIN=1187f9cd3ce6905dbe163a264d8c87fb1cffc60f
 PY=${PYTHON:-.venv/bin/python}
 COMMON=(--pin "$PIN" --out results/final --dtype float32 --workers 2 --no-progress)
+# where the sweep stands, in the log at the start and after each step (the checkout's
+# code, which only reads the records)
+status() { date -u; $PY -m rl.experiments status --out results/final || true; }
+status
 for SEEDS in 0-9 10-19 20-29; do
   # Table I: the nine variants, 50 episodes each
   $PY -m rl.experiments safety --seeds "$SEEDS" "${COMMON[@]}"
+  status
   # Table III: the filter baselines and CPO (SSA+RL's runs are Table I's)
   $PY -m rl.experiments compare --seeds "$SEEDS" "${COMMON[@]}"
+  status
   # and CPO with the reference library's constants (OmniSafe's), Table III's main CPO row
   $PY -m rl.experiments compare --variants CPO --cpo-preset omnisafe --seeds "$SEEDS" "${COMMON[@]}"
+  status
 done
 # The ablations of the authors' TD target and target noise; the continuous robot model
 $PY -m rl.experiments safety --variants SSA+RL LfD+SSA+RL --bootstrap-terminal --seeds 0-29 "${COMMON[@]}"
+status
 $PY -m rl.experiments safety --variants SSA+RL LfD+SSA+RL --absolute-target-noise --seeds 0-29 "${COMMON[@]}"
+status
 $PY -m rl.experiments safety --variants SSA+RL --robot-model continuous --seeds 0-29 "${COMMON[@]}"
+status
 # Table II, last (the longest step): seeds 0-9 of every variant continue from their
 # Table I checkpoints to the threshold, at most 300 episodes
 $PY -m rl.experiments efficiency --seeds 0-9 --cap 300 "${COMMON[@]}"
+status
