@@ -10,9 +10,11 @@ interval over seeds, and Wilcoxon's signed-rank test (scipy; exact for small sam
 
     python -m rl.stats OUT "SSA+RL" "SSA+RL (bootstrap-terminal)" [--episodes 50]
     python -m rl.stats results/final "SSA+RL" "SSA+RL" --out-b results/precision-float32
+    python -m rl.stats results/final-bf16 --every-row --out-b results/final
 
 (``--out-b``: row b's runs come from another results directory, e.g. the same variant
-trained another way.)
+trained another way; ``--every-row``: every row the two directories share, each run
+paired with the same row and seed, e.g. one sweep in two precisions.)
 """
 
 from __future__ import annotations
@@ -176,22 +178,64 @@ def compare_rows(
     return [paired(found[0], found[1], m) for m in METRICS]
 
 
+def compare_sweeps(out: Path, out_b: Path, episodes: int = 50) -> tuple[list[Paired], list[str]]:
+    """Every Table I metric of two whole sweeps (e.g. the same sweep in two precisions):
+    each run under ``out_b`` paired with the run of the same row and seed under ``out``,
+    over every row both have; and those rows."""
+    from .tables import load_runs
+
+    a_runs, b_runs = load_runs(out), load_runs(out_b)
+    a: dict[int, dict[str, float]] = {}
+    b: dict[int, dict[str, float]] = {}
+    rows = []
+    for row in sorted(set(a_runs) & set(b_runs)):
+        mine = {s: per_run(r, episodes) for s, r in a_runs[row] if len(r) >= episodes}
+        theirs = {s: per_run(r, episodes) for s, r in b_runs[row] if len(r) >= episodes}
+        shared = sorted(set(mine) & set(theirs))
+        rows += [row] if shared else []
+        for seed in shared:
+            a[len(a)], b[len(b)] = mine[seed], theirs[seed]
+    if not a:
+        raise SystemExit(f"{out} and {out_b} share no finished run (the same row and seed)")
+    return [paired(a, b, m) for m in METRICS], rows
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m rl.stats", description=__doc__.split("\n\n")[0]
     )
     parser.add_argument("out", type=Path, help="results directory (records under OUT/records)")
-    parser.add_argument("row_a", help='a table row, e.g. "SSA+RL"')
-    parser.add_argument("row_b", help='another, e.g. "SSA+RL (bootstrap-terminal)"')
+    parser.add_argument("row_a", nargs="?", help='a table row, e.g. "SSA+RL"')
+    parser.add_argument("row_b", nargs="?", help='another, e.g. "SSA+RL (bootstrap-terminal)"')
     parser.add_argument("--episodes", type=int, default=50, help="first episodes per run (50)")
     parser.add_argument("--out-b", type=Path, default=None, help="row b's results directory")
+    parser.add_argument(
+        "--every-row", action="store_true",
+        help="instead of two rows: every run under --out-b against the run of the same row "
+        "and seed under OUT, over every row both have (two sweeps as a whole)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    rows = compare_rows(args.out, args.row_a, args.row_b, args.episodes, args.out_b)
+    if args.every_row:
+        if args.out_b is None:
+            parser.error("--every-row compares OUT with another sweep: give it as --out-b")
+        if args.row_a or args.row_b:
+            parser.error("--every-row compares every row both sweeps have: give no rows")
+        rows, names = compare_sweeps(args.out, args.out_b, args.episodes)
+        print(f"{args.out_b} minus {args.out}, paired by row and seed ({rows[0].n} runs of "
+              f"{len(names)} rows: {', '.join(names)}; first {args.episodes} "
+              "episodes)\n")  # fmt: skip
+        unit = "runs"
+    else:
+        if not (args.row_a and args.row_b):
+            parser.error("give two rows (ROW_A ROW_B), or --every-row with --out-b")
+        rows = compare_rows(args.out, args.row_a, args.row_b, args.episodes, args.out_b)
+        print(f"{args.row_b} minus {args.row_a}, paired by seed ({rows[0].n} seeds, first "
+              f"{args.episodes} episodes)\n")  # fmt: skip
+        unit = "seeds"
     holm_p = holm([r.p_value for r in rows])
-    print(f"{args.row_b} minus {args.row_a}, paired by seed ({rows[0].n} seeds, first "
-          f"{args.episodes} episodes)\n")  # fmt: skip
     print(
-        "| metric | a | b | b - a [95% bootstrap CI] | seeds b > a / b < a | Wilcoxon p | Holm p |"
+        f"| metric | a | b | b - a [95% bootstrap CI] | {unit} b > a / b < a | Wilcoxon p "
+        "| Holm p |"
     )
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r, hp in zip(rows, holm_p, strict=True):

@@ -85,3 +85,32 @@ def test_aggregate_follows_the_claimed_direction_over_shared_seeds():
         aggregate(a, b, "collision", 0)
     with pytest.raises(ValueError, match="share no seed"):
         aggregate(a, {100: {"collision": 1.0}}, "collision", -1)
+
+
+def test_two_sweeps_pair_every_run_by_row_and_seed(tmp_path, capsys):
+    import json
+    import shutil
+    from pathlib import Path
+
+    from rl.stats import compare_sweeps, main
+
+    data = Path(__file__).parent / "data" / "results"
+    shutil.copytree(data, tmp_path / "a")
+    shutil.copytree(data, tmp_path / "b")
+    (tmp_path / "b" / "records" / "ssa-rl" / "seed0.jsonl").unlink()  # only in a: left out
+    changed = tmp_path / "b" / "records" / "rl" / "seed0.jsonl"
+    lines = changed.read_text().splitlines()
+    for i in (1, 2, 3):  # the first three episodes of one run now reach the goal
+        lines[i] = json.dumps(dict(json.loads(lines[i]), outcome="success"))
+    changed.write_text("\n".join(lines) + "\n")
+    rows, names = compare_sweeps(tmp_path / "a", tmp_path / "b", episodes=3)
+    assert names == ["RL", "SSA+RL"]
+    success = next(r for r in rows if r.metric == "success")
+    assert success.n == 5 and success.higher == 1 and success.lower == 0
+    assert next(r for r in rows if r.metric == "reward").diff == 0  # reward kept as it was
+    main([str(tmp_path / "a"), "--every-row", "--out-b", str(tmp_path / "b"), "--episodes", "3"])
+    assert "paired by row and seed (5 runs of 2 rows: RL, SSA+RL;" in capsys.readouterr().out
+    for bad in (["--every-row"], ["RL", "RL", "--every-row", "--out-b", str(tmp_path / "b")]):
+        with pytest.raises(SystemExit) as exc:
+            main([str(tmp_path / "a"), *bad])
+        assert exc.value.code == 2
