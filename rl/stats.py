@@ -52,6 +52,23 @@ def per_run(records: list[dict[str, Any]], episodes: int) -> dict[str, float]:
     return {**rate, "reward": float(np.mean([r["reward"] for r in first]))}
 
 
+def finished(
+    runs: list[tuple[int, list[dict[str, Any]]]], episodes: int
+) -> dict[int, dict[str, float]]:
+    """A row's runs that have ``episodes`` episodes, by seed: their Table I numbers."""
+    return {s: per_run(r, episodes) for s, r in runs if len(r) >= episodes}
+
+
+def _shared(
+    a: dict[int, dict[str, float]], b: dict[int, dict[str, float]], metric: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """``metric`` of a and of b over the seeds both have, in seed order."""
+    seeds = sorted(set(a) & set(b))
+    if not seeds:
+        raise ValueError("the two rows share no seed: compare them over the same seeds")
+    return np.array([a[s][metric] for s in seeds]), np.array([b[s][metric] for s in seeds])
+
+
 def paired(
     a: dict[int, dict[str, float]],
     b: dict[int, dict[str, float]],
@@ -62,17 +79,13 @@ def paired(
     """b - a over the seeds both have, with a bootstrap CI and a signed-rank test."""
     from scipy.stats import wilcoxon
 
-    seeds = sorted(set(a) & set(b))
-    if not seeds:
-        raise ValueError("the two rows share no seed: a paired comparison needs the same seeds")
-    x = np.array([a[s][metric] for s in seeds])
-    y = np.array([b[s][metric] for s in seeds])
+    x, y = _shared(a, b, metric)
     d = y - x
     rng = np.random.default_rng(seed)
     boots = rng.choice(d, size=(resamples, len(d)), replace=True).mean(axis=1)
     lo, hi = np.percentile(boots, [2.5, 97.5])
     p = 1.0 if np.all(d == 0) else float(wilcoxon(d, zero_method="wilcox").pvalue)
-    return Paired(metric, len(seeds), float(x.mean()), float(y.mean()), float(d.mean()),
+    return Paired(metric, len(x), float(x.mean()), float(y.mean()), float(d.mean()),
                   (float(lo), float(hi)), p, int((d > 0).sum()), int((d < 0).sum()))  # fmt: skip
 
 
@@ -124,11 +137,7 @@ def aggregate(
 
     if sign not in (-1, 1):
         raise ValueError(f"sign must be +1 (higher is better) or -1 (lower is), not {sign!r}")
-    seeds = sorted(set(a) & set(b))
-    if not seeds:
-        raise ValueError("the two rows share no seed: compare them over the same seeds")
-    x = np.array([a[s][metric] for s in seeds])
-    y = np.array([b[s][metric] for s in seeds])
+    x, y = _shared(a, b, metric)
 
     def interval(samples: tuple[np.ndarray, ...], stat: Any, k: int) -> tuple[float, float]:
         if all(np.all(v == v[0]) for v in samples):  # one value: the interval is a point
@@ -143,7 +152,7 @@ def aggregate(
         return improvement(sign * yb, sign * xa, axis)
 
     return Aggregate(
-        metric, len(seeds),
+        metric, len(x),
         float(iqm(x)), interval((x,), iqm, 0),
         float(iqm(y)), interval((y,), iqm, 1),
         float(better(y, x)), interval((y, x), better, 2),
@@ -174,7 +183,7 @@ def compare_rows(
         runs = load_runs(where)
         if row not in runs:
             raise SystemExit(f"no runs of {row!r} under {where}/records; rows: {sorted(runs)}")
-        found.append({s: per_run(r, episodes) for s, r in runs[row] if len(r) >= episodes})
+        found.append(finished(runs[row], episodes))
     return [paired(found[0], found[1], m) for m in METRICS]
 
 
@@ -189,8 +198,7 @@ def compare_sweeps(out: Path, out_b: Path, episodes: int = 50) -> tuple[list[Pai
     b: dict[int, dict[str, float]] = {}
     rows = []
     for row in sorted(set(a_runs) & set(b_runs)):
-        mine = {s: per_run(r, episodes) for s, r in a_runs[row] if len(r) >= episodes}
-        theirs = {s: per_run(r, episodes) for s, r in b_runs[row] if len(r) >= episodes}
+        mine, theirs = finished(a_runs[row], episodes), finished(b_runs[row], episodes)
         shared = sorted(set(mine) & set(theirs))
         rows += [row] if shared else []
         for seed in shared:

@@ -58,9 +58,9 @@ def being_written(records: Path, held: set[str] | None) -> bool | None:
     return f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}" in held
 
 
-def status(out: Path, episodes: int = 50, cap: int = 300, rule: StopRule | None = None) -> str:
+def status(out: Path, episodes: int = 50, cap: int = 300) -> str:
     """The sweep under ``out`` as markdown (see the module docstring)."""
-    rule = rule or StopRule()
+    rule = StopRule()  # Table II's threshold and window
     rows: dict[str, Row] = {}
     commits: Counter[str] = Counter()
     machines: Counter[str] = Counter()

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from .config import StopRule, threshold_episode
-from .stats import Paired, aggregate, holm, paired, per_run
+from .stats import Paired, aggregate, finished, holm, paired
 from .variants import CPO_MAIN, VARIANTS
 
 ALPHA = 0.05
@@ -116,15 +116,15 @@ Table = dict[str, dict[int, dict[str, float]]]
 
 def per_row(runs: Runs, episodes: int) -> Table:
     """Each row's finished runs by seed: their Table I numbers over ``episodes``."""
-    return {
-        name: {s: per_run(r, episodes) for s, r in seeds if len(r) >= episodes}
-        for name, seeds in runs.items()
-    }
+    return {name: finished(seeds, episodes) for name, seeds in runs.items()}
 
 
 def judge(runs: Runs, episodes: int = 50) -> list[Judged]:
     """Every comparison of every hypothesis whose two rows have runs, Holm-corrected."""
-    table = per_row(runs, episodes)
+    return _judge(per_row(runs, episodes))
+
+
+def _judge(table: Table) -> list[Judged]:
     todo = []
     for h in HYPOTHESES:
         for a, b, metric, sign in h.comparisons:
@@ -247,7 +247,8 @@ def report(
     from .tables import _order, load_runs
 
     runs = load_runs(out)
-    judged = judge(runs, episodes)
+    table = per_row(runs, episodes)
+    judged = _judge(table)
     lines = [
         f"Paired by seed over the first {episodes} episodes; Holm over all "
         f"{len(judged)} comparisons; alpha {ALPHA}.\n",
@@ -266,7 +267,7 @@ def report(
     for h in HYPOTHESES:
         lines.append(f"- **{h.name} ({h.claim}): {verdict(h.name, judged)}.**")
     if judged:
-        lines += ["", *aggregates_table(judged, per_row(runs, episodes))]
+        lines += ["", *aggregates_table(judged, table)]
     lines += [
         "",
         f"Table II as time to the threshold (cap {cap}; a run that has not reached it is "
