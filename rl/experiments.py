@@ -582,6 +582,11 @@ def build_parser() -> argparse.ArgumentParser:
         "from leaving only the fast ones in)",
     )  # fmt: skip
     p_table.add_argument(
+        "--efficiency-out", type=Path, default=None, metavar="DIR",
+        help="Table II's runs are under DIR/records, a sweep of their own (default: OUT's, "
+        "Table I's runs continued by `efficiency`)",
+    )  # fmt: skip
+    p_table.add_argument(
         "--include-mixed",
         action="store_true",
         help="keep runs resumed by other sources than their start's (see --allow-mixed)",
@@ -770,6 +775,7 @@ def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
                 safety_episodes=args.safety_episodes,
                 efficiency_seeds=args.efficiency_seeds,
                 include_mixed=args.include_mixed,
+                efficiency_out=args.efficiency_out,
             )  # fmt: skip
         )
     elif args.command == "status":

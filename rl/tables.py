@@ -322,15 +322,18 @@ def write_tables(
     safety_episodes: int = 50,
     efficiency_seeds: Collection[int] | None = None,
     include_mixed: bool = False,
+    efficiency_out: Path | None = None,
 ) -> str:
     """Write table1/table2 as Markdown and CSV into ``out``; returns the Markdown.
-    Table II counts only the runs of ``efficiency_seeds`` (default: all); mixed runs are
-    left out unless ``include_mixed``."""
+    Table II counts only the runs of ``efficiency_seeds`` (default: all), read from
+    ``efficiency_out`` where its runs are a sweep of their own (default: ``out``'s, the
+    Table I runs continued); mixed runs are left out unless ``include_mixed``."""
     runs = load_runs(out, include_mixed)
     if not runs:
         return f"no records under {out / 'records'}; run `python -m rl.experiments safety` first."
+    eff = runs if efficiency_out is None else load_runs(efficiency_out, include_mixed)
     md1, csv1 = table1(_only(runs, VARIANTS), safety_episodes)
-    md2, csv2 = table2(_only(runs, VARIANTS), cap, efficiency_seeds)
+    md2, csv2 = table2(_only(eff, VARIANTS), cap, efficiency_seeds)
     text = ""
     table3_names = {*BASELINES, "SSA+RL"}
     if any(name.split(" (")[0] in BASELINES for name in runs):

@@ -241,12 +241,18 @@ def early_successes(runs: list[tuple[int, list[dict[str, Any]]]], episodes: int)
 
 
 def report(
-    out: Path, episodes: int = 50, cap: int = 300, seeds: Collection[int] | None = None
+    out: Path,
+    episodes: int = 50,
+    cap: int = 300,
+    seeds: Collection[int] | None = None,
+    efficiency_out: Path | None = None,
 ) -> str:
-    """The results page's verdicts section, in markdown."""
+    """The results page's verdicts section, in markdown; Table II's runs from
+    ``efficiency_out`` where they are a sweep of their own (default: ``out``'s)."""
     from .tables import _order, load_runs
 
     runs = load_runs(out)
+    eff = runs if efficiency_out is None else load_runs(efficiency_out)
     table = per_row(runs, episodes)
     judged = _judge(table)
     lines = [
@@ -279,13 +285,13 @@ def report(
         f"/ all successes (first {episodes}) |",
         "| --- | ---: | ---: | ---: | ---: |",
     ]
-    table2 = [n for n in _order(list(runs)) if n.split(" (")[0] in VARIANTS]  # Table I's
-    times = {n: event_times(runs[n], cap, seeds) for n in table2}
+    table2 = [n for n in _order(list(eff)) if n.split(" (")[0] in VARIANTS]  # Table I's
+    times = {n: event_times(eff[n], cap, seeds) for n in table2}
     for name, (reached, censored) in times.items():
         if not reached and not censored:
             continue
         med, lo, hi = km_median(reached, censored) if reached else (np.inf,) * 3
-        before, total = early_successes(runs[name], episodes)
+        before, total = early_successes(runs.get(name, []), episodes)
         lines.append(
             f"| {name} | {len(reached) + len(censored)} | {len(reached)} | "
             f"{_ep(med)} [{_ep(lo)}, {_ep(hi)}] | {before} / {total} |"
@@ -304,8 +310,14 @@ def _ep(value: float) -> str:
     return "not reached" if not np.isfinite(value) else f"{value:.0f}"
 
 
-def plot_survival(out: Path, cap: int = 300, seeds: Collection[int] | None = None) -> Path:
-    """Kaplan-Meier curves of the share of runs not yet at the threshold, per variant."""
+def plot_survival(
+    out: Path,
+    cap: int = 300,
+    seeds: Collection[int] | None = None,
+    efficiency_out: Path | None = None,
+) -> Path:
+    """Kaplan-Meier curves of the share of runs not yet at the threshold, per variant,
+    drawn into ``out`` from the runs in ``efficiency_out`` (default: ``out``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -314,7 +326,7 @@ def plot_survival(out: Path, cap: int = 300, seeds: Collection[int] | None = Non
 
     from .tables import _order, load_runs
 
-    runs = load_runs(out)
+    runs = load_runs(out if efficiency_out is None else efficiency_out)
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for name in [n for n in _order(list(runs)) if n.split(" (")[0] in VARIANTS]:
         reached, censored = event_times(runs[name], cap, seeds)
@@ -347,11 +359,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=50, help="Table I's episodes (50)")
     parser.add_argument("--cap", type=int, default=300, help="Table II's cap (300)")
     parser.add_argument("--efficiency-seeds", type=parse_seeds, default=None, metavar="SEEDS")
+    parser.add_argument(
+        "--efficiency-out", type=Path, default=None, metavar="DIR",
+        help="Table II's runs are under DIR/records, a sweep of their own (default: OUT's)",
+    )  # fmt: skip
     parser.add_argument("--plot", action="store_true", help="also draw OUT/table2_survival.png")
     args = parser.parse_args(argv)
-    print(report(args.out, args.episodes, args.cap, args.efficiency_seeds))
+    eff = args.efficiency_seeds, args.efficiency_out
+    print(report(args.out, args.episodes, args.cap, *eff))
     if args.plot:
-        print(f"wrote {plot_survival(args.out, args.cap, args.efficiency_seeds)}")
+        print(f"wrote {plot_survival(args.out, args.cap, *eff)}")
 
 
 if __name__ == "__main__":

@@ -53,6 +53,25 @@ def test_table_two_leaves_out_unfinished_runs_only_among_the_given_seeds(tmp_pat
     assert "| 2/2 | 2/2 |" in ssa
 
 
+def test_table_two_from_a_sweep_of_its_own(tmp_path):
+    """--efficiency-out: Table II counts the runs of another directory (an efficiency sweep
+    of fresh runs), Table I those of OUT; here Table II's directory holds SSA+RL's seeds 0
+    and 2 only."""
+    shutil.copytree(DATA, tmp_path / "results")
+    eff = tmp_path / "eff" / "records" / "ssa-rl"
+    eff.mkdir(parents=True)
+    for seed in (0, 2):
+        shutil.copy(DATA / "records" / "ssa-rl" / f"seed{seed}.jsonl", eff)
+    main(["table", "--out", str(tmp_path / "results"), "--cap", "60",
+          "--efficiency-out", str(tmp_path / "eff")])  # fmt: skip
+    out = tmp_path / "results"
+    assert (out / "table1.md").read_text() == (DATA / "expected" / "table1.md").read_text()
+    table2_rows = [ln for ln in (out / "table2.md").read_text().splitlines() if ln.startswith("| ")]
+    ssa = next(line for line in table2_rows if line.startswith("| SSA+RL |"))
+    assert "| 2/2 | 1/2 |" in ssa  # seed 2 never reaches 1900 and ran to the cap
+    assert len(table2_rows) == 3  # the header, its rule and SSA+RL: no RL runs there
+
+
 @pytest.mark.parametrize("trainer", ["single", "population"])
 def test_sweep_skips_finished_runs_and_resumes(tmp_path, trainer):
     cfgs = [replace(tiny("SSA+RL", seed=s, steps=40), trainer=trainer) for s in (0, 1, 2)]

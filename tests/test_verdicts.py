@@ -88,6 +88,29 @@ def test_report_and_plot_from_records(tmp_path):
     assert plot_survival(tmp_path / "r", cap=5).exists()
 
 
+def _survival_rows(text):
+    """variant -> its line of the report's Table II (and log-rank) section."""
+    lines = text.split("KM median")[1].splitlines()
+    return {ln.split(" | ")[0][2:]: ln for ln in lines if ln.startswith("| ") and "---" not in ln}
+
+
+def test_table_two_verdicts_from_a_sweep_of_its_own(tmp_path):
+    """With efficiency_out, the survival rows and curves count that directory's runs (here
+    SSA+RL's seed 0 alone), the early successes still Table I's runs."""
+    import shutil
+
+    eff = tmp_path / "eff"
+    (eff / "records" / "ssa-rl").mkdir(parents=True)
+    shutil.copy(DATA / "records" / "ssa-rl" / "seed0.jsonl", eff / "records" / "ssa-rl")
+    both = _survival_rows(report(DATA, episodes=3, cap=5))
+    own = _survival_rows(report(DATA, episodes=3, cap=5, efficiency_out=eff))
+    assert set(both) >= {"RL", "SSA+RL"} and set(own) == {"SSA+RL"}
+    assert own["SSA+RL"].split(" | ")[1] == "1" and both["SSA+RL"].split(" | ")[1] == "3"
+    assert own["SSA+RL"].split(" | ")[-1] == both["SSA+RL"].split(" | ")[-1]  # early successes
+    shutil.copytree(DATA, tmp_path / "r")
+    assert plot_survival(tmp_path / "r", cap=5, efficiency_out=eff).exists()
+
+
 def test_a_hypothesis_with_untested_comparisons_says_so():
     runs = {
         "CPO": [(s, run_of(["collision"] * 5 + ["failure"] * 5)) for s in range(10)],
