@@ -34,7 +34,9 @@ $PY -m rl.experiments safety --variants SSA+RL LfD+SSA+RL --absolute-target-nois
 status
 $PY -m rl.experiments safety --variants SSA+RL --robot-model continuous --seeds 0-29 "${COMMON[@]}"
 status
-# Table II, last: seeds 0-9 of every variant continue from their Table I checkpoints to
-# the threshold, at most 300 episodes
-$PY -m rl.experiments efficiency --seeds 0-9 --cap 300 "${COMMON[@]}"
+# Table II, last (the longest step): seeds 0-9 of every variant to the threshold, at most
+# 300 episodes, as runs of their own in results/final-bf16/table2 (a checkout has no
+# checkpoints of another session's runs, so continuing Table I's would recompute their 50
+# episodes anyway, and only on the kind of CPU that computed them)
+$PY -m rl.experiments efficiency --seeds 0-9 --cap 300 "${COMMON[@]}" --out results/final-bf16/table2
 status
