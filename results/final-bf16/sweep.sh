@@ -14,6 +14,9 @@ PIN=66247b07764e7cd8ca456e21d282706d30a47820
 PY=${PYTHON:-.venv/bin/python}
 COMMON=(--pin "$PIN" --out results/final-bf16 --dtype bfloat16 --workers 2 --no-progress)
 status() { date -u; $PY -m rl.experiments status --out results/final-bf16 || true; }
+# 66247b0's headers do not name the machine: each start of the sweep logs it (committed)
+$PY -c "import json, time; from rl.book import machine; print(json.dumps({'started': \
+time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime()), **machine()}))" >> results/final-bf16/machines.log
 status
 for SEEDS in 0-9 10-19 20-29; do
   # Table I: the nine variants, 50 episodes each
