@@ -2,7 +2,8 @@
 table row, how many runs there are, how many have their Table I episodes, how many have
 finished Table II's protocol (the threshold reached, or the cap), how many are being
 written now, and the episodes and environment steps recorded; then which commits and
-which machines computed them, and when the newest episode was written.
+which machines computed them, and when the newest episode was written; then the same for
+the sweep's Table II runs where they are runs of their own, in ``OUT/table2``.
 
     python -m rl.experiments status --out results/final [--episodes 50] [--cap 300]
 """
@@ -19,6 +20,10 @@ from .book import mixed_marker
 from .config import StopRule, threshold_episode
 from .records import read_records
 from .tables import _order, row_name
+
+TABLE2 = "table2"
+"""Where a sweep keeps Table II's runs when they are runs of their own (``OUT/table2``, as
+``results/*/sweep.sh`` has them): the status of a sweep shows theirs after its own."""
 
 
 @dataclass
@@ -109,7 +114,10 @@ def status(out: Path, episodes: int = 50, cap: int = 300) -> str:
             f"| {r.writing} | {r.episodes:,} | {r.steps:,} |"
         )
     lines += ["", "commits: " + _counts(commits), "machines: " + _counts(machines)]
-    return "\n".join(lines) + "\n"
+    text = "\n".join(lines) + "\n"
+    if (out / TABLE2 / "records").is_dir():  # the sweep's Table II, runs of their own
+        text += "\nTable II's runs:\n\n" + status(out / TABLE2, episodes, cap)
+    return text
 
 
 def _counts(counter: Counter[str]) -> str:

@@ -67,3 +67,14 @@ def test_the_command_line_and_an_empty_folder(tmp_path, capsys):
     write_run(tmp_path, "rl", "RL", 0, [0.0] * 5)
     main(["status", "--out", str(tmp_path), "--episodes", "5", "--cap", "5"])
     assert "| RL | 1 | 0 | 1 | 1 |" in capsys.readouterr().out
+
+
+def test_table_two_runs_of_their_own_follow_the_sweep(tmp_path):
+    write_run(tmp_path, "rl", "RL", 0, [0.0] * 50)
+    assert "Table II's runs" not in status(tmp_path)
+    write_run(tmp_path / "table2", "rl", "RL", 0, [0.0] * 300)  # capped
+    text = status(tmp_path, episodes=50, cap=300)
+    own, table2 = text.split("Table II's runs:")
+    assert row(own, "RL") == "| RL | 1 | 0 | 1 | 0 | 0 | 50 | 5,000 |"
+    assert row(table2, "RL") == "| RL | 1 | 0 | 1 | 1 | 0 | 300 | 30,000 |"
+    assert f"{tmp_path / 'table2'}: 1 runs in 1 rows" in table2
