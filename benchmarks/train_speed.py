@@ -14,6 +14,7 @@ take it. The population (``rl.population``) trains P SSA+RL runs (seeds 0..P-1) 
 process on one core; its rate counts every member's steps.
 
 Run: python benchmarks/train_speed.py [--steps 3000] [--repeats 2] [--sizes 2 8 16]
+[--dtypes float32 bfloat16]
 """
 
 from __future__ import annotations
@@ -173,19 +174,24 @@ def sb3(steps: int, seed: int = 0) -> dict[str, float]:
 
 
 def main(
-    steps: int = 3000, repeats: int = 2, sizes: tuple[int, ...] = (2, 8, 16)
+    steps: int = 3000,
+    repeats: int = 2,
+    sizes: tuple[int, ...] = (2, 8, 16),
+    dtypes: tuple[str, ...] = ("float32", "bfloat16"),
 ) -> list[tuple[str, float, float]]:
     torch.set_num_threads(1)
     keep_freed_memory()  # as rl.population.run_population does (the single run: no effect)
     torch.set_flush_denormal(True)  # as the sweep workers run; undone below
     try:
-        return _measure(steps, repeats, sizes)
+        return _measure(steps, repeats, sizes, dtypes)
     finally:
         torch.set_flush_denormal(False)
 
 
-def _measure(steps: int, repeats: int, sizes: tuple[int, ...]) -> list[tuple[str, float, float]]:
-    pops = [(p, d) for p in sizes for d in ("float32", "bfloat16")]
+def _measure(
+    steps: int, repeats: int, sizes: tuple[int, ...], dtypes: tuple[str, ...]
+) -> list[tuple[str, float, float]]:
+    pops = [(p, d) for p in sizes for d in dtypes]
     runs: dict[str, list[dict[str, float]]] = {"ours": [], "sb3": []}
     runs |= {f"pop{p}-{d}": [] for p, d in pops}
     for r in range(repeats):  # interleaved, so drift of the machine hits every row
@@ -236,5 +242,12 @@ if __name__ == "__main__":
     parser.add_argument("--steps", type=int, default=3000, help="learning steps per row")
     parser.add_argument("--repeats", type=int, default=2, help="runs of each row")
     parser.add_argument("--sizes", type=int, nargs="+", default=[2, 8, 16], help="population sizes")
+    parser.add_argument(
+        "--dtypes",
+        nargs="+",
+        choices=("float32", "bfloat16"),
+        default=["float32", "bfloat16"],
+        help="the populations' precisions (bfloat16 crawls on CPUs with AVX2 only)",
+    )
     args = parser.parse_args()
-    main(args.steps, args.repeats, tuple(args.sizes))
+    main(args.steps, args.repeats, tuple(args.sizes), tuple(args.dtypes))

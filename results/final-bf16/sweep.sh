@@ -41,5 +41,8 @@ status
 # 300 episodes, as runs of their own in results/final-bf16/table2 (a checkout has no
 # checkpoints of another session's runs, so continuing Table I's would recompute their 50
 # episodes anyway, and only on the kind of CPU that computed them)
-$PY -m rl.experiments efficiency --seeds 0-9 --cap 300 "${COMMON[@]}" --out results/final-bf16/table2
+# in populations of 2, not 8: a run that never reaches the threshold trains 300 episodes of
+# 1000 steps, and a session (3 hours, a fresh checkout without checkpoints) must finish
+# it or recompute it from episode 0 (results/README.md, "Table II's populations")
+$PY -m rl.experiments efficiency --seeds 0-9 --cap 300 "${COMMON[@]}" --members 2 --out results/final-bf16/table2
 status
