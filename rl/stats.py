@@ -5,7 +5,8 @@ stream, so their difference per seed is the comparison to make (not two overlapp
 intervals). For each metric of Table I (success, collision and failure rates and the mean
 reward over a run's first N episodes): the mean paired difference, a percentile bootstrap
 interval over seeds, and Wilcoxon's signed-rank test (scipy; exact for small samples);
-:func:`holm` corrects a family of p-values. :func:`aggregate` adds rliable's measures
+:func:`holm` corrects a family of p-values; :func:`power` is the test's power to find a
+given difference with a given number of seeds. :func:`aggregate` adds rliable's measures
 (the interquartile mean and the probability of improvement), computed with scipy.
 
     python -m rl.stats OUT "SSA+RL" "SSA+RL (bootstrap-terminal)" [--episodes 50]
@@ -59,7 +60,7 @@ def finished(
     return {s: per_run(r, episodes) for s, r in runs if len(r) >= episodes}
 
 
-def _shared(
+def shared(
     a: dict[int, dict[str, float]], b: dict[int, dict[str, float]], metric: str
 ) -> tuple[np.ndarray, np.ndarray]:
     """``metric`` of a and of b over the seeds both have, in seed order."""
@@ -79,7 +80,7 @@ def paired(
     """b - a over the seeds both have, with a bootstrap CI and a signed-rank test."""
     from scipy.stats import wilcoxon
 
-    x, y = _shared(a, b, metric)
+    x, y = shared(a, b, metric)
     d = y - x
     rng = np.random.default_rng(seed)
     boots = rng.choice(d, size=(resamples, len(d)), replace=True).mean(axis=1)
@@ -137,7 +138,7 @@ def aggregate(
 
     if sign not in (-1, 1):
         raise ValueError(f"sign must be +1 (higher is better) or -1 (lower is), not {sign!r}")
-    x, y = _shared(a, b, metric)
+    x, y = shared(a, b, metric)
 
     def interval(samples: tuple[np.ndarray, ...], stat: Any, k: int) -> tuple[float, float]:
         if all(np.all(v == v[0]) for v in samples):  # one value: the interval is a point
@@ -157,6 +158,40 @@ def aggregate(
         float(iqm(y)), interval((y,), iqm, 1),
         float(better(y, x)), interval((y, x), better, 2),
     )  # fmt: skip
+
+
+def power(
+    diffs: np.ndarray,
+    effect: float,
+    n: int,
+    alpha: float = 0.05,
+    resamples: int = 2_000,
+    seed: int = 0,
+) -> float:
+    """The power of :func:`paired`'s test to find a mean difference of ``effect`` with
+    ``n`` seeds: the share of ``resamples`` bootstrap samples of ``n`` paired differences,
+    drawn from the observed ``diffs`` shifted to mean ``effect`` (their spread and shape
+    kept), whose Wilcoxon p is below ``alpha`` with the sign of ``effect``. The p is the
+    normal approximation (with the tie correction), which is what :func:`paired`'s test
+    uses on differences with ties from 14 seeds on (scipy's ``method="auto"``; below that
+    it permutes exhaustively, too slow to repeat thousands of times).
+
+    Raises:
+        ValueError: fewer than two differences, or ``effect`` zero (no direction to find).
+    """
+    from scipy.stats import wilcoxon
+
+    d = np.asarray(diffs, dtype=float)
+    if d.size < 2:
+        raise ValueError(f"power needs at least two paired differences; got {d.size}")
+    if effect == 0:
+        raise ValueError("power of finding a zero effect is not defined: give effect != 0")
+    rng = np.random.default_rng(seed)
+    sample = rng.choice(d - d.mean() + effect, size=(resamples, n), replace=True)
+    with np.errstate(invalid="ignore", divide="ignore"):  # an all-zero sample: p is nan
+        p = wilcoxon(sample, axis=1, zero_method="wilcox", method="asymptotic").pvalue
+    found = (p < alpha) & (np.sign(sample.mean(axis=1)) == np.sign(effect))
+    return float(found.mean())
 
 
 def holm(p_values: list[float]) -> list[float]:
@@ -199,9 +234,9 @@ def compare_sweeps(out: Path, out_b: Path, episodes: int = 50) -> tuple[list[Pai
     rows = []
     for row in sorted(set(a_runs) & set(b_runs)):
         mine, theirs = finished(a_runs[row], episodes), finished(b_runs[row], episodes)
-        shared = sorted(set(mine) & set(theirs))
-        rows += [row] if shared else []
-        for seed in shared:
+        both = sorted(set(mine) & set(theirs))
+        rows += [row] if both else []
+        for seed in both:
             a[len(a)], b[len(b)] = mine[seed], theirs[seed]
     if not a:
         raise SystemExit(f"{out} and {out_b} share no finished run (the same row and seed)")

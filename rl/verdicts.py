@@ -9,7 +9,10 @@ rliable's interquartile means and probabilities of improvement, :func:`rl.stats.
 A comparison *supports* its claim when its Holm-adjusted p is below 0.05 and its
 difference has the claimed sign, *contradicts* it when significant the other way, and
 *shows nothing* otherwise; a hypothesis is supported when all its comparisons are,
-contradicted when one is, "partly" when some are, and "not shown" when none are.
+contradicted when one is, "partly" when some are, and "not shown" when none are. Beside
+each comparison, the test's power to find the paper's difference (:func:`power_table`):
+"shows nothing" with high power says the paper's effect is not there, with low power
+that the seeds cannot tell.
 
 Table II: a run's "episodes to the threshold" is an event time, censored at the cap when
 the run did not reach it (or at its last episode while it is still running). Per
@@ -30,10 +33,14 @@ from typing import Any
 import numpy as np
 
 from .config import StopRule, threshold_episode
-from .stats import Paired, aggregate, finished, holm, paired
+from .stats import Paired, aggregate, finished, holm, paired, power, shared
 from .variants import CPO_MAIN, VARIANTS
 
 ALPHA = 0.05
+PAPER_COLUMNS = ("success", "failure", "collision", "reward")
+"""The order of the paper's numbers in ``rl.tables.PAPER_TABLE1`` and ``PAPER_TABLE3``."""
+PLANNED_SEEDS = 30
+"""Tables I and III's seeds in the final sweeps (results/*/sweep.sh)."""
 FIRST_UPDATE_STEPS = 1024
 """A run's first TD3 update comes after its 1024th transition: an episode over by then
 was decided by the initial actor and the noise alone."""
@@ -177,6 +184,52 @@ def aggregates_table(judged: list[Judged], table: Table) -> list[str]:
     return lines
 
 
+def _paper(row: str, metric: str) -> float | None:
+    """The paper's value of ``metric`` for a table row (its Table I or III), if it has one."""
+    from .tables import PAPER_TABLE1, PAPER_TABLE3
+
+    values = {**PAPER_TABLE3, **PAPER_TABLE1}.get(row.split(" (")[0])
+    return None if values is None else values[PAPER_COLUMNS.index(metric)]
+
+
+def power_table(judged: list[Judged], table: Table, planned: int = PLANNED_SEEDS) -> list[str]:
+    """What the seeds can show: for each comparison, the paper's difference and the
+    power of the paired test to find it (:func:`rl.stats.power`, the observed differences'
+    spread) with the seeds there are and with ``planned`` seeds, at alpha and at Holm's
+    strictest step, alpha over the number of comparisons: a comparison that "shows
+    nothing" where that power is high says the paper's effect is not there."""
+    m = len(judged)
+    lines = [
+        f"What the seeds can show: the power of each paired test to find the paper's "
+        f"difference (a bootstrap of the observed differences shifted to it, "
+        f"`rl.stats.power`), with the seeds there are and with {planned}, at alpha "
+        f"{ALPHA} (a test alone) / {ALPHA}/{m} (Holm's strictest step, which the smallest "
+        "p must pass).",
+        "",
+        f"| hypothesis | a | b | metric | paper's b - a | n | power, n seeds | power, "
+        f"{planned} seeds |",
+        "|" + " --- |" * 8,
+    ]
+    for j in judged:
+        pa, pb = _paper(j.row_a, j.result.metric), _paper(j.row_b, j.result.metric)
+        x, y = shared(table[j.row_a], table[j.row_b], j.result.metric)
+        if pa is None or pb is None or pa == pb:
+            effect, cells = "-", ["-", "-"]
+        else:
+            eff = pb - pa
+            against = " (against the claim)" if np.sign(eff) != j.sign else ""
+            effect = f"{eff:+.1f}{against}"
+            cells = [
+                " / ".join(f"{power(y - x, eff, n, alpha):.2f}" for alpha in (ALPHA, ALPHA / m))
+                for n in (len(x), planned)
+            ]
+        lines.append(
+            f"| {j.hypothesis} | {j.row_a} | {j.row_b} | {j.result.metric} | {effect} "
+            f"| {len(x)} | {cells[0]} | {cells[1]} |"
+        )
+    return lines
+
+
 # -- Table II as survival data ------------------------------------------------------------
 def event_times(
     runs: list[tuple[int, list[dict[str, Any]]]], cap: int, seeds: Collection[int] | None
@@ -273,7 +326,7 @@ def report(
     for h in HYPOTHESES:
         lines.append(f"- **{h.name} ({h.claim}): {verdict(h.name, judged)}.**")
     if judged:
-        lines += ["", *aggregates_table(judged, table)]
+        lines += ["", *aggregates_table(judged, table), "", *power_table(judged, table)]
     lines += [
         "",
         f"Table II as time to the threshold (cap {cap}; a run that has not reached it is "

@@ -114,3 +114,48 @@ def test_two_sweeps_pair_every_run_by_row_and_seed(tmp_path, capsys):
         with pytest.raises(SystemExit) as exc:
             main([str(tmp_path / "a"), *bad])
         assert exc.value.code == 2
+
+
+def test_power_matches_the_paired_t_tests_on_normal_differences():
+    """On normal differences the signed-rank test is nearly as powerful as the t test
+    (asymptotic relative efficiency 0.955), so the bootstrap power must sit at the
+    noncentral t's; it grows with the seeds, and a null effect is found at alpha / 2 in
+    one direction."""
+    from scipy import stats
+
+    from rl.stats import power
+
+    d = np.random.default_rng(1).normal(0.0, 1.0, 400)
+    for effect, n in ((0.5, 20), (0.5, 40), (0.8, 20)):
+        nc = effect / d.std() * np.sqrt(n)
+        t_power = 1 - stats.nct.cdf(stats.t.ppf(0.975, n - 1), n - 1, nc)
+        assert power(d, effect, n) == pytest.approx(t_power, abs=0.04)
+    assert power(d, 0.5, 40) > power(d, 0.5, 20) > power(d, 0.5, 20, alpha=0.005)
+    assert power(d, -0.8, 20) == pytest.approx(power(d, 0.8, 20), abs=0.04)  # either way
+    assert power(d, 1e-9, 30) < 0.05
+    with pytest.raises(ValueError, match="effect != 0"):
+        power(d, 0.0, 20)
+    with pytest.raises(ValueError, match="at least two"):
+        power(d[:1], 1.0, 20)
+
+
+def test_power_keeps_the_shape_of_bimodal_differences():
+    """Success rates part by seed (a run finds the goal early or hardly ever), so the
+    differences are bimodal; shifted to a mean of +20, differences of -100 or +100 become
+    -80 or +120, and a sample of 20 is decided by how many of each it draws (binomial):
+    the bootstrap's power must be that exact sum, and far from a normal's of the same
+    spread."""
+    from scipy import stats
+
+    from rl.stats import power
+
+    def found(k: int) -> bool:  # k draws of +120 among 20
+        d = np.array([120.0] * k + [-80.0] * (20 - k))
+        p = stats.wilcoxon(d, zero_method="wilcox", method="asymptotic").pvalue
+        return bool(p < 0.05 and d.mean() > 0)
+
+    exact = sum(stats.binom.pmf(k, 20, 0.5) for k in range(21) if found(k))
+    bimodal = np.array([-100.0, 100.0] * 10)
+    assert power(bimodal, 20.0, 20, resamples=20_000) == pytest.approx(exact, abs=0.015)
+    normal = np.random.default_rng(2).normal(0.0, 100.0, 400)
+    assert abs(power(normal, 20.0, 20) - exact) > 0.1

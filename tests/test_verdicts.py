@@ -11,7 +11,9 @@ from rl.verdicts import (
     judge,
     km_median,
     logrank_p,
+    per_row,
     plot_survival,
+    power_table,
     report,
     verdict,
 )
@@ -134,3 +136,31 @@ def test_h5_judges_ssa_against_both_cpo_rows_the_reference_constants_first():
     assert _order(["CPO", "SSA+RL", "CPO (omnisafe)", "CBF+RL"]) == [
         "SSA+RL", "CBF+RL", "CPO (omnisafe)", "CPO",
     ]  # fmt: skip
+
+
+def test_power_of_finding_the_papers_differences():
+    """Each comparison's line gives the paper's b - a (Table I: RL collides in 31.7%,
+    SSA+RL in 0.8%, PSN+RL in 19.6%, against H3's claim) and the test's power to find it:
+    near 1 where every seed differs by about that much, low where the seeds scatter."""
+    runs = {
+        "RL": [(s, run_of(["collision"] * (3 + s % 2) + ["failure"] * 7)) for s in range(20)],
+        "SSA+RL": [(s, run_of(["failure"] * 10)) for s in range(20)],
+        "PSN+RL": [
+            (s, run_of(["collision"] * (s % 8) + ["failure"] * (10 - s % 8))) for s in range(20)
+        ],  # fmt: skip
+    }
+    table = per_row(runs, 10)
+    lines = power_table(judge(runs, episodes=10), table, planned=40)
+    h1 = next(ln for ln in lines if ln.startswith("| H1 |"))
+    h3 = next(ln for ln in lines if ln.startswith("| H3 | RL | PSN+RL |"))
+    assert "| collision | -30.9 | 20 |" in h1 and "| power, 40 seeds |" in lines[2]
+
+    def powers(line):  # (power with n seeds, with 40): each (alpha, alpha / m)
+        cells = line.strip("| ").split(" | ")[6:8]
+        return [[float(x) for x in cell.split(" / ")] for cell in cells]
+
+    assert powers(h1)[0] == [1.0, 1.0]
+    assert "| -12.1 (against the claim) | 20 |" in h3
+    now, later = powers(h3)
+    assert now[0] < later[0] < 0.9 and now[1] <= now[0]  # more seeds, more power; Holm less
+    assert "What the seeds can show" in report(DATA, episodes=3, cap=5)
