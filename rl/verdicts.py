@@ -338,16 +338,24 @@ def report(
         f"/ all successes (first {episodes}) |",
         "| --- | ---: | ---: | ---: | ---: |",
     ]
-    table2 = [n for n in _order(list(eff)) if n.split(" (")[0] in VARIANTS]  # Table I's
-    times = {n: event_times(eff[n], cap, seeds) for n in table2}
-    for name, (reached, censored) in times.items():
-        if not reached and not censored:
-            continue
-        med, lo, hi = km_median(reached, censored) if reached else (np.inf,) * 3
+    # Table I's variants: their Table II runs (eff's), and the early successes of their
+    # Table I runs, which count even before Table II has a run of its own
+    rows = [n for n in _order(list({**runs, **eff})) if n.split(" (")[0] in VARIANTS]
+    times = {}
+    for name in rows:
+        reached, censored = event_times(eff.get(name, []), cap, seeds)
         before, total = early_successes(runs.get(name, []), episodes)
+        if reached or censored:
+            times[name] = reached, censored
+            med, lo, hi = km_median(reached, censored) if reached else (np.inf,) * 3
+            km = f"{_ep(med)} [{_ep(lo)}, {_ep(hi)}]"
+        elif name not in runs:  # neither Table II runs (of these seeds) nor Table I runs
+            continue
+        else:
+            km = "-"
         lines.append(
-            f"| {name} | {len(reached) + len(censored)} | {len(reached)} | "
-            f"{_ep(med)} [{_ep(lo)}, {_ep(hi)}] | {before} / {total} |"
+            f"| {name} | {len(reached) + len(censored)} | {len(reached)} | {km} "
+            f"| {before} / {total} |"
         )
     tests = [
         (hyp.name, a, b) for hyp in HYPOTHESES for a, b in hyp.survival if a in times and b in times

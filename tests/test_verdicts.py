@@ -98,7 +98,8 @@ def _survival_rows(text):
 
 def test_table_two_verdicts_from_a_sweep_of_its_own(tmp_path):
     """With efficiency_out, the survival rows and curves count that directory's runs (here
-    SSA+RL's seed 0 alone), the early successes still Table I's runs."""
+    SSA+RL's seed 0 alone), the early successes still Table I's runs, also for the rows
+    that have no Table II run yet (RL here)."""
     import shutil
 
     eff = tmp_path / "eff"
@@ -106,9 +107,11 @@ def test_table_two_verdicts_from_a_sweep_of_its_own(tmp_path):
     shutil.copy(DATA / "records" / "ssa-rl" / "seed0.jsonl", eff / "records" / "ssa-rl")
     both = _survival_rows(report(DATA, episodes=3, cap=5))
     own = _survival_rows(report(DATA, episodes=3, cap=5, efficiency_out=eff))
-    assert set(both) >= {"RL", "SSA+RL"} and set(own) == {"SSA+RL"}
+    assert set(both) >= {"RL", "SSA+RL"} and set(own) == set(both)
     assert own["SSA+RL"].split(" | ")[1] == "1" and both["SSA+RL"].split(" | ")[1] == "3"
-    assert own["SSA+RL"].split(" | ")[-1] == both["SSA+RL"].split(" | ")[-1]  # early successes
+    assert own["RL"].split(" | ")[1:4] == ["0", "0", "-"] != both["RL"].split(" | ")[1:4]
+    for row in ("SSA+RL", "RL"):  # early successes, from Table I's runs either way
+        assert own[row].split(" | ")[-1] == both[row].split(" | ")[-1]
     shutil.copytree(DATA, tmp_path / "r")
     assert plot_survival(tmp_path / "r", cap=5, efficiency_out=eff).exists()
 
