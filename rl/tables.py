@@ -159,6 +159,15 @@ def _only(runs: dict, names: Any) -> dict:
     return {k: v for k, v in runs.items() if k.split(" (")[0] in names}
 
 
+def table3_runs(runs: dict) -> dict:
+    """Table III's rows: every baseline's, and SSA+RL's under the conditions some baseline
+    ran in (the plain row, and e.g. "SSA+RL (continuous)" once a baseline ran continuous);
+    SSA+RL's ablations and other Table I conditions stay in Table I."""
+    baselines = _only(runs, BASELINES)
+    conditions = {""} | {k[len(k.split(" (")[0]) :] for k in baselines}
+    return {**baselines, **{k: runs[k] for k in (f"SSA+RL{c}" for c in conditions) if k in runs}}
+
+
 def safety_rows(runs: dict, episodes: int = 50, paper: dict | None = None) -> list[dict[str, Any]]:
     paper = PAPER_TABLE1 if paper is None else paper
     rows = []
@@ -335,9 +344,8 @@ def write_tables(
     md1, csv1 = table1(_only(runs, VARIANTS), safety_episodes)
     md2, csv2 = table2(_only(eff, VARIANTS), cap, efficiency_seeds)
     text = ""
-    table3_names = {*BASELINES, "SSA+RL"}
     if any(name.split(" (")[0] in BASELINES for name in runs):
-        md3, csv3 = table1(_only(runs, table3_names), safety_episodes, PAPER_TABLE3)
+        md3, csv3 = table1(table3_runs(runs), safety_episodes, PAPER_TABLE3)
         (out / "table3.md").write_text(md3 + "\n")
         (out / "table3.csv").write_text(csv3)
         text = f"\nTable III (the same protocol as Table I)\n\n{md3}\n"

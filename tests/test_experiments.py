@@ -72,6 +72,39 @@ def test_table_two_from_a_sweep_of_its_own(tmp_path):
     assert len(table2_rows) == 3  # the header, its rule and SSA+RL: no RL runs there
 
 
+def _copy_run(src: Path, dst: Path, **changes: object) -> None:
+    """Copy a records file with its header's config changed (``td3`` entries merged)."""
+    header, *lines = src.read_text().splitlines()
+    cfg = json.loads(header)["header"]["config"]
+    cfg["td3"] = {**cfg["td3"], **changes.pop("td3", {})}  # type: ignore[dict-item]
+    cfg.update(changes)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    dst.write_text("\n".join([json.dumps({"header": {"config": cfg}}), *lines]) + "\n")
+
+
+def test_table_three_holds_the_baselines_and_ssa_under_their_conditions(tmp_path):
+    """Table III compares the filters: SSA+RL's ablations stay in Table I, and its
+    continuous row joins Table III only once a baseline ran continuous too."""
+    out = tmp_path / "results"
+    shutil.copytree(DATA, out)
+    src = DATA / "records" / "ssa-rl" / "seed0.jsonl"
+    _copy_run(src, out / "records" / "cbf-rl" / "seed0.jsonl", variant="CBF+RL")
+    _copy_run(src, out / "records" / "ssa-abs" / "seed0.jsonl", td3={"absolute_target_noise": True})
+    _copy_run(src, out / "records" / "ssa-cont" / "seed0.jsonl", robot_model="continuous")
+
+    def rows(name: str) -> list[str]:
+        lines = (out / name).read_text().splitlines()[2:]
+        return [line.split(" | ")[0].removeprefix("| ") for line in lines]
+
+    write_tables(out, cap=60)
+    assert rows("table3.md") == ["SSA+RL", "CBF+RL"]
+    assert rows("table1.md") == ["RL", "SSA+RL", "SSA+RL (abs-noise)", "SSA+RL (continuous)"]
+    cbf_cont = out / "records" / "cbf-rl-cont" / "seed0.jsonl"
+    _copy_run(src, cbf_cont, variant="CBF+RL", robot_model="continuous")
+    write_tables(out, cap=60)
+    assert rows("table3.md") == ["SSA+RL", "CBF+RL", "CBF+RL (continuous)", "SSA+RL (continuous)"]
+
+
 @pytest.mark.parametrize("trainer", ["single", "population"])
 def test_sweep_skips_finished_runs_and_resumes(tmp_path, trainer):
     cfgs = [replace(tiny("SSA+RL", seed=s, steps=40), trainer=trainer) for s in (0, 1, 2)]
