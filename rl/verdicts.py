@@ -251,7 +251,10 @@ def event_times(
 
 def km_median(reached: list[int], censored: list[int]) -> tuple[float, float, float]:
     """The Kaplan-Meier median of episodes to the threshold and its 95% interval
-    (inf where the curve never falls to one half)."""
+    (inf where the curve never falls to one half). Where the band is undefined (at a
+    time where the estimate reaches 0: Greenwood's variance is), its lower side is the
+    estimate, which it never exceeds, and its upper side 1, so the interval only widens
+    and always holds the median."""
     import warnings
 
     from scipy.stats import CensoredData, ecdf
@@ -266,8 +269,10 @@ def km_median(reached: list[int], censored: list[int]) -> tuple[float, float, fl
         hit = np.flatnonzero(values <= 0.5)
         return float(times[hit[0]]) if hit.size else float("inf")
 
-    low, high = band.low.probabilities, band.high.probabilities  # low crosses first
-    return first_below(sf.probabilities), first_below(low), first_below(high)
+    est = sf.probabilities
+    low = np.where(np.isnan(band.low.probabilities), est, band.low.probabilities)
+    high = np.where(np.isnan(band.high.probabilities), 1.0, band.high.probabilities)
+    return first_below(est), first_below(low), first_below(high)  # low crosses first
 
 
 def logrank_p(a: tuple[list[int], list[int]], b: tuple[list[int], list[int]]) -> float:

@@ -62,6 +62,17 @@ def test_holm_counts_every_comparison_of_the_family():
 def test_kaplan_meier_median_and_censoring():
     assert km_median([10, 20, 30], [])[0] == 20
     assert km_median([10], [300, 300, 300])[0] == np.inf  # never falls to one half
+    # the band is undefined where the estimate reaches 0 (one run, or the last of all):
+    # the interval widens there and still holds the median, never lies above it
+    assert km_median([44], []) == (44, 44, np.inf)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        n = int(rng.integers(1, 12))
+        times = rng.integers(1, 300, size=n)
+        cut = rng.random(n) < 0.3
+        reached = [int(t) for t in times[~cut]] or [300]
+        med, lo, hi = km_median(reached, [int(t) for t in times[cut]])
+        assert lo <= med <= hi
     runs = [
         (0, run_of(["success"] * 25)),
         (1, run_of(["failure"] * 40)),
