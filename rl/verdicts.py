@@ -251,10 +251,10 @@ def event_times(
 
 def km_median(reached: list[int], censored: list[int]) -> tuple[float, float, float]:
     """The Kaplan-Meier median of episodes to the threshold and its 95% interval
-    (inf where the curve never falls to one half). Where the band is undefined (at a
-    time where the estimate reaches 0: Greenwood's variance is), its lower side is the
-    estimate, which it never exceeds, and its upper side 1, so the interval only widens
-    and always holds the median."""
+    (inf where the curve never falls to one half). Where the estimate reaches 0,
+    Greenwood's variance and so the band are undefined: there the band's lower side is
+    the estimate, which it never exceeds, and its upper side 1, so the interval only
+    widens and always holds the median."""
     import warnings
 
     from scipy.stats import CensoredData, ecdf
