@@ -215,7 +215,10 @@ def test_compiled_intervals_equal_numpy_on_infinite_and_nan_bounds():
     a, b = x[0], x[1]
     outs = [-a, 2 * a, a**2, ca.sqrt(a), ca.fabs(a), ca.sign(a), ca.exp(a), ca.log(a),
             ca.sin(a), ca.cos(a), 1 / a, a**3, a**1.5, a**-2, a + b, a - b, a * b, a / b,
-            ca.fmin(a, b), ca.fmax(a, b), a < b, a <= b, ca.if_else(a < 0.5, b, 0)]  # fmt: skip
+            ca.fmin(a, b), ca.fmax(a, b), a < b, a <= b, ca.if_else(a < 0.5, b, 0),
+            ca.tanh(a), ca.atan(a), ca.asin(a), ca.acos(a), ca.tan(a), ca.atan2(a, b),
+            ca.logic_not(a), ca.logic_and(a, b), ca.logic_or(a, b), a == b, a != b,
+            ca.if_else(a < 0.5, b, 2 * a)]  # fmt: skip
     fn = ca.Function("every_op", [x], [ca.vertcat(*outs)])
     special = [-np.inf, -1.0, 0.0, 1.0, np.inf, np.nan]
     pairs = [(lo, hi) for lo in special for hi in special]

@@ -61,6 +61,12 @@ def _interval_line(name: str, ins: list[int], o: int, exponent: float | None = N
         "OP_SIN": f"iv_trig({a}, 1, &l, &h);",
         "OP_COS": f"iv_trig({a}, 0, &l, &h);",
         "OP_INV": f"iv_div(1.0, 1.0, {a}, &l, &h);",
+        "OP_TANH": f"iv_monotone({a}, 0, &l, &h);",
+        "OP_ATAN": f"iv_monotone({a}, 1, &l, &h);",
+        "OP_ASIN": f"iv_monotone({a}, 2, &l, &h);",
+        "OP_ACOS": f"iv_monotone({a}, 3, &l, &h);",
+        "OP_TAN": f"iv_tan({a}, &l, &h);",
+        "OP_NOT": f"iv_not({a}, &l, &h);",
     }
     if y:
         body |= {
@@ -74,6 +80,11 @@ def _interval_line(name: str, ins: list[int], o: int, exponent: float | None = N
             "OP_LE": f"iv_cmp({a}, {y}, 0, &l, &h);",
             "OP_IF_ELSE_ZERO": f"iv_if_else_zero({a}, {y}, &l, &h);",
             "OP_CONSTPOW": f"iv_pow({a}, {power}, &l, &h);",  # the exact exponent
+            "OP_ATAN2": f"iv_atan2({a}, {y}, &l, &h);",
+            "OP_AND": f"iv_logic({a}, {y}, 1, &l, &h);",
+            "OP_OR": f"iv_logic({a}, {y}, 0, &l, &h);",
+            "OP_EQ": f"iv_eq({a}, {y}, 1, &l, &h);",
+            "OP_NE": f"iv_eq({a}, {y}, 0, &l, &h);",
         }
     return f"{{ double l, h; {body[name]} wl[{o}] = l; wh[{o}] = h; }}"
 
@@ -105,6 +116,17 @@ def _point_line(name: str, ins: list[int], o: int) -> str:
         "OP_LE": f"({a} <= {b}) ? 1.0 : 0.0",
         "OP_IF_ELSE_ZERO": f"({a} != 0) ? {b} : 0.0",
         "OP_CONSTPOW": f"pow({a}, {b})",
+        "OP_TANH": f"tanh({a})",
+        "OP_ATAN": f"atan({a})",
+        "OP_ASIN": f"asin({a})",
+        "OP_ACOS": f"acos({a})",
+        "OP_TAN": f"tan({a})",
+        "OP_ATAN2": f"atan2({a}, {b})",
+        "OP_NOT": f"({a} == 0) ? 1.0 : 0.0",  # C's !: NaN is true, so !NaN is 0
+        "OP_AND": f"({a} != 0 && {b} != 0) ? 1.0 : 0.0",
+        "OP_OR": f"({a} != 0 || {b} != 0) ? 1.0 : 0.0",
+        "OP_EQ": f"({a} == {b}) ? 1.0 : 0.0",
+        "OP_NE": f"({a} != {b}) ? 1.0 : 0.0",
     }[name]
     return f"{{ double t = {expr}; w[{o}] = t; }}"
 

@@ -147,3 +147,66 @@ static inline void iv_add(double a, double b, double c, double d, double *lo, do
 }
 
 static inline double sgn(double x) { return x > 0 ? 1.0 : (x < 0 ? -1.0 : x); }
+
+/* tanh, atan, asin (increasing) and acos (decreasing), as verify.interval._monotone:
+ * asin and acos are NaN outside [-1, 1], so [-inf, inf] there. */
+static inline void iv_monotone(double a, double b, int op, double *lo, double *hi) {
+    if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
+    if ((op == 2 || op == 3) && (a < -1.0 || b > 1.0)) IV_ANYTHING(lo, hi);
+    switch (op) {
+    case 0: *lo = mx(dnk(tanh(a), IV_TULPS), -1.0); *hi = mn(upk(tanh(b), IV_TULPS), 1.0); break;
+    case 1: *lo = dnk(atan(a), IV_TULPS); *hi = upk(atan(b), IV_TULPS); break;
+    case 2: *lo = dnk(asin(a), IV_TULPS); *hi = upk(asin(b), IV_TULPS); break;
+    default: *lo = mx(dnk(acos(b), IV_TULPS), 0.0); *hi = upk(acos(a), IV_TULPS); break;
+    }
+}
+
+static inline void iv_tan(double a, double b, double *lo, double *hi) {
+    if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
+    double k_lo = ceil((a - IV_PI / 2) / IV_PI - 1e-9), k_hi = floor((b - IV_PI / 2) / IV_PI + 1e-9);
+    if (k_hi >= k_lo || mx(fabs(a), fabs(b)) > IV_TRIG_EXACT_BELOW) IV_ANYTHING(lo, hi); /* a pole */
+    *lo = dnk(tan(a), IV_TULPS);
+    *hi = upk(tan(b), IV_TULPS);
+}
+
+/* atan2(y, x), y in [a, b], x in [c, d]: [-pi, pi] where the box holds the origin or crosses
+ * the cut (x <= 0, y = 0), else the extremes of the four corners. */
+static inline void iv_atan2(double a, double b, double c, double d, double *lo, double *hi) {
+    if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
+    if (c <= 0 && a <= 0 && b >= 0) {
+        *lo = dnk(-IV_PI, IV_TULPS);
+        *hi = upk(IV_PI, IV_TULPS);
+        return;
+    }
+    double p0 = atan2(a, c), p1 = atan2(a, d), p2 = atan2(b, c), p3 = atan2(b, d);
+    *lo = dnk(mn(mn(p0, p1), mn(p2, p3)), IV_TULPS);
+    *hi = upk(mx(mx(p0, p1), mx(p2, p3)), IV_TULPS);
+}
+
+/* C's truth of a value in [a, b]: surely nonzero, surely 0 */
+static inline int iv_sure(double a, double b) { return a > 0 || b < 0; }
+static inline int iv_never(double a, double b) { return a == 0 && b == 0; }
+
+static inline void iv_not(double a, double b, double *lo, double *hi) {
+    if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
+    *lo = iv_never(a, b) ? 1.0 : 0.0;
+    *hi = iv_sure(a, b) ? 0.0 : 1.0;
+}
+
+static inline void iv_logic(double a, double b, double c, double d, int is_and, double *lo,
+                            double *hi) {
+    if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
+    int sx = iv_sure(a, b), nx = iv_never(a, b), sy = iv_sure(c, d), ny = iv_never(c, d);
+    int sure = is_and ? (sx && sy) : (sx || sy), never = is_and ? (nx || ny) : (nx && ny);
+    *lo = sure ? 1.0 : 0.0;
+    *hi = never ? 0.0 : 1.0;
+}
+
+static inline void iv_eq(double a, double b, double c, double d, int is_eq, double *lo,
+                         double *hi) {
+    if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
+    int same = a == b && c == d && a == c, apart = b < c || d < a;
+    int sure = is_eq ? same : apart, never = is_eq ? apart : same;
+    *lo = sure ? 1.0 : 0.0;
+    *hi = never ? 0.0 : 1.0;
+}

@@ -1,0 +1,128 @@
+"""Every operation the certificate reads, beyond the paper's index: tan, tanh, the inverse
+trigonometric functions, atan2, logic and the two-branch if_else (whose false branch
+CasADi writes with a logical not). Each encloses its values in NumPy and in C, and an
+index built with them is proved or refuted as the filter's exact LP says."""
+
+import shutil
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from safefilter import SSA, ControlAffineSystem, StateIndex
+from verify import certify
+from verify.bounds import centred_form_applies
+from verify.falsify import violation
+from verify.interval import IntervalFunction
+
+needs_cc = pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+
+_x = ca.SX.sym("x", 2)
+_a, _b = _x[0], _x[1]
+OPERATIONS = {
+    "tanh": ca.tanh(_a),
+    "atan": ca.atan(_a),
+    "asin": ca.asin(0.3 * _a),  # defined for |a| <= 3.3: boxes inside, across and outside
+    "acos": ca.acos(0.3 * _a),
+    "tan": ca.tan(_a),
+    "atan2": ca.atan2(_a, _b),
+    "not": ca.logic_not(_a),
+    "and": ca.logic_and(_a, _b),
+    "or": ca.logic_or(_a, _b),
+    "eq": _a == _b,
+    "ne": _a != _b,
+    "if_else": ca.if_else(_a < 0.5, _b, 2 * _a),
+    "composed": ca.atan2(ca.tanh(_a) - 0.2, ca.acos(ca.sin(_b))) * ca.tan(0.3 * _b),
+}
+
+
+def evaluators():
+    """The NumPy evaluator, and the compiled one where a C compiler is there."""
+    yield IntervalFunction
+    if shutil.which("cc") is not None:
+        from verify.interval_c import CompiledIntervalFunction
+
+        yield CompiledIntervalFunction
+
+
+def boxes(n, seed):
+    """Random boxes over [-4, 5], a fifth of their sides of zero width, some with integer
+    corners (logic and comparisons on exact values) and some crossing atan2's cut."""
+    rng = np.random.default_rng(seed)
+    lo = rng.uniform(-4, 3, (n, 2))
+    lo[: n // 4] = np.round(lo[: n // 4])
+    hi = lo + rng.choice([0.0, 0.01, 0.5, 2.0], (n, 2), p=[0.2, 0.3, 0.3, 0.2])
+    return lo, hi, lo + rng.random((n, 2)) * (hi - lo)
+
+
+@pytest.mark.parametrize("name", sorted(OPERATIONS))
+def test_every_operation_encloses_its_values_in_numpy_and_c(name):
+    fn = ca.Function(name, [_x], [OPERATIONS[name]])
+    lo, hi, point = boxes(20_000, seed=len(name))
+    point = np.vstack([point, lo, hi, np.column_stack([lo[:, 0], hi[:, 1]])])
+    lo, hi = np.vstack([lo] * 4), np.vstack([hi] * 4)
+    value = np.asarray(fn.map(len(point))(point.T)).ravel()
+    for evaluator in evaluators():
+        with np.errstate(all="ignore"):
+            blo, bhi = (b[:, 0] for b in evaluator(fn)(lo, hi))
+        inside = (blo <= value) & (value <= bhi)
+        nan_covered = np.isnan(value) & (blo == -np.inf) & (bhi == np.inf)
+        assert (inside | nan_covered).all(), (evaluator.__name__, lo[~inside][:3], hi[~inside][:3])
+        finite = np.isfinite(bhi - blo)
+        assert finite.mean() > 0.3  # enclosures, not [-inf, inf] everywhere
+
+
+def test_atan2_across_its_cut_is_the_whole_circle():
+    fn = ca.Function("angle", [_x], [ca.atan2(_a, _b)])
+    for evaluator in evaluators():
+        lo, hi = evaluator(fn)(np.array([[0.0, -2.0]]), np.array([[0.0, -1.0]]))
+        assert lo[0, 0] <= -np.pi and hi[0, 0] >= np.pi  # atan2(-0.0, -1) = -pi
+        lo, hi = evaluator(fn)(np.array([[0.1, -2.0]]), np.array([[0.2, -1.0]]))
+        assert np.pi / 2 < lo[0, 0] < hi[0, 0] < np.pi  # off the cut: the corners
+    assert not centred_form_applies(fn)  # its derivative is finite across the cut
+    assert centred_form_applies(ca.Function("smooth", [_x], [ca.tanh(_a) + ca.atan(_b)]))
+
+
+def lp_ok(index, eta, box, n=400, seed=0):
+    """The claim at the box's corners and n random states, by the filter's exact LP."""
+    rng = np.random.default_rng(seed)
+    lo, hi = (np.asarray(b, float) for b in box)
+    points = [lo, hi, *rng.uniform(lo, hi, (n, lo.size))]
+    return max(violation(SSA(index, max(eta, 1e-12)), p, np.zeros(0)) for p in points) <= 1e-9
+
+
+def wedge(theta_max):
+    """A single integrator in the plane, |u_i| <= 1, kept below the polar angle theta_max:
+    phi = atan2(y, x) - theta_max."""
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 2)
+    system = ControlAffineSystem.from_dynamics(x, u, x_dot=u, u_min=[-1, -1], u_max=[1, 1])
+    return StateIndex(system, [ca.atan2(x[1], x[0]) - theta_max])
+
+
+def test_an_atan2_index_is_proved_and_refuted_as_the_filters_lp_says():
+    box = ([0.5, 0.5], [2.0, 2.0])
+    # phi <= 1.03 there and the best control lowers it at (|x| + |y|) / r^2 >= 0.5
+    proved = certify(wedge(0.3), box, None, eta=0.1, max_boxes=50_000)
+    assert proved.status == "proved" and lp_ok(wedge(0.3), 0.1, box)
+    refuted = certify(wedge(0.3), box, None, eta=2.0, max_boxes=50_000)
+    assert refuted.status == "refuted"
+    x, _ = refuted.counterexample
+    assert violation(SSA(wedge(0.3), 2.0), x, np.zeros(0)) > 0
+
+
+def kinked(gain):
+    """x_dot = u, |u| <= 1, and phi = x - 1 below 0, 2 x - 1 from 0 on (CasADi writes the
+    false branch as (!(x < 0)) ? 2 x : 0)."""
+    x, u = ca.SX.sym("x", 1), ca.SX.sym("u", 1)
+    system = ControlAffineSystem.from_dynamics(x, u, x_dot=gain * u, u_min=[-1], u_max=[1])
+    return StateIndex(system, [ca.if_else(x[0] < 0, x[0], 2 * x[0]) - 1])
+
+
+def test_a_two_branch_if_else_index_is_proved_and_refuted_as_the_filters_lp_says():
+    box = ([-1.0], [3.0])  # phi >= 0 from x = 0.5 on, up to phi = 5 at x = 3
+    proved = certify(kinked(1.0), box, None, eta=0.3, max_boxes=20_000)  # 0.3 phi <= 2 = |L_g|
+    assert proved.status == "proved" and lp_ok(kinked(1.0), 0.3, box)
+    refuted = certify(kinked(1.0), box, None, eta=0.5, max_boxes=20_000)  # 0.5 * 5 > 2
+    assert refuted.status == "refuted"
+    x, _ = refuted.counterexample
+    assert violation(SSA(kinked(1.0), 0.5), x, np.zeros(0)) > 0
