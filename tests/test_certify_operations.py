@@ -1,7 +1,8 @@
-"""Every operation the certificate reads, beyond the paper's index: tan, tanh, the inverse
-trigonometric functions, atan2, logic and the two-branch if_else (whose false branch
-CasADi writes with a logical not). Each encloses its values in NumPy and in C, and an
-index built with them is proved or refuted as the filter's exact LP says."""
+"""Every operation the certificate reads, beyond the paper's index: tan, the inverse
+trigonometric functions, atan2, the hyperbolic functions, expm1, log1p, hypot, logic and
+the two-branch if_else (whose false branch CasADi writes with a logical not). Each
+encloses its values in NumPy and in C, and an index built with them is proved or refuted
+as the filter's exact LP says."""
 
 import shutil
 
@@ -25,6 +26,11 @@ OPERATIONS = {
     "asin": ca.asin(0.3 * _a),  # defined for |a| <= 3.3: boxes inside, across and outside
     "acos": ca.acos(0.3 * _a),
     "tan": ca.tan(_a),
+    "sinh": ca.sinh(_a),
+    "cosh": ca.cosh(_a),
+    "expm1": ca.expm1(_a),
+    "log1p": ca.log1p(_a),
+    "hypot": ca.hypot(_a, _b),
     "atan2": ca.atan2(_a, _b),
     "not": ca.logic_not(_a),
     "and": ca.logic_and(_a, _b),

@@ -218,7 +218,10 @@ def test_compiled_intervals_equal_numpy_on_infinite_and_nan_bounds():
             ca.fmin(a, b), ca.fmax(a, b), a < b, a <= b, ca.if_else(a < 0.5, b, 0),
             ca.tanh(a), ca.atan(a), ca.asin(a), ca.acos(a), ca.tan(a), ca.atan2(a, b),
             ca.logic_not(a), ca.logic_and(a, b), ca.logic_or(a, b), a == b, a != b,
-            ca.if_else(a < 0.5, b, 2 * a)]  # fmt: skip
+            ca.if_else(a < 0.5, b, 2 * a), ca.sinh(a), ca.cosh(a), ca.log1p(a),
+            ca.hypot(a, b)]  # fmt: skip
+    # expm1 is left out: NumPy's expm1(1) and the C library's differ by an ulp (both lie
+    # inside the widening: tests/test_certify_operations.py checks each one's enclosure)
     fn = ca.Function("every_op", [x], [ca.vertcat(*outs)])
     special = [-np.inf, -1.0, 0.0, 1.0, np.inf, np.nan]
     pairs = [(lo, hi) for lo in special for hi in special]

@@ -110,20 +110,44 @@ _MONOTONE = {
     "OP_ATAN": (np.arctan, True, -_INF, _INF),
     "OP_ASIN": (np.arcsin, True, -_INF, _INF),
     "OP_ACOS": (np.arccos, False, 0.0, _INF),
+    "OP_SINH": (np.sinh, True, -_INF, _INF),
+    "OP_EXPM1": (np.expm1, True, -1.0, _INF),
+    "OP_LOG1P": (np.log1p, True, -_INF, _INF),
 }
 """Monotone functions: (the function, increasing, a floor and a ceiling on the result).
-asin and acos are defined on [-1, 1] only."""
+asin and acos are defined on [-1, 1] only, log1p above -1 only."""
 
 
 def _monotone(name: str, a: Array, b: Array) -> tuple[Array, Array]:
     fn, increasing, floor, ceiling = _MONOTONE[name]
     first, last = (a, b) if increasing else (b, a)
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         lo = np.maximum(_down(fn(first), TRANSCENDENTAL_ULPS), floor)
         hi = np.minimum(_up(fn(last), TRANSCENDENTAL_ULPS), ceiling)
     if name in ("OP_ASIN", "OP_ACOS"):  # NaN outside [-1, 1]
         lo, hi = _anything((a < -1.0) | (b > 1.0), lo, hi)
+    if name == "OP_LOG1P":  # -inf at -1, NaN below
+        lo, hi = _anything(a <= -1.0, lo, hi)
     return _unknown(_nan_in(a, b), lo, hi)
+
+
+def _cosh(a: Array, b: Array) -> tuple[Array, Array]:
+    """cosh over [a, b]: a function of |x|, at least 1."""
+    m_lo = np.where((a <= 0) & (b >= 0), 0.0, np.minimum(np.abs(a), np.abs(b)))
+    m_hi = np.maximum(np.abs(a), np.abs(b))
+    with np.errstate(over="ignore"):
+        lo = np.maximum(_down(np.cosh(m_lo), TRANSCENDENTAL_ULPS), 1.0)
+        hi = _up(np.cosh(m_hi), TRANSCENDENTAL_ULPS)
+    return _unknown(_nan_in(a, b), lo, hi)
+
+
+def _hypot(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
+    """hypot(x, y) = sqrt(x^2 + y^2), increasing in |x| and in |y|."""
+    x_lo = np.where((a <= 0) & (b >= 0), 0.0, np.minimum(np.abs(a), np.abs(b)))
+    y_lo = np.where((c <= 0) & (d >= 0), 0.0, np.minimum(np.abs(c), np.abs(d)))
+    x_hi, y_hi = np.maximum(np.abs(a), np.abs(b)), np.maximum(np.abs(c), np.abs(d))
+    lo = np.maximum(_down(np.hypot(x_lo, y_lo), TRANSCENDENTAL_ULPS), 0.0)
+    return _unknown(_nan_in(a, b, c, d), lo, _up(np.hypot(x_hi, y_hi), TRANSCENDENTAL_ULPS))
 
 
 def _tan(a: Array, b: Array) -> tuple[Array, Array]:
@@ -181,9 +205,9 @@ class IntervalFunction:
             if name not in _SUPPORTED:
                 raise NotImplementedError(
                     f"interval arithmetic does not support CasADi operation {name} yet; "
-                    "rewrite the index with + - * / sq sqrt sin cos tan exp log tanh atan "
-                    "atan2 asin acos fabs fmin fmax sign, comparisons, logic (and or not), "
-                    "if_else or constant powers."
+                    "rewrite the index with + - * / sq sqrt hypot exp expm1 log log1p, "
+                    "sin cos tan and their inverses, atan2, sinh cosh tanh, fabs fmin fmax "
+                    "sign, comparisons, logic (and or not), if_else or constant powers."
                 )
             const = fn.instruction_constant(k) if op == ca.OP_CONST else None
             ins, outs = fn.instruction_input(k), fn.instruction_output(k)
@@ -269,6 +293,8 @@ def _apply(
         return _monotone(name, a, b)
     if name == "OP_TAN":
         return _tan(a, b)
+    if name == "OP_COSH":
+        return _cosh(a, b)
     if name == "OP_NOT":  # indicator of x == 0
         surely, never = _truth(a, b)
         return _unknown(_nan_in(a, b), np.where(never, 1.0, 0.0), np.where(surely, 0.0, 1.0))
@@ -289,6 +315,8 @@ def _apply(
         return np.maximum(a, c), np.maximum(b, d)
     if name == "OP_ATAN2":
         return _atan2(a, b, c, d)
+    if name == "OP_HYPOT":
+        return _hypot(a, b, c, d)
     if name in ("OP_AND", "OP_OR"):  # C's && and ||: nonzero is true, the result 0 or 1
         (x_sure, x_never), (y_sure, y_never) = _truth(a, b), _truth(c, d)
         if name == "OP_AND":
@@ -370,5 +398,7 @@ _SUPPORTED = {
     "OP_NE",
     "OP_TAN",
     "OP_ATAN2",
+    "OP_COSH",
+    "OP_HYPOT",
     *_MONOTONE,
 }

@@ -65,6 +65,10 @@ def _interval_line(name: str, ins: list[int], o: int, exponent: float | None = N
         "OP_ATAN": f"iv_monotone({a}, 1, &l, &h);",
         "OP_ASIN": f"iv_monotone({a}, 2, &l, &h);",
         "OP_ACOS": f"iv_monotone({a}, 3, &l, &h);",
+        "OP_SINH": f"iv_monotone({a}, 4, &l, &h);",
+        "OP_EXPM1": f"iv_monotone({a}, 5, &l, &h);",
+        "OP_LOG1P": f"iv_monotone({a}, 6, &l, &h);",
+        "OP_COSH": f"iv_cosh({a}, &l, &h);",
         "OP_TAN": f"iv_tan({a}, &l, &h);",
         "OP_NOT": f"iv_not({a}, &l, &h);",
     }
@@ -81,6 +85,7 @@ def _interval_line(name: str, ins: list[int], o: int, exponent: float | None = N
             "OP_IF_ELSE_ZERO": f"iv_if_else_zero({a}, {y}, &l, &h);",
             "OP_CONSTPOW": f"iv_pow({a}, {power}, &l, &h);",  # the exact exponent
             "OP_ATAN2": f"iv_atan2({a}, {y}, &l, &h);",
+            "OP_HYPOT": f"iv_hypot({a}, {y}, &l, &h);",
             "OP_AND": f"iv_logic({a}, {y}, 1, &l, &h);",
             "OP_OR": f"iv_logic({a}, {y}, 0, &l, &h);",
             "OP_EQ": f"iv_eq({a}, {y}, 1, &l, &h);",
@@ -122,6 +127,11 @@ def _point_line(name: str, ins: list[int], o: int) -> str:
         "OP_ACOS": f"acos({a})",
         "OP_TAN": f"tan({a})",
         "OP_ATAN2": f"atan2({a}, {b})",
+        "OP_HYPOT": f"hypot({a}, {b})",
+        "OP_SINH": f"sinh({a})",
+        "OP_COSH": f"cosh({a})",
+        "OP_EXPM1": f"expm1({a})",
+        "OP_LOG1P": f"log1p({a})",
         "OP_NOT": f"({a} == 0) ? 1.0 : 0.0",  # C's !: NaN is true, so !NaN is 0
         "OP_AND": f"({a} != 0 && {b} != 0) ? 1.0 : 0.0",
         "OP_OR": f"({a} != 0 || {b} != 0) ? 1.0 : 0.0",

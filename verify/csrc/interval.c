@@ -148,17 +148,40 @@ static inline void iv_add(double a, double b, double c, double d, double *lo, do
 
 static inline double sgn(double x) { return x > 0 ? 1.0 : (x < 0 ? -1.0 : x); }
 
-/* tanh, atan, asin (increasing) and acos (decreasing), as verify.interval._monotone:
- * asin and acos are NaN outside [-1, 1], so [-inf, inf] there. */
+/* tanh, atan, asin, sinh, expm1, log1p (increasing) and acos (decreasing), as
+ * verify.interval._monotone: asin and acos are NaN outside [-1, 1], log1p at and below -1
+ * is -inf or NaN, so [-inf, inf] there. */
 static inline void iv_monotone(double a, double b, int op, double *lo, double *hi) {
     if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
     if ((op == 2 || op == 3) && (a < -1.0 || b > 1.0)) IV_ANYTHING(lo, hi);
+    if (op == 6 && a <= -1.0) IV_ANYTHING(lo, hi);
     switch (op) {
     case 0: *lo = mx(dnk(tanh(a), IV_TULPS), -1.0); *hi = mn(upk(tanh(b), IV_TULPS), 1.0); break;
     case 1: *lo = dnk(atan(a), IV_TULPS); *hi = upk(atan(b), IV_TULPS); break;
     case 2: *lo = dnk(asin(a), IV_TULPS); *hi = upk(asin(b), IV_TULPS); break;
-    default: *lo = mx(dnk(acos(b), IV_TULPS), 0.0); *hi = upk(acos(a), IV_TULPS); break;
+    case 3: *lo = mx(dnk(acos(b), IV_TULPS), 0.0); *hi = upk(acos(a), IV_TULPS); break;
+    case 4: *lo = dnk(sinh(a), IV_TULPS); *hi = upk(sinh(b), IV_TULPS); break;
+    case 5: *lo = mx(dnk(expm1(a), IV_TULPS), -1.0); *hi = upk(expm1(b), IV_TULPS); break;
+    default: *lo = dnk(log1p(a), IV_TULPS); *hi = upk(log1p(b), IV_TULPS); break;
     }
+}
+
+/* the smallest and the largest |x| over [a, b] */
+static inline double iv_abs_lo(double a, double b) {
+    return (a <= 0 && b >= 0) ? 0.0 : mn(fabs(a), fabs(b));
+}
+static inline double iv_abs_hi(double a, double b) { return mx(fabs(a), fabs(b)); }
+
+static inline void iv_cosh(double a, double b, double *lo, double *hi) {
+    if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
+    *lo = mx(dnk(cosh(iv_abs_lo(a, b)), IV_TULPS), 1.0);
+    *hi = upk(cosh(iv_abs_hi(a, b)), IV_TULPS);
+}
+
+static inline void iv_hypot(double a, double b, double c, double d, double *lo, double *hi) {
+    if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
+    *lo = mx(dnk(hypot(iv_abs_lo(a, b), iv_abs_lo(c, d)), IV_TULPS), 0.0);
+    *hi = upk(hypot(iv_abs_hi(a, b), iv_abs_hi(c, d)), IV_TULPS);
 }
 
 static inline void iv_tan(double a, double b, double *lo, double *hi) {
