@@ -132,3 +132,34 @@ def test_a_two_branch_if_else_index_is_proved_and_refuted_as_the_filters_lp_says
     assert refuted.status == "refuted"
     x, _ = refuted.counterexample
     assert violation(SSA(kinked(1.0), 0.5), x, np.zeros(0)) > 0
+
+
+def test_a_box_across_an_if_else_condition_is_bounded_by_its_two_branches():
+    """CasADi writes if_else(c, a, b) as (c ? a : 0) + ((!c) ? b : 0); added half by half,
+    a box across c = 0 would be bounded by 0 as well as by both branches."""
+    y = _x[0]
+    joined = ca.Function("joined", [_x], [ca.if_else(y < 0, y - 1, y - 2)])
+    apart = ca.if_else(y < 0, y - 1, 0) + ca.if_else(ca.logic_not(_b < 0), y - 2, 0)
+    two_conditions = ca.Function("apart", [_x], [apart])  # two conditions: no join
+    assert IntervalFunction(joined)._joins and not IntervalFunction(two_conditions)._joins
+    lo, hi = np.array([[-0.5, -0.5]]), np.array([[0.5, 0.5]])
+    for evaluator in evaluators():
+        blo, bhi = evaluator(joined)(lo, hi)
+        assert blo[0, 0] <= -2.5 and -0.5 <= bhi[0, 0] < -0.49  # the hull of the branches
+        blo, bhi = evaluator(two_conditions)(lo, hi)
+        assert bhi[0, 0] >= 0.0  # 0 + 0 at y = 0.5, b = -0.5: the halves stay apart
+
+
+def test_a_piecewise_index_is_proved_across_its_condition_as_its_fmax_form_is():
+    """phi = x - 1.8 from x = 1.5 on, else x / 2 - 1.05 (equal at 1.5): as if_else it
+    used to stay unknown, every box on x = 1.5 bounded by 0; now it is proved like the
+    same function written with fmax."""
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 2)
+    system = ControlAffineSystem.from_dynamics(x, u, x_dot=u, u_min=[-1, -1], u_max=[1, 1])
+    forms = [ca.if_else(x[0] > 1.5, x[0] - 1.8, 0.5 * x[0] - 1.05),
+             ca.fmax(x[0] - 1.8, 0.5 * x[0] - 1.05)]  # fmt: skip
+    box = ([0.5, 0.5], [2.0, 2.0])
+    for phi in forms:
+        cert = certify(StateIndex(system, [phi]), box, None, eta=0.5, max_boxes=20_000)
+        assert cert.status == "proved", (phi, cert.boxes)
+    assert lp_ok(StateIndex(system, [forms[0]]), 0.5, box)

@@ -183,6 +183,43 @@ def _atan2(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
     return _unknown(_nan_in(a, b, c, d), lo, hi)
 
 
+def _if_else_joins(program: list) -> dict[int, tuple[int, int]]:  # type: ignore[type-arg]
+    """The additions that join the two halves of an ``if_else(c, a, b)``: CasADi writes it
+    ``(c ? a : 0) + ((!c) ? b : 0)``, whose bounds, where a box straddles the condition,
+    hold 0 beside both branches (so a box on the condition's edge could never be decided).
+    Maps the addition's position to the positions of the halves (c's first); the joined
+    bounds are a's, b's or their hull (:func:`_join`). Registers are tracked by the
+    instruction that last wrote them, so a reused register is never mistaken."""
+    writer: dict[int, int] = {}  # register -> position of the instruction that wrote it
+    negates: dict[int, int] = {}  # position of a not -> position of its operand's writer
+    half: dict[int, int] = {}  # position of an if_else_zero -> its condition's writer
+    joins: dict[int, tuple[int, int]] = {}
+    for pos, (name, ins, outs, _) in enumerate(program):
+        if name == "OP_NOT" and ins[0] in writer:
+            negates[pos] = writer[ins[0]]
+        elif name == "OP_IF_ELSE_ZERO" and ins[0] in writer:
+            half[pos] = writer[ins[0]]
+        elif name == "OP_ADD" and ins[0] in writer and ins[1] in writer:
+            p, q = writer[ins[0]], writer[ins[1]]
+            for then, other in ((p, q), (q, p)):
+                if then in half and other in half and negates.get(half[other]) == half[then]:
+                    joins[pos] = (then, other)
+                    break
+        for o in outs:
+            writer[o] = pos
+    return joins
+
+
+def _join(c_lo: Array, c_hi: Array, a_lo: Array, a_hi: Array, b_lo: Array, b_hi: Array):  # type: ignore[no-untyped-def]
+    """``c != 0 ? a : b`` (see :func:`_if_else_joins`): a where c is surely nonzero, b
+    where surely 0, else the hull of the two. A NaN bound of c, a or b gives NaN bounds,
+    as each half on its own does."""
+    surely, never = _truth(c_lo, c_hi)
+    lo = np.where(surely, a_lo, np.where(never, b_lo, np.minimum(a_lo, b_lo)))
+    hi = np.where(surely, a_hi, np.where(never, b_hi, np.maximum(a_hi, b_hi)))
+    return _unknown(_nan_in(c_lo, c_hi, a_lo, a_hi, b_lo, b_hi), lo, hi)
+
+
 class IntervalFunction:
     """Evaluate ``fn`` (an SX ``casadi.Function``) over boxes.
 
@@ -219,6 +256,8 @@ class IntervalFunction:
                 for o in outs:
                     consts.pop(o, None)
             self._program.append((name, ins, outs, const))
+        self._joins = _if_else_joins(self._program)
+        self._stashed = {k for pair in self._joins.values() for k in pair}
         self.n_in = int(self._in_offsets[-1])
         self.n_out = int(self._out_offsets[-1])
 
@@ -227,7 +266,8 @@ class IntervalFunction:
         w_lo: dict[int, Array] = {}
         w_hi: dict[int, Array] = {}
         out_lo, out_hi = np.zeros((b, self.n_out)), np.zeros((b, self.n_out))
-        for name, ins, outs, const in self._program:
+        stash: dict[int, tuple[Array, ...]] = {}  # the operands of an if_else's two halves
+        for pos, (name, ins, outs, const) in enumerate(self._program):
             if name == "OP_INPUT":
                 col = self._in_offsets[ins[0]] + ins[1]
                 w_lo[outs[0]], w_hi[outs[0]] = lo[:, col], hi[:, col]
@@ -240,8 +280,15 @@ class IntervalFunction:
                 w_lo[outs[0]] = np.full(b, const)
                 w_hi[outs[0]] = np.full(b, const)
                 continue
+            if pos in self._joins:
+                then, other = self._joins[pos]
+                w_lo[outs[0]], w_hi[outs[0]] = _join(*stash[then], *stash[other][2:])
+                continue
             x = (w_lo[ins[0]], w_hi[ins[0]])
             y = (w_lo[ins[1]], w_hi[ins[1]]) if len(ins) > 1 and ins[1] >= 0 else None
+            if pos in self._stashed:
+                assert y is not None
+                stash[pos] = (*x, *y)
             w_lo[outs[0]], w_hi[outs[0]] = _apply(name, x, y, const)
         return out_lo, out_hi
 

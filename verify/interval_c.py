@@ -144,8 +144,16 @@ def _point_line(name: str, ins: list[int], o: int) -> str:
 def _lines(ifn: IntervalFunction) -> tuple[list[str], list[str]]:
     """The C statements of the bounds program and of the point program."""
     bounds, points = [], []
-    for name, ins, outs, const in ifn._program:
-        if name == "OP_INPUT":
+    for pos, (name, ins, outs, const) in enumerate(ifn._program):
+        if pos in ifn._stashed:  # an if_else half: keep its operands for the join
+            x, y = ins[0], ins[1]
+            bounds.append(f"double s{pos}[4] = {{wl[{x}], wh[{x}], wl[{y}], wh[{y}]}};")
+        if pos in ifn._joins:  # points: the addition itself, as CasADi computes it
+            then, other = ifn._joins[pos]
+            join = f"s{then}[0], s{then}[1], s{then}[2], s{then}[3], s{other}[2], s{other}[3]"
+            bounds.append(f"iv_join({join}, &wl[{outs[0]}], &wh[{outs[0]}]);")
+            points.append(_point_line(name, list(ins), outs[0]))
+        elif name == "OP_INPUT":
             col = int(ifn._in_offsets[ins[0]] + ins[1])
             bounds.append(f"wl[{outs[0]}] = lo[{col}]; wh[{outs[0]}] = hi[{col}];")
             points.append(f"w[{outs[0]}] = x[{col}];")

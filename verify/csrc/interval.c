@@ -233,3 +233,13 @@ static inline void iv_eq(double a, double b, double c, double d, int is_eq, doub
     *lo = sure ? 1.0 : 0.0;
     *hi = never ? 0.0 : 1.0;
 }
+
+/* c != 0 ? a : b, the two halves of an if_else joined (verify.interval._join): a where c
+ * is surely nonzero, b where surely 0, else their hull; NaN if any bound is NaN. */
+static inline void iv_join(double c_lo, double c_hi, double a_lo, double a_hi, double b_lo,
+                           double b_hi, double *lo, double *hi) {
+    if (nan4(c_lo, c_hi, a_lo, a_hi) || nan4(b_lo, b_hi, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
+    int sure = iv_sure(c_lo, c_hi), never = iv_never(c_lo, c_hi);
+    *lo = sure ? a_lo : (never ? b_lo : mn(a_lo, b_lo));
+    *hi = sure ? a_hi : (never ? b_hi : mx(a_hi, b_hi));
+}
