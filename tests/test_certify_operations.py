@@ -163,3 +163,47 @@ def test_a_piecewise_index_is_proved_across_its_condition_as_its_fmax_form_is():
         cert = certify(StateIndex(system, [phi]), box, None, eta=0.5, max_boxes=20_000)
         assert cert.status == "proved", (phi, cert.boxes)
     assert lp_ok(StateIndex(system, [forms[0]]), 0.5, box)
+
+
+def random_expression(rng, x, depth):
+    """A random expression over x, built of every operation this file covers."""
+    if depth == 0 or rng.random() < 0.25:
+        return x[int(rng.integers(len(x.nz)))] if rng.random() < 0.7 else ca.SX(rng.uniform(-2, 2))
+    a, b = random_expression(rng, x, depth - 1), random_expression(rng, x, depth - 1)
+    unary = [ca.sin, ca.cos, ca.tan, ca.tanh, ca.atan, ca.sinh, ca.cosh, ca.expm1, ca.exp,
+             lambda t: ca.asin(ca.tanh(t)), lambda t: ca.acos(0.9 * ca.sin(t)), ca.fabs,
+             lambda t: ca.log1p(t**2), lambda t: ca.sqrt(t**2 + 0.1)]  # fmt: skip
+    binary = [lambda s, t: s + t, lambda s, t: s * t, ca.atan2, ca.hypot, ca.fmin, ca.fmax,
+              lambda s, t: ca.if_else(s < t, s, 0.5 * t),
+              lambda s, t: ca.if_else(ca.logic_and(s < 1, t > 0), s, -t),
+              lambda s, t: ca.if_else(ca.logic_not(s > 0.3), t, s * t)]  # fmt: skip
+    if rng.random() < 0.4:
+        return unary[int(rng.integers(len(unary)))](a)
+    return binary[int(rng.integers(len(binary)))](a, b)
+
+
+def test_random_expressions_of_every_operation_enclose_their_values():
+    """Nested expressions, where CasADi shares and reuses registers and joins if_else
+    halves inside other operations: the bounds hold CasADi's value at every sampled
+    point, in NumPy and in C."""
+    rng = np.random.default_rng(2026)
+    x = ca.SX.sym("x", 3)
+    joins, unknowns = 0, []
+    for _ in range(20):
+        fn = ca.Function("f", [x], [ca.vertcat(*(random_expression(rng, x, 4) for _ in range(3)))])
+        joins += len(IntervalFunction(fn)._joins)
+        lo = rng.uniform(-2, 2, (1500, 3))
+        lo[:400] = np.round(lo[:400])  # conditions met with equality
+        hi = lo + rng.choice([0.0, 0.1, 1.0, 3.0], (1500, 3))
+        point = lo + rng.random((1500, 3)) * (hi - lo)
+        point[:300] = lo[:300]
+        value = np.asarray(fn.map(len(point))(point.T)).T
+        for evaluator in evaluators():
+            with np.errstate(all="ignore"):
+                blo, bhi = evaluator(fn)(lo, hi)
+            inside = (blo <= value) & (value <= bhi)
+            nan_covered = np.isnan(value) & (blo == -np.inf) & (bhi == np.inf)
+            unknown = np.isnan(blo) & np.isnan(bhi)  # never decided
+            assert (inside | nan_covered | unknown).all(), (evaluator.__name__, fn)
+            unknowns.append(unknown.mean())
+    assert joins > 10 and np.mean(unknowns) < 0.05  # bounds, not NaN: the test can fail
