@@ -16,8 +16,6 @@ from verify.bounds import centred_form_applies
 from verify.falsify import violation
 from verify.interval import IntervalFunction
 
-needs_cc = pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
-
 _x = ca.SX.sym("x", 2)
 _a, _b = _x[0], _x[1]
 OPERATIONS = {
