@@ -70,6 +70,24 @@ def _anything(where: NDArray[np.bool_], lo: Array, hi: Array) -> tuple[Array, Ar
     return np.where(where, -_INF, lo), np.where(where, _INF, hi)
 
 
+def _abs_range(a: Array, b: Array) -> tuple[Array, Array]:
+    """The smallest and the largest |x| over [a, b]."""
+    m_lo = np.where((a <= 0) & (b >= 0), 0.0, np.minimum(np.abs(a), np.abs(b)))
+    return m_lo, np.maximum(np.abs(a), np.abs(b))
+
+
+def _indicator(sure: NDArray[np.bool_], never: NDArray[np.bool_], bad: NDArray[np.bool_]):  # type: ignore[no-untyped-def]
+    """The bounds of a 0/1 result: 1 where surely true, 0 where surely false, else [0, 1];
+    NaN where an operand is unknown."""
+    return _unknown(bad, np.where(sure, 1.0, 0.0), np.where(never, 0.0, 1.0))
+
+
+def _multiples(a: Array, b: Array, phase: float) -> tuple[Array, Array]:
+    """The first and last k with ``phase + k pi`` in [a, b], found with a margin so that
+    rounding cannot hide one (none where the last is below the first)."""
+    return np.ceil((a - phase) / np.pi - 1e-9), np.floor((b - phase) / np.pi + 1e-9)
+
+
 def _sq(a: Array, b: Array) -> tuple[Array, Array]:
     aa, bb = a * a, b * b
     lo = np.where(a >= 0, aa, np.where(b <= 0, bb, 0.0))
@@ -93,8 +111,7 @@ def _trig(a: Array, b: Array, fn, phase: float) -> tuple[Array, Array]:  # type:
     ``phase + k pi`` lies inside (found with a margin, so rounding cannot hide one)."""
     lo = _down(np.minimum(fn(a), fn(b)), TRANSCENDENTAL_ULPS)
     hi = _up(np.maximum(fn(a), fn(b)), TRANSCENDENTAL_ULPS)
-    k_lo = np.ceil((a - phase) / np.pi - 1e-9)
-    k_hi = np.floor((b - phase) / np.pi + 1e-9)
+    k_lo, k_hi = _multiples(a, b, phase)
     has = k_hi >= k_lo
     maxima = has & ((np.mod(k_lo, 2) == 0) | (k_hi > k_lo))  # fn = +1 at even k
     minima = has & ((np.mod(k_lo, 2) == 1) | (k_hi > k_lo))
@@ -133,8 +150,7 @@ def _monotone(name: str, a: Array, b: Array) -> tuple[Array, Array]:
 
 def _cosh(a: Array, b: Array) -> tuple[Array, Array]:
     """cosh over [a, b]: a function of |x|, at least 1."""
-    m_lo = np.where((a <= 0) & (b >= 0), 0.0, np.minimum(np.abs(a), np.abs(b)))
-    m_hi = np.maximum(np.abs(a), np.abs(b))
+    m_lo, m_hi = _abs_range(a, b)
     with np.errstate(over="ignore"):
         lo = np.maximum(_down(np.cosh(m_lo), TRANSCENDENTAL_ULPS), 1.0)
         hi = _up(np.cosh(m_hi), TRANSCENDENTAL_ULPS)
@@ -143,9 +159,7 @@ def _cosh(a: Array, b: Array) -> tuple[Array, Array]:
 
 def _hypot(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
     """hypot(x, y) = sqrt(x^2 + y^2), increasing in |x| and in |y|."""
-    x_lo = np.where((a <= 0) & (b >= 0), 0.0, np.minimum(np.abs(a), np.abs(b)))
-    y_lo = np.where((c <= 0) & (d >= 0), 0.0, np.minimum(np.abs(c), np.abs(d)))
-    x_hi, y_hi = np.maximum(np.abs(a), np.abs(b)), np.maximum(np.abs(c), np.abs(d))
+    (x_lo, x_hi), (y_lo, y_hi) = _abs_range(a, b), _abs_range(c, d)
     lo = np.maximum(_down(np.hypot(x_lo, y_lo), TRANSCENDENTAL_ULPS), 0.0)
     return _unknown(_nan_in(a, b, c, d), lo, _up(np.hypot(x_hi, y_hi), TRANSCENDENTAL_ULPS))
 
@@ -153,8 +167,7 @@ def _hypot(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
 def _tan(a: Array, b: Array) -> tuple[Array, Array]:
     """tan over [a, b]: increasing between its poles ``pi / 2 + k pi``; [-inf, inf] where
     a pole may lie inside (found with a margin, as :func:`_trig` finds extrema)."""
-    k_lo = np.ceil((a - np.pi / 2) / np.pi - 1e-9)
-    k_hi = np.floor((b - np.pi / 2) / np.pi + 1e-9)
+    k_lo, k_hi = _multiples(a, b, np.pi / 2)
     far = np.maximum(np.abs(a), np.abs(b)) > TRIG_EXACT_BELOW
     with np.errstate(invalid="ignore"):
         lo = _down(np.tan(a), TRANSCENDENTAL_ULPS)
@@ -344,7 +357,7 @@ def _apply(
         return _cosh(a, b)
     if name == "OP_NOT":  # indicator of x == 0
         surely, never = _truth(a, b)
-        return _unknown(_nan_in(a, b), np.where(never, 1.0, 0.0), np.where(surely, 0.0, 1.0))
+        return _indicator(never, surely, _nan_in(a, b))
     assert y is not None, name
     c, d = y
     if name == "OP_ADD":  # a sum of nonnegatives stays >= 0 (a square's norm under sqrt)
@@ -370,20 +383,17 @@ def _apply(
             sure, never = x_sure & y_sure, x_never | y_never
         else:
             sure, never = x_sure | y_sure, x_never & y_never
-        lo, hi = np.where(sure, 1.0, 0.0), np.where(never, 0.0, 1.0)
-        return _unknown(_nan_in(a, b, c, d), lo, hi)
+        return _indicator(sure, never, _nan_in(a, b, c, d))
     if name in ("OP_EQ", "OP_NE"):
         same = (a == b) & (c == d) & (a == c)  # two equal points: surely equal
         apart = (b < c) | (d < a)  # disjoint: surely not equal
         sure, never = (same, apart) if name == "OP_EQ" else (apart, same)
-        lo, hi = np.where(sure, 1.0, 0.0), np.where(never, 0.0, 1.0)
-        return _unknown(_nan_in(a, b, c, d), lo, hi)
+        return _indicator(sure, never, _nan_in(a, b, c, d))
     if name in ("OP_LT", "OP_LE"):  # indicator: 1 surely true, 0 surely false, else [0, 1]
         strict = name == "OP_LT"
         sure = (b < c) if strict else (b <= c)
         never = (a >= d) if strict else (a > d)
-        lo, hi = np.where(sure, 1.0, 0.0), np.where(never, 0.0, 1.0)
-        return _unknown(_nan_in(a, b, c, d), lo, hi)
+        return _indicator(sure, never, _nan_in(a, b, c, d))
     if name == "OP_IF_ELSE_ZERO":  # c != 0 ? y : 0, with x the condition
         cond_sure = (a > 0) | (b < 0)
         cond_never = (a == 0) & (b == 0)
@@ -401,8 +411,7 @@ def _apply(
         bad = _nan_in(a, b)
         with np.errstate(invalid="ignore", over="ignore"):
             if n == round(n) and int(n) % 2 == 0:  # even: a function of |x|
-                m_lo = np.where((a <= 0) & (b >= 0), 0.0, np.minimum(np.abs(a), np.abs(b)))
-                m_hi = np.maximum(np.abs(a), np.abs(b))
+                m_lo, m_hi = _abs_range(a, b)
                 return _unknown(bad, np.maximum(_down(m_lo**n, 4), 0.0), _up(m_hi**n, 4))
             if n == round(n):  # odd: increasing
                 return _unknown(bad, _down(a**n, 4), _up(b**n, 4))

@@ -68,12 +68,31 @@ static inline void iv_sq(double a, double b, double *lo, double *hi) {
 
 #define IV_TRIG_EXACT_BELOW 1048576.0 /* = verify.interval.TRIG_EXACT_BELOW, 2^20 */
 
+/* the smallest and the largest |x| over [a, b] */
+static inline double iv_abs_lo(double a, double b) {
+    return (a <= 0 && b >= 0) ? 0.0 : mn(fabs(a), fabs(b));
+}
+static inline double iv_abs_hi(double a, double b) { return mx(fabs(a), fabs(b)); }
+
+/* the first and last k with phase + k pi in [a, b], with a margin (verify.interval._multiples) */
+static inline void iv_multiples(double a, double b, double phase, double *k_lo, double *k_hi) {
+    *k_lo = ceil((a - phase) / IV_PI - 1e-9);
+    *k_hi = floor((b - phase) / IV_PI + 1e-9);
+}
+
+/* a 0/1 result: 1 where surely true, 0 where surely false, else [0, 1] */
+static inline void iv_indicator(int sure, int never, double *lo, double *hi) {
+    *lo = sure ? 1.0 : 0.0;
+    *hi = never ? 0.0 : 1.0;
+}
+
 static inline void iv_trig(double a, double b, int is_sin, double *lo, double *hi) {
     if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
     double fa = is_sin ? sin(a) : cos(a), fb = is_sin ? sin(b) : cos(b);
     double phase = is_sin ? IV_PI / 2 : 0.0;
     double l = dnk(mn(fa, fb), IV_TULPS), h = upk(mx(fa, fb), IV_TULPS);
-    double k_lo = ceil((a - phase) / IV_PI - 1e-9), k_hi = floor((b - phase) / IV_PI + 1e-9);
+    double k_lo, k_hi;
+    iv_multiples(a, b, phase, &k_lo, &k_hi);
     int has = k_hi >= k_lo;
     int even = fmod(k_lo, 2.0) == 0.0, odd = fabs(fmod(k_lo, 2.0)) == 1.0;
     int maxima = has && (even || k_hi > k_lo), minima = has && (odd || k_hi > k_lo);
@@ -92,10 +111,8 @@ static inline void iv_pow(double a, double b, double n, double *lo, double *hi) 
         return;
     }
     if (n == round(n) && fmod(n, 2.0) == 0.0) { /* even: a function of |x| */
-        double m_lo = (a <= 0 && b >= 0) ? 0.0 : mn(fabs(a), fabs(b));
-        double m_hi = mx(fabs(a), fabs(b));
-        *lo = mx(dnk(pow(m_lo, n), IV_TULPS), 0.0);
-        *hi = upk(pow(m_hi, n), IV_TULPS);
+        *lo = mx(dnk(pow(iv_abs_lo(a, b), n), IV_TULPS), 0.0);
+        *hi = upk(pow(iv_abs_hi(a, b), n), IV_TULPS);
         return;
     }
     if (n == round(n)) { *lo = dnk(pow(a, n), IV_TULPS); *hi = upk(pow(b, n), IV_TULPS); return; }
@@ -108,8 +125,7 @@ static inline void iv_cmp(double a, double b, double c, double d, int strict, do
                           double *hi) {
     if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
     int sure = strict ? (b < c) : (b <= c), never = strict ? (a >= d) : (a > d);
-    *lo = sure ? 1.0 : 0.0;
-    *hi = never ? 0.0 : 1.0;
+    iv_indicator(sure, never, lo, hi);
 }
 
 static inline void iv_if_else_zero(double a, double b, double c, double d, double *lo,
@@ -166,12 +182,6 @@ static inline void iv_monotone(double a, double b, int op, double *lo, double *h
     }
 }
 
-/* the smallest and the largest |x| over [a, b] */
-static inline double iv_abs_lo(double a, double b) {
-    return (a <= 0 && b >= 0) ? 0.0 : mn(fabs(a), fabs(b));
-}
-static inline double iv_abs_hi(double a, double b) { return mx(fabs(a), fabs(b)); }
-
 static inline void iv_cosh(double a, double b, double *lo, double *hi) {
     if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
     *lo = mx(dnk(cosh(iv_abs_lo(a, b)), IV_TULPS), 1.0);
@@ -186,7 +196,8 @@ static inline void iv_hypot(double a, double b, double c, double d, double *lo, 
 
 static inline void iv_tan(double a, double b, double *lo, double *hi) {
     if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
-    double k_lo = ceil((a - IV_PI / 2) / IV_PI - 1e-9), k_hi = floor((b - IV_PI / 2) / IV_PI + 1e-9);
+    double k_lo, k_hi;
+    iv_multiples(a, b, IV_PI / 2, &k_lo, &k_hi);
     if (k_hi >= k_lo || mx(fabs(a), fabs(b)) > IV_TRIG_EXACT_BELOW) IV_ANYTHING(lo, hi); /* a pole */
     *lo = dnk(tan(a), IV_TULPS);
     *hi = upk(tan(b), IV_TULPS);
@@ -212,8 +223,7 @@ static inline int iv_never(double a, double b) { return a == 0 && b == 0; }
 
 static inline void iv_not(double a, double b, double *lo, double *hi) {
     if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
-    *lo = iv_never(a, b) ? 1.0 : 0.0;
-    *hi = iv_sure(a, b) ? 0.0 : 1.0;
+    iv_indicator(iv_never(a, b), iv_sure(a, b), lo, hi);
 }
 
 static inline void iv_logic(double a, double b, double c, double d, int is_and, double *lo,
@@ -221,8 +231,7 @@ static inline void iv_logic(double a, double b, double c, double d, int is_and, 
     if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
     int sx = iv_sure(a, b), nx = iv_never(a, b), sy = iv_sure(c, d), ny = iv_never(c, d);
     int sure = is_and ? (sx && sy) : (sx || sy), never = is_and ? (nx || ny) : (nx && ny);
-    *lo = sure ? 1.0 : 0.0;
-    *hi = never ? 0.0 : 1.0;
+    iv_indicator(sure, never, lo, hi);
 }
 
 static inline void iv_eq(double a, double b, double c, double d, int is_eq, double *lo,
@@ -230,8 +239,7 @@ static inline void iv_eq(double a, double b, double c, double d, int is_eq, doub
     if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
     int same = a == b && c == d && a == c, apart = b < c || d < a;
     int sure = is_eq ? same : apart, never = is_eq ? apart : same;
-    *lo = sure ? 1.0 : 0.0;
-    *hi = never ? 0.0 : 1.0;
+    iv_indicator(sure, never, lo, hi);
 }
 
 /* c != 0 ? a : b, the two halves of an if_else joined (verify.interval._join): a where c
