@@ -1,4 +1,5 @@
-"""Shared fixtures: the paper's system, obstacle and index, and a unicycle index."""
+"""Shared fixtures: the paper's system, obstacle and index, and a unicycle index; and the
+filter's exact LP as the judge of a state index's certificate."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ try:  # the rl tests' networks are small: one thread is faster than two fighting
     torch.set_num_threads(1)
 except ImportError:  # pragma: no cover - torch is in the dev install
     pass
-from safefilter import ControlAffineSystem, ObstacleModel, SafetyIndex
+from safefilter import SSA, ControlAffineSystem, ObstacleModel, SafetyIndex
+from verify.falsify import violation
 
 
 @pytest.fixture(scope="session")
@@ -54,3 +56,16 @@ def random_scene(rng: np.random.Generator, k: int, spread: float = 0.15):
         ]
     )
     return x, obs
+
+
+def lp_violation(index, eta, x):
+    """The filter's exact LP at x (verify.falsify's measure; a state index has no obstacle)."""
+    return violation(SSA(index, max(eta, 1e-12)), x, np.zeros(0))
+
+
+def sampled_ok(index, eta, box, n=300, seed=0):
+    """The claim at n random states of the box and its corners, by the filter's LP."""
+    rng = np.random.default_rng(seed)
+    lo, hi = (np.asarray(b, float) for b in box)
+    points = [lo, hi, *rng.uniform(lo, hi, (n, lo.size))]
+    return max(lp_violation(index, eta, p) for p in points) <= 1e-9

@@ -8,11 +8,11 @@ import math
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import lp_violation, sampled_ok
 
-from safefilter import SSA, ControlAffineSystem, StateIndex, UndefinedIndexError
+from safefilter import ControlAffineSystem, StateIndex, UndefinedIndexError
 from verify import certify
 from verify.__main__ import INTERNAL, PROVED, REFUTED, UNKNOWN, USAGE, main
-from verify.falsify import violation
 from verify.resume import ResumeError
 
 
@@ -25,19 +25,6 @@ def folded(bound: float, coeff: float = 0.3, gain: float = -6.7, u_max: float = 
         input_constraints=[(ca.SX(-np.inf), ca.SX(coeff), ca.SX(bound))],
     )  # fmt: skip
     return StateIndex(system, [x[0]])
-
-
-def lp_violation(index, eta, x):
-    """The filter's exact LP at x (verify.falsify's measure; a state index has no obstacle)."""
-    return violation(SSA(index, max(eta, 1e-12)), x, np.zeros(0))
-
-
-def sampled_ok(index, eta, box, n=300, seed=0):
-    """The claim at n random states of the box and its corners, by the filter's LP."""
-    rng = np.random.default_rng(seed)
-    lo, hi = (np.asarray(b, float) for b in box)
-    points = [lo, hi, *rng.uniform(lo, hi, (n, lo.size))]
-    return max(lp_violation(index, eta, p) for p in points) <= 1e-9
 
 
 def test_route_3_a_folded_constant_row_is_not_proved():

@@ -9,11 +9,11 @@ import shutil
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import lp_violation, sampled_ok
 
-from safefilter import SSA, ControlAffineSystem, StateIndex
+from safefilter import ControlAffineSystem, StateIndex
 from verify import certify
 from verify.bounds import centred_form_applies
-from verify.falsify import violation
 from verify.interval import IntervalFunction
 
 _x = ca.SX.sym("x", 2)
@@ -87,14 +87,6 @@ def test_atan2_across_its_cut_is_the_whole_circle():
     assert centred_form_applies(ca.Function("smooth", [_x], [ca.tanh(_a) + ca.atan(_b)]))
 
 
-def lp_ok(index, eta, box, n=400, seed=0):
-    """The claim at the box's corners and n random states, by the filter's exact LP."""
-    rng = np.random.default_rng(seed)
-    lo, hi = (np.asarray(b, float) for b in box)
-    points = [lo, hi, *rng.uniform(lo, hi, (n, lo.size))]
-    return max(violation(SSA(index, max(eta, 1e-12)), p, np.zeros(0)) for p in points) <= 1e-9
-
-
 def wedge(theta_max):
     """A single integrator in the plane, |u_i| <= 1, kept below the polar angle theta_max:
     phi = atan2(y, x) - theta_max."""
@@ -107,29 +99,29 @@ def test_an_atan2_index_is_proved_and_refuted_as_the_filters_lp_says():
     box = ([0.5, 0.5], [2.0, 2.0])
     # phi <= 1.03 there and the best control lowers it at (|x| + |y|) / r^2 >= 0.5
     proved = certify(wedge(0.3), box, None, eta=0.1, max_boxes=50_000)
-    assert proved.status == "proved" and lp_ok(wedge(0.3), 0.1, box)
+    assert proved.status == "proved" and sampled_ok(wedge(0.3), 0.1, box, n=400)
     refuted = certify(wedge(0.3), box, None, eta=2.0, max_boxes=50_000)
     assert refuted.status == "refuted"
     x, _ = refuted.counterexample
-    assert violation(SSA(wedge(0.3), 2.0), x, np.zeros(0)) > 0
+    assert lp_violation(wedge(0.3), 2.0, x) > 0
 
 
-def kinked(gain):
+def kinked():
     """x_dot = u, |u| <= 1, and phi = x - 1 below 0, 2 x - 1 from 0 on (CasADi writes the
     false branch as (!(x < 0)) ? 2 x : 0)."""
     x, u = ca.SX.sym("x", 1), ca.SX.sym("u", 1)
-    system = ControlAffineSystem.from_dynamics(x, u, x_dot=gain * u, u_min=[-1], u_max=[1])
+    system = ControlAffineSystem.from_dynamics(x, u, x_dot=u, u_min=[-1], u_max=[1])
     return StateIndex(system, [ca.if_else(x[0] < 0, x[0], 2 * x[0]) - 1])
 
 
 def test_a_two_branch_if_else_index_is_proved_and_refuted_as_the_filters_lp_says():
     box = ([-1.0], [3.0])  # phi >= 0 from x = 0.5 on, up to phi = 5 at x = 3
-    proved = certify(kinked(1.0), box, None, eta=0.3, max_boxes=20_000)  # 0.3 phi <= 2 = |L_g|
-    assert proved.status == "proved" and lp_ok(kinked(1.0), 0.3, box)
-    refuted = certify(kinked(1.0), box, None, eta=0.5, max_boxes=20_000)  # 0.5 * 5 > 2
+    proved = certify(kinked(), box, None, eta=0.3, max_boxes=20_000)  # 0.3 phi <= 2 = |L_g|
+    assert proved.status == "proved" and sampled_ok(kinked(), 0.3, box, n=400)
+    refuted = certify(kinked(), box, None, eta=0.5, max_boxes=20_000)  # 0.5 * 5 > 2
     assert refuted.status == "refuted"
     x, _ = refuted.counterexample
-    assert violation(SSA(kinked(1.0), 0.5), x, np.zeros(0)) > 0
+    assert lp_violation(kinked(), 0.5, x) > 0
 
 
 def test_a_box_across_an_if_else_condition_is_bounded_by_its_two_branches():
@@ -160,7 +152,7 @@ def test_a_piecewise_index_is_proved_across_its_condition_as_its_fmax_form_is():
     for phi in forms:
         cert = certify(StateIndex(system, [phi]), box, None, eta=0.5, max_boxes=20_000)
         assert cert.status == "proved", (phi, cert.boxes)
-    assert lp_ok(StateIndex(system, [forms[0]]), 0.5, box)
+    assert sampled_ok(StateIndex(system, [forms[0]]), 0.5, box, n=400)
 
 
 def random_expression(rng, x, depth):
