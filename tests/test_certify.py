@@ -133,8 +133,8 @@ def test_interval_bounds_contain_every_value(lo, width, t):
 
 def test_unsupported_operation_is_named():
     y = ca.SX.sym("y")
-    with pytest.raises(NotImplementedError, match="OP_FLOOR"):
-        IntervalFunction(ca.Function("g", [y], [ca.floor(y)]))
+    with pytest.raises(NotImplementedError, match="OP_ERFINV.*rewrite the index without it"):
+        IntervalFunction(ca.Function("g", [y], [ca.erfinv(y)]))
 
 
 def test_margin_function_matches_the_filter_rows():

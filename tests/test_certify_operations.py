@@ -1,8 +1,9 @@
 """Every operation the certificate reads, beyond the paper's index: tan, the inverse
-trigonometric functions, atan2, the hyperbolic functions, expm1, log1p, hypot, logic and
-the two-branch if_else (whose false branch CasADi writes with a logical not). Each
-encloses its values in NumPy and in C, and an index built with them is proved or refuted
-as the filter's exact LP says."""
+trigonometric functions, atan2, the hyperbolic functions and their inverses, erf, expm1,
+log1p, hypot, copysign, floor, ceil, fmod, remainder, a variable power, logic and the
+two-branch if_else (whose false branch CasADi writes with a logical not). Each encloses its
+values in NumPy and in C, and an index built with them is proved or refuted as the
+filter's exact LP says."""
 
 import shutil
 
@@ -28,6 +29,19 @@ OPERATIONS = {
     "cosh": ca.cosh(_a),
     "expm1": ca.expm1(_a),
     "log1p": ca.log1p(_a),
+    "asinh": ca.asinh(_a),
+    "acosh": ca.acosh(_a + 3),  # defined from a = -2 on
+    "atanh": ca.atanh(0.3 * _a),  # infinite at |a| = 3.3
+    "erf": ca.erf(_a),
+    "floor": ca.floor(_a),
+    "ceil": ca.ceil(_a),
+    "copysign": ca.copysign(_a, _b),
+    "fmod": ca.fmod(_a, _b),
+    "remainder": ca.remainder(_a, _b),
+    "fmod_constant": ca.fmod(_a, 0.75),
+    "remainder_2pi": ca.remainder(3 * _a, 2 * np.pi),
+    "power": _a**_b,
+    "printme": _a.printme(0),
     "hypot": ca.hypot(_a, _b),
     "atan2": ca.atan2(_a, _b),
     "not": ca.logic_not(_a),
@@ -162,11 +176,15 @@ def random_expression(rng, x, depth):
     a, b = random_expression(rng, x, depth - 1), random_expression(rng, x, depth - 1)
     unary = [ca.sin, ca.cos, ca.tan, ca.tanh, ca.atan, ca.sinh, ca.cosh, ca.expm1, ca.exp,
              lambda t: ca.asin(ca.tanh(t)), lambda t: ca.acos(0.9 * ca.sin(t)), ca.fabs,
-             lambda t: ca.log1p(t**2), lambda t: ca.sqrt(t**2 + 0.1)]  # fmt: skip
+             lambda t: ca.log1p(t**2), lambda t: ca.sqrt(t**2 + 0.1), ca.asinh, ca.erf,
+             ca.floor, lambda t: ca.acosh(1 + t**2),
+             lambda t: ca.atanh(0.9 * ca.tanh(t))]  # fmt: skip
     binary = [lambda s, t: s + t, lambda s, t: s * t, ca.atan2, ca.hypot, ca.fmin, ca.fmax,
               lambda s, t: ca.if_else(s < t, s, 0.5 * t),
               lambda s, t: ca.if_else(ca.logic_and(s < 1, t > 0), s, -t),
-              lambda s, t: ca.if_else(ca.logic_not(s > 0.3), t, s * t)]  # fmt: skip
+              lambda s, t: ca.if_else(ca.logic_not(s > 0.3), t, s * t), ca.copysign,
+              lambda s, t: ca.fmod(s, 0.7), lambda s, t: ca.remainder(s, 1 + t**2),
+              lambda s, t: ca.power(1 + s**2, ca.tanh(t))]  # fmt: skip
     if rng.random() < 0.4:
         return unary[int(rng.integers(len(unary)))](a)
     return binary[int(rng.integers(len(binary)))](a, b)
@@ -197,3 +215,60 @@ def test_random_expressions_of_every_operation_enclose_their_values():
             assert (inside | nan_covered | unknown).all(), (evaluator.__name__, fn)
             unknowns.append(unknown.mean())
     assert joins > 10 and np.mean(unknowns) < 0.05  # bounds, not NaN: the test can fail
+
+
+def test_fmod_and_remainder_by_a_constant_are_exact_on_one_branch():
+    """A constant period (a wrapped angle) and a box on one branch, far from 0: the bounds
+    are the values at the box's ends; across a jump, the whole branch range."""
+    for fn_of, period, low in ((ca.remainder, 2 * np.pi, -np.pi), (ca.fmod, 0.75, 0.0)):
+        fn = ca.Function("wrap", [_x], [fn_of(_a, period)])
+        lo, hi = np.array([[100.1, 0.0], [100.0, 0.0]]), np.array([[100.2, 0.0], [104.0, 0.0]])
+        ends = np.asarray(fn.map(2)(np.vstack([lo, hi]).T)).ravel()
+        for evaluator in evaluators():
+            blo, bhi = evaluator(fn)(lo, hi)
+            assert (blo[0, 0], bhi[0, 0]) == (ends[0], ends[2])  # one branch: exact
+            assert bhi[0, 0] - blo[0, 0] < 0.1 + 1e-12
+            assert blo[1, 0] <= low and bhi[1, 0] >= low + period - 1e-9  # across jumps
+
+
+def integrator(phi_of):
+    """x_dot = u, |u| <= 1, and phi = phi_of(x)."""
+    x, u = ca.SX.sym("x", 1), ca.SX.sym("u", 1)
+    system = ControlAffineSystem.from_dynamics(x, u, x_dot=u, u_min=[-1], u_max=[1])
+    return StateIndex(system, [phi_of(x[0])])
+
+
+# (phi, box, an eta it is proved for, one it is refuted for); the margin is
+# eta phi - |phi'|, so each eta's verdict follows from phi and phi' at the box's edge
+INDEXES = {
+    "wrapped heading": (lambda t: ca.remainder(t, 2 * np.pi) - 2, (-10.0, 10.0), 0.5, 1.0),
+    "asinh": (lambda t: ca.asinh(t) - 1, (0.0, 5.0), 0.1, 0.3),
+    "erf": (lambda t: ca.erf(t) - 0.5, (-1.0, 1.5), 0.2, 0.4),
+    "floor": (lambda t: 0.5 * ca.floor(t) + 0.5 * t - 1.5, (0.0, 4.0), 0.1, 0.3),
+    "power": (lambda t: ca.power(2.0 + 0 * t, t) - 2, (0.0, 4.0), 0.5, 1.0),
+}
+
+
+@pytest.mark.parametrize("name", sorted(INDEXES))
+def test_indices_of_the_newer_operations_are_proved_and_refuted_as_the_lp_says(name):
+    phi_of, box, eta_proved, eta_refuted = INDEXES[name]
+    index = integrator(phi_of)
+    region = ([box[0]], [box[1]])
+    proved = certify(index, region, None, eta=eta_proved, max_boxes=20_000)
+    assert proved.status == "proved", (name, proved.boxes)
+    assert sampled_ok(index, eta_proved, region, n=400)
+    refuted = certify(index, region, None, eta=eta_refuted, max_boxes=20_000)
+    assert refuted.status == "refuted"
+    x, _ = refuted.counterexample
+    assert lp_violation(index, eta_refuted, x) > 0
+
+
+def test_a_power_with_an_infinite_or_nan_exponent_bounds_nothing():
+    """x^inf is 0 below |x| = 1 and inf above, x^nan NaN: the bounds are [-inf, inf] (the
+    C evaluator once gave [inf, inf] over [-2, 3], where x^inf is 0 at 0.5)."""
+    lo, hi = np.array([[-2.0, 0.0]]), np.array([[3.0, 0.0]])
+    for exponent in (np.inf, -np.inf, np.nan):
+        fn = ca.Function("p", [_x], [_a**exponent])
+        for evaluator in evaluators():
+            blo, bhi = evaluator(fn)(lo, hi)
+            assert (blo[0, 0], bhi[0, 0]) == (-np.inf, np.inf), (exponent, evaluator.__name__)

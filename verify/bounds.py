@@ -49,14 +49,14 @@ Array = NDArray[np.float64]
 
 _JUMPS = {
     "OP_LT", "OP_LE", "OP_EQ", "OP_NE", "OP_NOT", "OP_AND", "OP_OR", "OP_SIGN",
-    "OP_IF_ELSE_ZERO", "OP_FLOOR", "OP_CEIL", "OP_FMOD", "OP_CONSTPOW", "OP_POW",
-    "OP_ATAN2",
+    "OP_IF_ELSE_ZERO", "OP_FLOOR", "OP_CEIL", "OP_FMOD", "OP_REMAINDER", "OP_COPYSIGN",
+    "OP_CONSTPOW", "OP_POW", "OP_ATAN2",
 }  # fmt: skip
-"""Operations with a jump (comparisons, logic, sign, if_else, rounding, atan2 across its
-cut, where its derivative stays finite) or, for powers, a domain edge with a finite
-derivative (x^1.5 at 0), where the mean-value theorem does not hold. sq covers x^2; fabs,
-fmin and fmax are continuous and kept; tan's poles and the edges of asin and acos make the
-gradient's enclosure unbounded."""
+"""Operations with a jump (comparisons, logic, sign, copysign, if_else, rounding, fmod and
+remainder, atan2 across its cut, where its derivative stays finite) or, for powers, a
+domain edge with a finite derivative (x^1.5 at 0), where the mean-value theorem does not
+hold. sq covers x^2; fabs, fmin and fmax are continuous and kept; tan's poles and the edges
+of asin, acos, acosh and atanh make the gradient's enclosure unbounded."""
 
 
 def centred_form_applies(fn: ca.Function) -> bool:

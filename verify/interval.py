@@ -9,6 +9,9 @@ interval despite floating-point rounding.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
+
 import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
@@ -122,7 +125,7 @@ def _trig(a: Array, b: Array, fn, phase: float) -> tuple[Array, Array]:  # type:
     return _unknown(_nan_in(a, b), lo, hi)
 
 
-_MONOTONE = {
+_MONOTONE: dict[str, tuple[Callable[[Array], Array], bool, float, float]] = {
     "OP_TANH": (np.tanh, True, -1.0, 1.0),
     "OP_ATAN": (np.arctan, True, -_INF, _INF),
     "OP_ASIN": (np.arcsin, True, -_INF, _INF),
@@ -130,9 +133,21 @@ _MONOTONE = {
     "OP_SINH": (np.sinh, True, -_INF, _INF),
     "OP_EXPM1": (np.expm1, True, -1.0, _INF),
     "OP_LOG1P": (np.log1p, True, -_INF, _INF),
+    "OP_ASINH": (np.arcsinh, True, -_INF, _INF),
+    "OP_ACOSH": (np.arccosh, True, 0.0, _INF),
+    "OP_ATANH": (np.arctanh, True, -_INF, _INF),
+    "OP_ERF": (np.vectorize(math.erf, otypes=[float]), True, -1.0, 1.0),  # NumPy has no erf
 }
-"""Monotone functions: (the function, increasing, a floor and a ceiling on the result).
-asin and acos are defined on [-1, 1] only, log1p above -1 only."""
+"""Monotone functions: (the function, increasing, a floor and a ceiling on the result)."""
+
+_OUTSIDE = {
+    "OP_ASIN": lambda a, b: (a < -1.0) | (b > 1.0),  # NaN outside [-1, 1]
+    "OP_ACOS": lambda a, b: (a < -1.0) | (b > 1.0),
+    "OP_LOG1P": lambda a, b: a <= -1.0,  # -inf at -1, NaN below
+    "OP_ACOSH": lambda a, b: a < 1.0,  # NaN below 1
+    "OP_ATANH": lambda a, b: (a <= -1.0) | (b >= 1.0),  # +-inf at +-1, NaN beyond
+}
+"""Where a box may leave a monotone function's domain: its result may be anything there."""
 
 
 def _monotone(name: str, a: Array, b: Array) -> tuple[Array, Array]:
@@ -141,10 +156,8 @@ def _monotone(name: str, a: Array, b: Array) -> tuple[Array, Array]:
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         lo = np.maximum(_down(fn(first), TRANSCENDENTAL_ULPS), floor)
         hi = np.minimum(_up(fn(last), TRANSCENDENTAL_ULPS), ceiling)
-    if name in ("OP_ASIN", "OP_ACOS"):  # NaN outside [-1, 1]
-        lo, hi = _anything((a < -1.0) | (b > 1.0), lo, hi)
-    if name == "OP_LOG1P":  # -inf at -1, NaN below
-        lo, hi = _anything(a <= -1.0, lo, hi)
+    if name in _OUTSIDE:
+        lo, hi = _anything(_OUTSIDE[name](a, b), lo, hi)
     return _unknown(_nan_in(a, b), lo, hi)
 
 
@@ -193,6 +206,69 @@ def _atan2(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
     cut = (c <= 0) & (a <= 0) & (b >= 0)
     lo = np.where(cut, _down(np.full_like(a, -np.pi), TRANSCENDENTAL_ULPS), lo)
     hi = np.where(cut, _up(np.full_like(a, np.pi), TRANSCENDENTAL_ULPS), hi)
+    return _unknown(_nan_in(a, b, c, d), lo, hi)
+
+
+def _copysign(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
+    """copysign(x, y): |x| with y's sign bit, exact. Only y surely > 0 or < 0 fixes the
+    sign: a bound of 0 may be -0.0, which makes the result negative."""
+    m_lo, m_hi = _abs_range(a, b)
+    lo, hi = np.where(c > 0, m_lo, -m_hi), np.where(d < 0, -m_lo, m_hi)
+    return _unknown(_nan_in(a, b, c, d), lo, hi)
+
+
+def _ieee_remainder(x: float, y: float) -> float:
+    """C's remainder (NumPy's is Python's %): NaN for y = 0 or infinite x, as in C."""
+    try:
+        return math.remainder(x, y)
+    except ValueError:
+        return math.nan
+
+
+_REMAINDER = np.vectorize(_ieee_remainder, otypes=[float])
+
+BRANCH_BELOW = 2.0**40
+"""|x| / |y| below which fmod and remainder tell, from their values at a box's ends, whether
+it lies on one branch (the rounding error of that test stays below |y| / 1000)."""
+
+
+def _fmod(a: Array, b: Array, c: Array, d: Array, nearest: bool) -> tuple[Array, Array]:
+    """C's fmod(x, y) (x's sign, |r| < |y|) or, ``nearest``, remainder(x, y) (|r| <= |y| / 2),
+    both exact and at most |x| in size; x itself where |x| is below those bounds for every
+    y. For a point y (a constant period) and a box on one branch, r = x - n y with one n,
+    so its range is exactly [r(a), r(b)]: the box is on one branch where
+    (b - a) - (r(b) - r(a)), which is (n(b) - n(a)) y, is below |y| / 2. NaN for y = 0 or
+    infinite x: [-inf, inf] where the box may hold either."""
+    (_, x_hi), (y_lo, y_hi) = _abs_range(a, b), _abs_range(c, d)
+    with np.errstate(over="ignore", invalid="ignore"):
+        if nearest:
+            size = np.minimum(_up(0.5 * y_hi), x_hi)
+            lo, hi = -size, size
+            same = 2.0 * x_hi <= y_lo  # ties round to the even quotient, 0
+        else:
+            lo = np.where(a >= 0, 0.0, np.maximum(a, -y_hi))
+            hi = np.where(b <= 0, 0.0, np.minimum(b, y_hi))
+            same = x_hi < y_lo
+        lo, hi = np.where(same, a, lo), np.where(same, b, hi)
+        r_a, r_b = (
+            (_REMAINDER(a, c), _REMAINDER(b, c)) if nearest else (np.fmod(a, c), np.fmod(b, c))
+        )
+        one = (c == d) & (x_hi < BRANCH_BELOW * y_lo) & (np.abs((b - a) - (r_b - r_a)) < 0.5 * y_lo)
+    lo, hi = np.where(one, r_a, lo), np.where(one, r_b, hi)
+    lo, hi = _anything((y_lo == 0) | np.isinf(x_hi), lo, hi)
+    return _unknown(_nan_in(a, b, c, d), lo, hi)
+
+
+def _pow(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
+    """x^y with y a variable: exp(y log x) for x > 0, each step enclosed; [-inf, inf]
+    where x may be <= 0 (C's pow is NaN there for a fractional y, inf at 0 for y < 0)."""
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        log_lo = _down(np.log(np.maximum(a, 0.0)), TRANSCENDENTAL_ULPS)
+        log_hi = _up(np.log(np.maximum(b, 0.0)), TRANSCENDENTAL_ULPS)
+        e_lo, e_hi = _mul(log_lo, log_hi, c, d)
+        lo = np.maximum(_down(np.exp(e_lo), TRANSCENDENTAL_ULPS), 0.0)
+        hi = _up(np.exp(e_hi), TRANSCENDENTAL_ULPS)
+    lo, hi = _anything(a <= 0, lo, hi)
     return _unknown(_nan_in(a, b, c, d), lo, hi)
 
 
@@ -254,10 +330,13 @@ class IntervalFunction:
             name = names.get(op, str(op))
             if name not in _SUPPORTED:
                 raise NotImplementedError(
-                    f"interval arithmetic does not support CasADi operation {name} yet; "
-                    "rewrite the index with + - * / sq sqrt hypot exp expm1 log log1p, "
-                    "sin cos tan and their inverses, atan2, sinh cosh tanh, fabs fmin fmax "
-                    "sign, comparisons, logic (and or not), if_else or constant powers."
+                    f"interval arithmetic does not support CasADi operation {name} "
+                    "(erfinv and calls to other functions are the ones it lacks); "
+                    "rewrite the index without it: arithmetic, powers, sqrt, hypot, exp "
+                    "and log (and expm1, log1p), the trigonometric and hyperbolic "
+                    "functions and their inverses, atan2, erf, fabs, sign, copysign, "
+                    "fmin, fmax, floor, ceil, fmod, remainder, comparisons, logic and "
+                    "if_else are read."
                 )
             const = fn.instruction_constant(k) if op == ca.OP_CONST else None
             ins, outs = fn.instruction_input(k), fn.instruction_output(k)
@@ -318,7 +397,7 @@ def _apply(
     name: str, x: tuple[Array, Array], y: tuple[Array, Array] | None, const: float | None
 ) -> tuple[Array, Array]:
     a, b = x
-    if name == "OP_ASSIGN":
+    if name in ("OP_ASSIGN", "OP_PRINTME"):  # printme(x, tag) is x (it prints x when run)
         return a, b
     if name == "OP_NEG":
         return -b, -a
@@ -355,6 +434,9 @@ def _apply(
         return _tan(a, b)
     if name == "OP_COSH":
         return _cosh(a, b)
+    if name in ("OP_FLOOR", "OP_CEIL"):  # exact, increasing
+        fn = np.floor if name == "OP_FLOOR" else np.ceil
+        return _unknown(_nan_in(a, b), fn(a), fn(b))
     if name == "OP_NOT":  # indicator of x == 0
         surely, never = _truth(a, b)
         return _indicator(never, surely, _nan_in(a, b))
@@ -377,6 +459,12 @@ def _apply(
         return _atan2(a, b, c, d)
     if name == "OP_HYPOT":
         return _hypot(a, b, c, d)
+    if name == "OP_COPYSIGN":
+        return _copysign(a, b, c, d)
+    if name in ("OP_FMOD", "OP_REMAINDER"):
+        return _fmod(a, b, c, d, nearest=name == "OP_REMAINDER")
+    if name == "OP_POW":
+        return _pow(a, b, c, d)
     if name in ("OP_AND", "OP_OR"):  # C's && and ||: nonzero is true, the result 0 or 1
         (x_sure, x_never), (y_sure, y_never) = _truth(a, b), _truth(c, d)
         if name == "OP_AND":
@@ -403,6 +491,8 @@ def _apply(
     if name == "OP_CONSTPOW":
         assert const is not None  # the exponent: the exact constant (see IntervalFunction)
         n = float(const)
+        if not math.isfinite(n):  # x^nan is NaN; x^inf jumps between 0, 1 and inf
+            return _unknown(_nan_in(a, b), *_anything(np.ones_like(a, bool), a, b))
         if n == 0:
             return np.ones_like(a), np.ones_like(a)
         if n < 0:  # x^n = 1 / x^|n|, sound through the division (unbounded across 0)
@@ -426,6 +516,7 @@ _SUPPORTED = {
     "OP_OUTPUT",
     "OP_CONST",
     "OP_ASSIGN",
+    "OP_PRINTME",
     "OP_NEG",
     "OP_TWICE",
     "OP_SQ",
@@ -456,5 +547,11 @@ _SUPPORTED = {
     "OP_ATAN2",
     "OP_COSH",
     "OP_HYPOT",
+    "OP_FLOOR",
+    "OP_CEIL",
+    "OP_COPYSIGN",
+    "OP_FMOD",
+    "OP_REMAINDER",
+    "OP_POW",
     *_MONOTONE,
 }

@@ -2,7 +2,9 @@
 
 The same instruction list, the same operations (``csrc/interval.c`` mirrors ``_apply``
 line by line) and the same outward widening by whole ulps, so the compiled function
-encloses what the NumPy one encloses; it runs the whole program per box in registers
+encloses every value the NumPy one encloses (the same bits where the operations are
+correctly rounded; the C library's transcendental functions and NumPy's differ by an ulp
+here and there, inside the widening); it runs the whole program per box in registers
 instead of one NumPy pass per instruction, about ten times faster. It also evaluates the
 function at points (the centres ``certify`` tests for counterexamples), without going
 through CasADi's virtual machine. Libraries are built and cached by
@@ -50,6 +52,7 @@ def _interval_line(name: str, ins: list[int], o: int, exponent: float | None = N
     power = c_double(exponent) if exponent is not None else "NAN"
     body = {
         "OP_ASSIGN": f"l = {l0}; h = {h0};",
+        "OP_PRINTME": f"l = {l0}; h = {h0};",
         "OP_NEG": f"l = -{h0}; h = -{l0};",
         "OP_TWICE": f"l = 2 * {l0}; h = 2 * {h0};",
         "OP_SQ": f"iv_sq({a}, &l, &h);",
@@ -68,6 +71,12 @@ def _interval_line(name: str, ins: list[int], o: int, exponent: float | None = N
         "OP_SINH": f"iv_monotone({a}, 4, &l, &h);",
         "OP_EXPM1": f"iv_monotone({a}, 5, &l, &h);",
         "OP_LOG1P": f"iv_monotone({a}, 6, &l, &h);",
+        "OP_ASINH": f"iv_monotone({a}, 7, &l, &h);",
+        "OP_ACOSH": f"iv_monotone({a}, 8, &l, &h);",
+        "OP_ATANH": f"iv_monotone({a}, 9, &l, &h);",
+        "OP_ERF": f"iv_monotone({a}, 10, &l, &h);",
+        "OP_FLOOR": f"iv_round({a}, 1, &l, &h);",
+        "OP_CEIL": f"iv_round({a}, 0, &l, &h);",
         "OP_COSH": f"iv_cosh({a}, &l, &h);",
         "OP_TAN": f"iv_tan({a}, &l, &h);",
         "OP_NOT": f"iv_not({a}, &l, &h);",
@@ -86,6 +95,10 @@ def _interval_line(name: str, ins: list[int], o: int, exponent: float | None = N
             "OP_CONSTPOW": f"iv_pow({a}, {power}, &l, &h);",  # the exact exponent
             "OP_ATAN2": f"iv_atan2({a}, {y}, &l, &h);",
             "OP_HYPOT": f"iv_hypot({a}, {y}, &l, &h);",
+            "OP_COPYSIGN": f"iv_copysign({a}, {y}, &l, &h);",
+            "OP_FMOD": f"iv_fmod({a}, {y}, 0, &l, &h);",
+            "OP_REMAINDER": f"iv_fmod({a}, {y}, 1, &l, &h);",
+            "OP_POW": f"iv_vpow({a}, {y}, &l, &h);",
             "OP_AND": f"iv_logic({a}, {y}, 1, &l, &h);",
             "OP_OR": f"iv_logic({a}, {y}, 0, &l, &h);",
             "OP_EQ": f"iv_eq({a}, {y}, 1, &l, &h);",
@@ -100,6 +113,7 @@ def _point_line(name: str, ins: list[int], o: int) -> str:
     b = f"w[{ins[1]}]" if len(ins) > 1 and ins[1] >= 0 else ""
     expr = {
         "OP_ASSIGN": a,
+        "OP_PRINTME": a,
         "OP_NEG": f"-{a}",
         "OP_TWICE": f"2 * {a}",
         "OP_SQ": f"{a} * {a}",
@@ -132,6 +146,16 @@ def _point_line(name: str, ins: list[int], o: int) -> str:
         "OP_COSH": f"cosh({a})",
         "OP_EXPM1": f"expm1({a})",
         "OP_LOG1P": f"log1p({a})",
+        "OP_ASINH": f"asinh({a})",
+        "OP_ACOSH": f"acosh({a})",
+        "OP_ATANH": f"atanh({a})",
+        "OP_ERF": f"erf({a})",
+        "OP_FLOOR": f"floor({a})",
+        "OP_CEIL": f"ceil({a})",
+        "OP_COPYSIGN": f"copysign({a}, {b})",
+        "OP_FMOD": f"fmod({a}, {b})",
+        "OP_REMAINDER": f"remainder({a}, {b})",
+        "OP_POW": f"pow({a}, {b})",
         "OP_NOT": f"({a} == 0) ? 1.0 : 0.0",  # C's !: NaN is true, so !NaN is 0
         "OP_AND": f"({a} != 0 && {b} != 0) ? 1.0 : 0.0",
         "OP_OR": f"({a} != 0 || {b} != 0) ? 1.0 : 0.0",

@@ -2,7 +2,9 @@
  *
  * Each operation computes its result in round-to-nearest and then moves every bound
  * outward by whole ulps (dn/up are nextafter towards -inf/+inf), exactly as the NumPy
- * version does, so the two enclose the same sets. The generated program (verify/
+ * version does: where the operations are correctly rounded the two give the same bits;
+ * the C library's transcendental functions and NumPy's own differ by an ulp here and
+ * there, inside the widening, so both enclose every value. The generated program (verify/
  * interval_c.py) appends one function that runs an SX function's instruction list on
  * each box. Built with -ffp-contract=off: no operation is fused with another, so each
  * rounded result is the one the widening accounts for.
@@ -103,6 +105,7 @@ static inline void iv_trig(double a, double b, int is_sin, double *lo, double *h
 
 static inline void iv_pow(double a, double b, double n, double *lo, double *hi) {
     if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
+    if (!isfinite(n)) IV_ANYTHING(lo, hi); /* x^nan is NaN; x^inf jumps between 0, 1, inf */
     if (n == 0) { *lo = 1.0; *hi = 1.0; return; }
     if (n < 0) {
         double pl, ph;
@@ -164,13 +167,16 @@ static inline void iv_add(double a, double b, double c, double d, double *lo, do
 
 static inline double sgn(double x) { return x > 0 ? 1.0 : (x < 0 ? -1.0 : x); }
 
-/* tanh, atan, asin, sinh, expm1, log1p (increasing) and acos (decreasing), as
- * verify.interval._monotone: asin and acos are NaN outside [-1, 1], log1p at and below -1
- * is -inf or NaN, so [-inf, inf] there. */
+/* tanh, atan, asin, sinh, expm1, log1p, asinh, acosh, atanh, erf (increasing) and acos
+ * (decreasing), as verify.interval._monotone, with its domains (_OUTSIDE): asin and acos
+ * are NaN outside [-1, 1], log1p at and below -1 is -inf or NaN, acosh is NaN below 1,
+ * atanh is +-inf at +-1 and NaN beyond, so [-inf, inf] there. */
 static inline void iv_monotone(double a, double b, int op, double *lo, double *hi) {
     if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
     if ((op == 2 || op == 3) && (a < -1.0 || b > 1.0)) IV_ANYTHING(lo, hi);
     if (op == 6 && a <= -1.0) IV_ANYTHING(lo, hi);
+    if (op == 8 && a < 1.0) IV_ANYTHING(lo, hi);
+    if (op == 9 && (a <= -1.0 || b >= 1.0)) IV_ANYTHING(lo, hi);
     switch (op) {
     case 0: *lo = mx(dnk(tanh(a), IV_TULPS), -1.0); *hi = mn(upk(tanh(b), IV_TULPS), 1.0); break;
     case 1: *lo = dnk(atan(a), IV_TULPS); *hi = upk(atan(b), IV_TULPS); break;
@@ -178,8 +184,62 @@ static inline void iv_monotone(double a, double b, int op, double *lo, double *h
     case 3: *lo = mx(dnk(acos(b), IV_TULPS), 0.0); *hi = upk(acos(a), IV_TULPS); break;
     case 4: *lo = dnk(sinh(a), IV_TULPS); *hi = upk(sinh(b), IV_TULPS); break;
     case 5: *lo = mx(dnk(expm1(a), IV_TULPS), -1.0); *hi = upk(expm1(b), IV_TULPS); break;
-    default: *lo = dnk(log1p(a), IV_TULPS); *hi = upk(log1p(b), IV_TULPS); break;
+    case 6: *lo = dnk(log1p(a), IV_TULPS); *hi = upk(log1p(b), IV_TULPS); break;
+    case 7: *lo = dnk(asinh(a), IV_TULPS); *hi = upk(asinh(b), IV_TULPS); break;
+    case 8: *lo = mx(dnk(acosh(a), IV_TULPS), 0.0); *hi = upk(acosh(b), IV_TULPS); break;
+    case 9: *lo = dnk(atanh(a), IV_TULPS); *hi = upk(atanh(b), IV_TULPS); break;
+    default: *lo = mx(dnk(erf(a), IV_TULPS), -1.0); *hi = mn(upk(erf(b), IV_TULPS), 1.0); break;
     }
+}
+
+/* floor (or ceil): exact and increasing */
+static inline void iv_round(double a, double b, int is_floor, double *lo, double *hi) {
+    if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
+    *lo = is_floor ? floor(a) : ceil(a);
+    *hi = is_floor ? floor(b) : ceil(b);
+}
+
+/* copysign(x, y), exact: only y surely > 0 or < 0 fixes the sign (a 0 bound may be -0.0) */
+static inline void iv_copysign(double a, double b, double c, double d, double *lo, double *hi) {
+    if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
+    *lo = c > 0 ? iv_abs_lo(a, b) : -iv_abs_hi(a, b);
+    *hi = d < 0 ? -iv_abs_lo(a, b) : iv_abs_hi(a, b);
+}
+
+#define IV_BRANCH_BELOW 1099511627776.0 /* = verify.interval.BRANCH_BELOW, 2^40 */
+
+/* fmod(x, y) or, nearest, remainder(x, y), as verify.interval._fmod: exact, at most |x|,
+ * below |y| (fmod, x's sign) or |y| / 2 (remainder); x itself where |x| is below that for
+ * every y; exactly [r(a), r(b)] for a constant y and a box on one branch; [-inf, inf]
+ * where y may be 0 or x infinite (NaN). */
+static inline void iv_fmod(double a, double b, double c, double d, int nearest, double *lo,
+                           double *hi) {
+    if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
+    double x_hi = iv_abs_hi(a, b), y_lo = iv_abs_lo(c, d), y_hi = iv_abs_hi(c, d);
+    if (y_lo == 0 || isinf(x_hi)) IV_ANYTHING(lo, hi);
+    if (nearest ? 2.0 * x_hi <= y_lo : x_hi < y_lo) { *lo = a; *hi = b; return; }
+    if (c == d && x_hi < IV_BRANCH_BELOW * y_lo) { /* a constant period: one branch? */
+        double ra = nearest ? remainder(a, c) : fmod(a, c), rb = nearest ? remainder(b, c) : fmod(b, c);
+        if (fabs((b - a) - (rb - ra)) < 0.5 * y_lo) { *lo = ra; *hi = rb; return; }
+    }
+    if (nearest) {
+        double size = mn(up(0.5 * y_hi), x_hi);
+        *lo = -size;
+        *hi = size;
+        return;
+    }
+    *lo = a >= 0 ? 0.0 : mx(a, -y_hi);
+    *hi = b <= 0 ? 0.0 : mn(b, y_hi);
+}
+
+/* pow(x, y) with y a variable, as verify.interval._pow: exp(y log x) for x > 0 */
+static inline void iv_vpow(double a, double b, double c, double d, double *lo, double *hi) {
+    if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
+    if (a <= 0) IV_ANYTHING(lo, hi); /* NaN for a fractional y below 0, inf at 0 for y < 0 */
+    double l, h;
+    iv_mul(dnk(log(a), IV_TULPS), upk(log(b), IV_TULPS), c, d, &l, &h);
+    *lo = mx(dnk(exp(l), IV_TULPS), 0.0);
+    *hi = upk(exp(h), IV_TULPS);
 }
 
 static inline void iv_cosh(double a, double b, double *lo, double *hi) {
