@@ -125,3 +125,16 @@ def test_omnisafe_cross_check_counts_outcomes_and_says_how_to_install(capsys, mo
     with pytest.raises(SystemExit, match="omnisafe is not installed"):
         omnisafe_cpo.main([0], 1)
     assert "pip install --no-deps omnisafe==0.5.0" in capsys.readouterr().err
+
+
+def test_libm_accuracy_is_within_the_widening(capsys):
+    """Not a timing: the interval bounds are sound only if the functions they call are
+    within TRANSCENDENTAL_ULPS of exact, here in NumPy and in the C library."""
+    import libm_accuracy
+
+    from verify.interval import TRANSCENDENTAL_ULPS
+
+    rows = libm_accuracy.main(n=300)
+    assert len(rows) == 20 and all(0 < a <= TRANSCENDENTAL_ULPS and 0 < b <= TRANSCENDENTAL_ULPS
+                                   for _, a, b in rows)  # fmt: skip
+    assert "| erf |" in capsys.readouterr().out

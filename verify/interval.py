@@ -106,7 +106,8 @@ error stays far below the 1e-9 margin); beyond it the bounds are [-1, 1]."""
 TRANSCENDENTAL_ULPS = 4
 """Widening after the transcendental functions and non-integer powers. NumPy's vectorised
 versions and the C library are accurate to a few ulps, not correctly rounded: against
-mpmath, on about 10,000 sampled arguments each, every function used here was within 2."""
+mpmath, on 10,000 arguments each, every function used here was within 2
+(``benchmarks/libm_accuracy.py``; ``tests/test_benchmarks.py`` checks a sample)."""
 
 
 def _trig(a: Array, b: Array, fn, phase: float) -> tuple[Array, Array]:  # type: ignore[no-untyped-def]
