@@ -13,6 +13,7 @@ import pytest
 from conftest import lp_violation, sampled_ok
 
 from safefilter import ControlAffineSystem, StateIndex
+from safefilter.errors import RelativeDegreeError
 from verify import certify
 from verify.bounds import centred_form_applies
 from verify.interval import IntervalFunction
@@ -272,3 +273,40 @@ def test_a_power_with_an_infinite_or_nan_exponent_bounds_nothing():
         for evaluator in evaluators():
             blo, bhi = evaluator(fn)(lo, hi)
             assert (blo[0, 0], bhi[0, 0]) == (-np.inf, np.inf), (exponent, evaluator.__name__)
+
+
+def certify_random_indices(seed, n):
+    """Certify n random indices and drifts built of every operation, on random boxes: each
+    "proved" must hold at sampled states by the filter's exact LP, and each "refuted" come
+    with a state where the LP finds no safe control. Returns the verdicts."""
+    rng = np.random.default_rng(seed)
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 2)
+    verdicts = []
+    for _ in range(n):
+        drift = 0.3 * ca.tanh(ca.vertcat(*(random_expression(rng, x, 2) for _ in range(2))))
+        system = ControlAffineSystem.from_dynamics(
+            x, u, x_dot=drift + u, u_min=[-1, -1], u_max=[1, 1]
+        )
+        phi = random_expression(rng, x, 3)
+        lo = rng.uniform(-2, 1, 2)
+        box = (lo.tolist(), (lo + rng.uniform(0.3, 1.5, 2)).tolist())
+        samples = np.asarray(ca.Function("phi", [x], [phi]).map(64)(rng.uniform(*box, (64, 2)).T))
+        if not np.isfinite(samples).all() or not ca.depends_on(phi, x):
+            continue
+        try:  # phi >= 0 on part of the box
+            index = StateIndex(system, [phi - float(np.median(samples))])
+        except RelativeDegreeError:  # a phi of floor or sign alone: L_g phi is 0
+            continue
+        eta = float(rng.choice([0.1, 0.5, 2.0]))
+        cert = certify(index, box, None, eta=eta, max_boxes=3_000)
+        if cert.status == "proved":
+            assert sampled_ok(index, eta, box, n=200, seed=1), (phi, box, eta)
+        elif cert.status == "refuted":
+            assert lp_violation(index, eta, cert.counterexample[0]) > 0, (phi, box, eta)
+        verdicts.append(cert.status)
+    return verdicts
+
+
+def test_random_indices_of_every_operation_are_never_falsely_proved():
+    verdicts = certify_random_indices(seed=15, n=24)
+    assert verdicts.count("proved") >= 3 and verdicts.count("refuted") >= 3, verdicts  # can fail
