@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from safefilter import SSA, ControlAffineSystem, ObstacleModel, SafetyIndex
+from safefilter import CBF, SSA, ControlAffineSystem, ObstacleModel, SafetyIndex, StateIndex
 from verify.certify import certify, margin_function
 from verify.falsify import falsify, violation
 from verify.interval import IntervalFunction
@@ -147,3 +147,37 @@ def test_margin_function_matches_the_filter_rows():
     hi = np.minimum(c.u_max, 0.02 - x[2:])
     best = np.sum(np.minimum(c.safety_A[0] * lo, c.safety_A[0] * hi))
     assert margin == pytest.approx(best - c.safety_b[0], abs=1e-15)
+
+
+def pushed(strength):
+    """x_dot = u + strength exp(-(x + 1)^2), |u| <= 1, phi = x - 1: a drift toward the
+    boundary that is strong at x = -1, inside the safe set, and weak at phi >= 0."""
+    x, u = ca.SX.sym("x", 1), ca.SX.sym("u", 1)
+    drift = strength * ca.exp(-((x[0] + 1) ** 2))
+    system = ControlAffineSystem.from_dynamics(x, u, x_dot=u + drift, u_min=[-1], u_max=[1])
+    return StateIndex(system, [x[0] - 1])
+
+
+def test_everywhere_is_the_claim_a_cbf_needs():
+    """At x = -1 the CBF row u + 3 <= 0.5 (1 - x) = 1 has no control in [-1, 1], though
+    phi < 0 there: SSA's claim (phi >= 0 only) holds, the CBF's does not."""
+    region, index = ([-3.0], [2.0]), pushed(3.0)
+    assert certify(index, region, None, eta=0.5, max_boxes=20_000).status == "proved"
+    cert = certify(index, region, None, eta=0.5, everywhere=True, max_boxes=20_000)
+    assert cert.status == "refuted"
+    x, o = cert.counterexample
+    assert x[0] - 1 < 0  # inside the safe set
+    assert violation(CBF(index, gamma=0.5), x, o) > 0  # the CBF's own LP finds no control
+    assert violation(SSA(index, 0.5), x, o) == -np.inf  # SSA does not constrain it there
+    with pytest.raises(ValueError, match="everywhere must be True or False"):
+        certify(index, region, None, eta=0.5, everywhere="yes")
+
+
+def test_everywhere_proves_a_cbf_that_is_feasible_at_every_state():
+    region, index = ([-3.0], [2.0]), pushed(0.5)  # u = -1 gives phi_dot <= -0.5 everywhere
+    cert = certify(index, region, None, eta=0.1, everywhere=True, max_boxes=20_000)
+    assert cert.status == "proved"
+    points = np.linspace(-3.0, 2.0, 401)[:, None]
+    assert max(violation(CBF(index, gamma=0.1), p, np.zeros(0)) for p in points) <= 1e-9
+    two_rows = StateIndex(index.system, [index.phi[0], -3.5 - index.system.state[0]])
+    assert certify(two_rows, region, None, eta=0.1, everywhere=True).status == "proved"

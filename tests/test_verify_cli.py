@@ -128,3 +128,19 @@ def test_the_symmetry_reduction_gives_the_verdict_of_the_whole_region(args, caps
     boxes = [int(line.split(" after ")[1].split()[0].replace(",", "")) for line in
              out.splitlines() if " after " in line]  # fmt: skip
     assert boxes[0] <= boxes[1]  # and it searches less
+
+
+def test_everywhere_is_a_claim_of_its_own(capsys):
+    """--everywhere (a CBF's claim: every state in range) is proved where SSA's is, has a
+    digest of its own (so neither resumes the other), and excludes --boundary."""
+    fast_proof = ["--v-max", "0", "--u-max", "0.2", "--robot-speed", "0.005",
+                  "--obstacle-speed", "0.005", "--json"]  # fmt: skip
+    assert main(["certify", *fast_proof, "--everywhere"]) == PROVED
+    cbf = json.loads(capsys.readouterr().out)
+    assert main(["certify", *fast_proof]) == PROVED
+    ssa = json.loads(capsys.readouterr().out)
+    assert cbf["claim"]["everywhere"] is True and ssa["claim"]["everywhere"] is False
+    assert cbf["claim_digest"] != ssa["claim_digest"]
+    with pytest.raises(SystemExit) as info:
+        main(["certify", "--everywhere", "--boundary", "1e-3"])
+    assert info.value.code == USAGE

@@ -1,7 +1,8 @@
 """python -m verify certify|falsify: prove or refute that the paper's index admits a safe control.
 
 The claim: for every robot state and every obstacle within the sensing range (and beyond
-the collision distance) with phi >= 0, some control in U(x) gives phi_dot <= -eta phi.
+the collision distance) with phi >= 0 (with --everywhere, at every such state: a CBF's
+claim), some control in U(x) gives phi_dot <= -eta phi.
 The robot sits at the origin (phi depends on the relative position only). Without a
 velocity bound the control set is the same everywhere, phi depends on the relative
 velocity only, and the claim is checked over relative velocities (robot box minus
@@ -18,6 +19,7 @@ Examples:
   python -m verify certify --k 4                # k 4: proved
   python -m verify certify --v-max 0            # no velocity bound
   python -m verify certify --k 0.05 --v-max 0   # an invalid choice of k
+  python -m verify certify --k 4 --everywhere   # the CBF with this index, gamma 0.5
   python -m verify certify --v-max 0 --max-boxes 100000 --json > open.json   # unknown
   python -m verify certify --v-max 0 --resume open.json                       # go on
 """
@@ -79,10 +81,17 @@ def _parser() -> argparse.ArgumentParser:
     c = sub.add_parser("certify", parents=[shared], help="prove or refute the claim")
     c.add_argument("--max-boxes", type=int, default=20_000_000, help="box budget (20,000,000)")
     c.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    c.add_argument(
+    states = c.add_mutually_exclusive_group()
+    states.add_argument(
         "--boundary", type=float, metavar="EPS", default=None,
         help="check only the boundary band 0 <= phi <= EPS (what forward invariance needs; "
         "with --eta 0: some control gives phi_dot <= 0 there)",
+    )  # fmt: skip
+    states.add_argument(
+        "--everywhere", action="store_true",
+        help="check every state in range, not only phi >= 0: the claim of a CBF on this "
+        "index (the paper's CBF with the SSA index), which constrains every state; --eta "
+        "is its gamma",
     )  # fmt: skip
     c.add_argument(
         "--resume", type=Path, metavar="FILE",
@@ -216,7 +225,8 @@ def _main(argv: list[str] | None = None) -> int:
         f"claim: {args.robot_model} model, d_min={args.d_min}, k={args.k}, eta={args.eta}, "
         f"|u| <= {args.u_max}, "
         f"velocity bound {v_max}, |v_robot| <= {vr}, |v_obstacle| <= {vo}, "
-        f"{args.d_low} <= d <= {args.d_high}",
+        f"{args.d_low} <= d <= {args.d_high}"
+        + (", every state (a CBF's claim)" if getattr(args, "everywhere", False) else ""),
         file=sys.stderr if getattr(args, "json", False) else sys.stdout,
     )
     if args.command == "synthesize":
@@ -263,8 +273,9 @@ def _main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     try:
         cert = certify(
-            index, x_box, o_box, args.eta, where=where, max_boxes=args.max_boxes,
-            progress=None if args.json else progress, resume_from=saved_cert,
+            index, x_box, o_box, args.eta, where=where, everywhere=args.everywhere,
+            max_boxes=args.max_boxes, progress=None if args.json else progress,
+            resume_from=saved_cert,
         )  # fmt: skip
     except ResumeError as exc:
         parser.error(f"--resume {args.resume}: {exc}")

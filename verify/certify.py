@@ -7,6 +7,11 @@ conditions ``where`` (expressions that must be >= 0 for a state to count)::
     for every (x, o) in the region with phi(x, o) >= 0:
         exists u in U(x):  L_f phi + L_g phi u <= -eta phi
 
+SSA and its variants constrain a row only where phi >= 0, so that is their claim. A CBF
+constrains every row at every state (``phi_dot <= -gamma phi``, inside the safe set too),
+so its filter can find no control where phi < 0 as well: ``everywhere=True`` makes the
+claim over every state of the region, the CBF's with ``eta = gamma``.
+
 For a box-shaped control set ``U(x) = [ulo(x), uhi(x)]`` the best control is known in
 closed form, so the claim is ``margin(x, o) <= 0`` with::
 
@@ -43,7 +48,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safefilter import SSA, SafetyIndex, StateIndex
+from safefilter import CBF, SSA, SafetyIndex, StateIndex
 from safefilter.errors import CodegenError, CompilerNotFoundError, UndefinedIndexError
 from safefilter.qp import min_violation
 
@@ -179,10 +184,15 @@ def _upper_sum(terms: Sequence[ca.SX]) -> ca.SX:
 
 
 def margin_function(
-    index: SafetyIndex | StateIndex, eta: float, where: Sequence[ca.SX] = ()
+    index: SafetyIndex | StateIndex,
+    eta: float,
+    where: Sequence[ca.SX] = (),
+    everywhere: bool = False,
 ) -> ca.Function:
     """(x, o) -> [phi, margin, gap, where...]; gap > 0 means U(x) is empty. For a
-    one-row state index, o is an empty column."""
+    one-row state index, o is an empty column. ``everywhere``: the first output is
+    1 + phi^2 instead of phi, at least 1 wherever phi is a number (and NaN where phi is),
+    so every state of the region counts."""
     sys = index.system
     ulo, uhi, empty = _box_control_set(index)
     lg = index.lg.T
@@ -194,7 +204,8 @@ def margin_function(
     ]
     margin = _upper_sum([index.lf, eta * index.phi, *best])
     gap = ca.mmax(ca.vertcat(ulo - uhi, empty))
-    outs = [index.phi, margin, gap, *[ca.SX(w) for w in where]]
+    counts = 1 + index.phi**2 if everywhere else index.phi
+    outs = [counts, margin, gap, *[ca.SX(w) for w in where]]
     return ca.Function("certify_margin", [sys.state, obstacle_state(index)], [ca.vertcat(*outs)])
 
 
@@ -205,6 +216,7 @@ def certify(
     eta: float,
     *,
     where: Sequence[ca.SX] = (),
+    everywhere: bool = False,
     max_boxes: int = 2_000_000,
     batch: int = 8192,
     progress: Callable[[dict[str, float]], None] | None = None,
@@ -228,6 +240,9 @@ def certify(
         eta: the decay rate of the safety condition.
         where: expressions in the two states; only states where all are >= 0 count
             (e.g. a distance range).
+        everywhere: make the claim at every state of the region, not only where
+            phi >= 0: a CBF's (it constrains every row at every state), with eta its
+            gamma. Counterexamples are then confirmed with a CBF's LP instead of SSA's.
         max_boxes: budget of evaluated boxes; then the result is ``"unknown"``.
         batch: boxes evaluated per vectorised step.
         progress: called after every step with counts (boxes, frontier, decided share).
@@ -237,8 +252,8 @@ def certify(
             resume covers the whole region.
         compiled: evaluate boxes in C (True), in NumPy (False), or in C when a compiler
             is there (None, the default); both are sound and C is faster; their bounds
-            are identical except through exp, log, sin, cos and pow (see
-            :mod:`verify.bounds`).
+            are identical where the operations are correctly rounded and may differ by
+            an ulp through the transcendental functions (:mod:`verify.interval_c`).
         search: ``"best"`` (half of each batch the largest open boxes, half a beam that
             dives toward likely violations; see :mod:`verify.frontier`) or ``"depth"``
             (depth-first only, likeliest violation first: the search as it was, whose
@@ -261,16 +276,18 @@ def certify(
         o_box = (np.zeros(0), np.zeros(0))
         if isinstance(index, StateIndex) and index.n_rows > 1:
             return _certify_rows(
-                index, x_box, eta, where=where, max_boxes=max_boxes, batch=batch,
-                progress=progress, resume_from=resume_from, compiled=compiled, search=search,
-                tighten=tighten, max_open=max_open,
+                index, x_box, eta, where=where, everywhere=everywhere, max_boxes=max_boxes,
+                batch=batch, progress=progress, resume_from=resume_from, compiled=compiled,
+                search=search, tighten=tighten, max_open=max_open,
             )  # fmt: skip
     if o_box is None:
         raise ValueError("o_box is None, but a per-obstacle index needs the obstacle's bounds.")
     start = time.perf_counter()
     if tighten not in (True, False, "phi"):
         raise ValueError(f"tighten must be True, False or 'phi'; got {tighten!r}.")
-    fn = margin_function(index, eta, where)
+    if not isinstance(everywhere, bool):
+        raise ValueError(f"everywhere must be True or False; got {everywhere!r}.")
+    fn = margin_function(index, eta, where, everywhere)
     grad_fn = gradient_function(index, fn, kinks=tighten != "phi") if tighten else None
     ifn = interval_evaluator(fn, compiled, grad_fn)
     n_x = index.system.n_x
@@ -297,9 +314,9 @@ def certify(
     total = float(np.prod(scale[free])) if free.any() else 1.0
     if not eta >= 0:
         raise ValueError(f"eta must be >= 0; got {eta}.")
-    # the confirming LP is the filter's own; SSA needs eta > 0, and 1e-12 phi is far below
-    # the LP's 1e-12 decision threshold for the bounded phi of a region
-    filt = SSA(index, max(eta, 1e-12))
+    # the confirming LP is the filter's own; SSA and CBF need eta > 0, and 1e-12 phi is far
+    # below the LP's 1e-12 decision threshold for the bounded phi of a region
+    filt = (CBF if everywhere else SSA)(index, max(eta, 1e-12))
     if search not in ("best", "depth"):
         raise ValueError(f"search must be 'best' or 'depth'; got {search!r}.")
     frontier = Frontier(len(lo), max_open)
@@ -330,7 +347,8 @@ def certify(
                 j = int(np.argmax(undefined))
                 raise UndefinedIndexError(
                     f"phi or its derivatives are not finite at x={centre[j, :n_x].tolist()}, "
-                    f"o={centre[j, n_x:].tolist()} (phi={vals[j, 0]}, margin={vals[j, 1]}), "
+                    f"o={centre[j, n_x:].tolist()} ({'1 + phi^2' if everywhere else 'phi'}="
+                    f"{vals[j, 0]}, margin={vals[j, 1]}), "
                     "inside the region: the filter cannot evaluate the index there, so no "
                     "claim about it holds or fails. Exclude those states (where=...) or "
                     "shrink the region."
@@ -442,7 +460,7 @@ def interval_evaluator(
     """The branch-and-bound step over ``fn`` (and the centred form with ``grad_fn``): in C
     when ``compiled`` is True, in NumPy when False; None compiles when a C compiler is
     there and falls back to NumPy (logged) when not. Both are sound (see
-    :mod:`verify.bounds` for where their bounds may differ)."""
+    :mod:`verify.interval_c` for where their bounds may differ)."""
     if compiled is False:
         return NumpyStep(fn, grad_fn)
     try:
@@ -454,7 +472,7 @@ def interval_evaluator(
         return NumpyStep(fn, grad_fn)
 
 
-def _confirm(filt: SSA, x: NDArray[np.float64], o: NDArray[np.float64]) -> bool:
+def _confirm(filt: SSA | CBF, x: NDArray[np.float64], o: NDArray[np.float64]) -> bool:
     """A counterexample is real when the filter's own exact LP finds no safe control."""
     try:
         c, phi, active = filt.constraints(x, o[None, :])
