@@ -169,6 +169,8 @@ def test_everywhere_is_the_claim_a_cbf_needs():
     assert x[0] - 1 < 0  # inside the safe set
     assert violation(CBF(index, gamma=0.5), x, o) > 0  # the CBF's own LP finds no control
     assert violation(SSA(index, 0.5), x, o) == -np.inf  # SSA does not constrain it there
+    assert falsify(CBF(index, gamma=0.5), region, None).found  # a state index: no o_box
+    assert not falsify(SSA(index, 0.5), region, None).found
     with pytest.raises(ValueError, match="everywhere must be True or False"):
         certify(index, region, None, eta=0.5, everywhere="yes")
 

@@ -3,7 +3,7 @@
 import casadi as ca
 import numpy as np
 
-from safefilter import SSA, ControlAffineSystem, ObstacleModel
+from safefilter import SSA, ControlAffineSystem, ObstacleModel, StateIndex
 from verify import distance_family, synthesize
 from verify.falsify import violation
 
@@ -48,3 +48,20 @@ def test_no_valid_member_is_reported_not_found():
     )  # fmt: skip
     assert result.status == "not found" and result.index is None
     assert all(c.verdict != "proved" for c in result.candidates) and len(result.candidates) >= 2
+
+
+def test_everywhere_synthesizes_an_index_a_cbf_is_always_feasible_with():
+    """x_dot = u + 3 exp(-(x + 1)^2), |u| <= 1, phi = x - c: a CBF (gamma 0.5) has no
+    control at x = -1 unless c >= 3 (margin 2 - 0.5 (1 + c)), though SSA's claim holds
+    for every c here (phi >= 0 only where the push is weak)."""
+    x, u = ca.SX.sym("x", 1), ca.SX.sym("u", 1)
+    push = 3.0 * ca.exp(-((x[0] + 1) ** 2))
+    system = ControlAffineSystem.from_dynamics(x, u, x_dot=u + push, u_min=[-1], u_max=[1])
+    family = lambda c: StateIndex(system, [x[0] - c])  # noqa: E731
+    box, grid = ([-3.0], [2.0]), {"c": [1.0, 2.0, 4.0]}
+    ssa = synthesize(family, grid, box, None, 0.5, rounds=0, max_boxes=50_000)
+    assert ssa.status == "proved" and "falsified" not in [c.verdict for c in ssa.candidates]
+    cbf = synthesize(family, grid, box, None, 0.5, everywhere=True, rounds=0, max_boxes=50_000)
+    assert cbf.status == "proved" and cbf.params == {"c": 4.0}
+    assert [c.verdict for c in cbf.candidates[:2]] == ["falsified", "falsified"]
+    assert cbf.certificate.status == "proved"

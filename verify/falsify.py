@@ -18,6 +18,8 @@ from numpy.typing import ArrayLike, NDArray
 from safefilter import EmptyControlSetError, SafetyFilter, UndefinedIndexError
 from safefilter.qp import min_violation
 
+from .bounds import obstacle_state
+
 
 @dataclass(frozen=True)
 class Falsification:
@@ -51,22 +53,29 @@ def violation(filt: SafetyFilter, x: NDArray[np.float64], o: NDArray[np.float64]
 def falsify(
     filt: SafetyFilter,
     x_box: tuple[ArrayLike, ArrayLike],
-    o_box: tuple[ArrayLike, ArrayLike],
+    o_box: tuple[ArrayLike, ArrayLike] | None,
     *,
     where: Sequence[ca.SX] = (),
     samples: int = 2000,
     refine: int = 200,
     seed: int | np.random.Generator = 0,
 ) -> Falsification:
-    """Search the box for the state of largest phase-one violation (see module docstring)."""
+    """Search the box for the state of largest phase-one violation (see module docstring).
+    ``o_box`` is None for a filter of state indices only (no obstacle)."""
     rng = np.random.default_rng(seed)
     idx = filt.index
+    if o_box is None:
+        if idx.per_obstacle:
+            raise ValueError(
+                "o_box is None, but the filter's per-obstacle index needs the obstacle's bounds."
+            )
+        o_box = (np.zeros(0), np.zeros(0))
     lo = np.concatenate([np.asarray(x_box[0], float), np.asarray(o_box[0], float)])
     hi = np.concatenate([np.asarray(x_box[1], float), np.asarray(o_box[1], float)])
     n_x = idx.system.n_x
     cond = ca.Function(
         "where",
-        [idx.system.state, idx.obstacle.state],
+        [idx.system.state, obstacle_state(idx)],
         [ca.vertcat(*[ca.SX(w) for w in where]) if where else ca.SX(1, 1)],
     )
 

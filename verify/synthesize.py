@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 from numpy.typing import ArrayLike
 
-from safefilter import SSA, SafetyIndex
+from safefilter import CBF, SSA, SafetyIndex
 
 from .certify import Certificate, certify
 from .falsify import falsify
@@ -70,6 +70,7 @@ def synthesize(
     eta: float,
     *,
     where: Callable[[SafetyIndex], Sequence[ca.SX]] = lambda index: (),
+    everywhere: bool = False,
     rounds: int = 2,
     max_boxes: int = 2_000_000,
     samples: int = 500,
@@ -85,6 +86,8 @@ def synthesize(
         x_box, o_box, eta: the claim's region and decay rate, as for :func:`certify`.
         where: side conditions of the claim, as expressions of the index's states (for a
             distance range, say).
+        everywhere: the claim at every state, not only phi >= 0: an index a CBF is
+            always feasible with (see :func:`certify`).
         rounds: grid refinements after the first grid.
         max_boxes: the certificate's budget per candidate.
         samples: falsifier samples per candidate.
@@ -105,7 +108,8 @@ def synthesize(
             t0 = time.perf_counter()
             index = family(**params)
             res = falsify(
-                SSA(index, max(eta, 1e-12)), x_box, o_box, where=where(index),
+                (CBF if everywhere else SSA)(index, max(eta, 1e-12)), x_box, o_box,
+                where=where(index),
                 samples=samples, refine=samples // 10, seed=seed,
             )  # fmt: skip
             if res.found:
@@ -118,7 +122,10 @@ def synthesize(
                 batch.append((params, index, res.slack))
         for params, index, worst in sorted(batch, key=lambda t: t[2]):
             t0 = time.perf_counter()
-            cert = certify(index, x_box, o_box, eta, where=where(index), max_boxes=max_boxes)
+            cert = certify(
+                index, x_box, o_box, eta, where=where(index), everywhere=everywhere,
+                max_boxes=max_boxes,
+            )  # fmt: skip
             cand = Candidate(params, cert.status, worst, time.perf_counter() - t0)
             seen[tuple(params[n] for n in names)] = cand
             tried.append(cand)
