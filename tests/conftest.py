@@ -58,9 +58,11 @@ def random_scene(rng: np.random.Generator, k: int, spread: float = 0.15):
     return x, obs
 
 
-def lp_violation(index, eta, x):
-    """The filter's exact LP at x (verify.falsify's measure; a state index has no obstacle)."""
-    return violation(SSA(index, max(eta, 1e-12)), x, np.zeros(0))
+def lp_violation(index, eta, x, o=None):
+    """The filter's exact LP at (x, o): min over U(x) of the safety row's violation
+    (verify.falsify's measure; -inf where no row is active, inf where U(x) is empty). A
+    state index has no obstacle (o None)."""
+    return violation(SSA(index, max(eta, 1e-12)), x, np.zeros(0) if o is None else o)
 
 
 def sampled_ok(index, eta, box, n=300, seed=0):

@@ -7,11 +7,11 @@ sampled state with no safe control under a "proved" verdict is a failure.
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import lp_violation
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from safefilter import SSA, ControlAffineSystem, EmptyControlSetError, ObstacleModel, SafetyIndex
-from safefilter.qp import min_violation
+from safefilter import ControlAffineSystem, ObstacleModel, SafetyIndex
 from verify.certify import UnsupportedControlSet, certify
 from verify.interval import IntervalFunction
 
@@ -31,17 +31,6 @@ def line_system(rows, u_max=1.0):
         x, u, ca.vertcat(x[1], u[0]), -u_max, u_max, input_constraints=blocks,
         position=x[:1], velocity=x[1:],
     )  # fmt: skip
-
-
-def lp_violation(index, eta, x, o):
-    """The filter's exact LP: min over U(x) of the safety row's violation (inf: U empty)."""
-    c, phi, active = SSA(index, eta).constraints(x, o[None, :])
-    if not active.any():
-        return -INF
-    try:
-        return min_violation(c)[0]
-    except EmptyControlSetError:
-        return INF
 
 
 def test_two_rows_on_one_control_are_both_read():
