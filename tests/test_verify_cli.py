@@ -144,3 +144,6 @@ def test_everywhere_is_a_claim_of_its_own(capsys):
     with pytest.raises(SystemExit) as info:
         main(["certify", "--everywhere", "--boundary", "1e-3"])
     assert info.value.code == USAGE
+    capsys.readouterr()
+    assert main(["falsify", "--everywhere"]) == REFUTED  # the paper's k = 1, as a CBF
+    assert "every state (a CBF's claim)" in capsys.readouterr().out

@@ -36,7 +36,14 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from safefilter import SSA, ControlAffineSystem, ObstacleModel, SafetyIndex, UndefinedIndexError
+from safefilter import (
+    CBF,
+    SSA,
+    ControlAffineSystem,
+    ObstacleModel,
+    SafetyIndex,
+    UndefinedIndexError,
+)
 
 from .certify import Certificate, certify
 from .falsify import falsify
@@ -109,6 +116,11 @@ def _parser() -> argparse.ArgumentParser:
     y.add_argument("--max-boxes", type=int, default=2_000_000, help="budget per candidate")
     f = sub.add_parser("falsify", parents=[shared], help="search for a counterexample")
     f.add_argument("--seed", type=int, default=0, help="random seed (0)")
+    f.add_argument(
+        "--everywhere", action="store_true",
+        help="search every state in range with a CBF's LP (gamma = --eta), as certify "
+        "--everywhere",
+    )  # fmt: skip
     return p
 
 
@@ -232,7 +244,8 @@ def _main(argv: list[str] | None = None) -> int:
     if args.command == "synthesize":
         return _synthesize(args, system, obstacle, x_box, o_box)
     if args.command == "falsify":
-        res = falsify(SSA(index, args.eta), x_box, o_box, where=where, seed=args.seed)
+        filt = (CBF if args.everywhere else SSA)(index, args.eta)
+        res = falsify(filt, x_box, o_box, where=where, seed=args.seed)
         verdict = "counterexample" if res.found else "no counterexample found"
         print(
             f"{verdict}: worst slack {res.slack:.3g} at x={res.x.tolist()}, "
