@@ -54,6 +54,7 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
         assert images == 3, f"the three closed loops; drew {images}"
         assert "RelativeDegreeError" in text and "proved" in text
         assert "smallest margin" in text and "headway barrier" in text
+        assert "CBF claim on the safe set: proved" in text and "whole box: refuted" in text
     else:
         assert images == 1, f"the closed loop; drew {images}"
         assert "refuted" in text or "proved" in text
