@@ -155,6 +155,37 @@ def test_a_box_across_an_if_else_condition_is_bounded_by_its_two_branches():
         assert bhi[0, 0] >= 0.0  # 0 + 0 at y = 0.5, b = -0.5: the halves stay apart
 
 
+def test_halves_written_by_hand_with_complementary_conditions_are_joined():
+    """(y < 0 ? y - 1 : 0) + (0 <= y ? y - 2 : 0) is if_else(y < 0, y - 1, y - 2): across
+    y = 0 its bounds are the branches' hull, as for CasADi's own form; so for == and !=."""
+    y = _x[0]
+    lo, hi = np.array([[-0.5, -0.5]]), np.array([[0.5, 0.5]])
+    by_hand = {
+        "lt": ca.if_else(y < 0, y - 1, 0) + ca.if_else(y >= 0, y - 2, 0),
+        "le": ca.if_else(y > 0, y - 2, 0) + ca.if_else(y <= 0, y - 1, 0),
+        "eq": ca.if_else(_b == y, y - 1, 0) + ca.if_else(y != _b, y - 2, 0),
+    }
+    for name, expr in by_hand.items():
+        fn = ca.Function(name, [_x], [expr])
+        assert [j[2] is not None for j in IntervalFunction(fn)._joins.values()] == [True]
+        for evaluator in evaluators():
+            blo, bhi = evaluator(fn)(lo, hi)
+            assert blo[0, 0] <= -2.5 and -0.5 <= bhi[0, 0] < -0.49, (name, evaluator.__name__)
+
+
+def test_halves_by_hand_stay_apart_where_the_comparison_may_see_nan():
+    """With sqrt(y) compared, y < 0 makes both comparisons false (NaN) and the sum 0: the
+    bounds over a box through y < 0 must hold 0, not only the branches' 5 and 6."""
+    root = ca.sqrt(_a)
+    fn = ca.Function("nan", [_x], [ca.if_else(root < 1, 5, 0) + ca.if_else(1 <= root, 6, 0)])
+    assert np.asarray(fn([-0.5, 0.0])).item() == 0.0
+    for evaluator in evaluators():
+        blo, bhi = evaluator(fn)(np.array([[-1.0, 0.0]]), np.array([[2.0, 0.0]]))
+        assert blo[0, 0] <= 0.0 and bhi[0, 0] >= 6.0, evaluator.__name__
+        blo, bhi = evaluator(fn)(np.array([[0.25, 0.0]]), np.array([[2.0, 0.0]]))
+        assert (blo[0, 0], bhi[0, 0]) == (5.0, 6.0), evaluator.__name__  # numbers: joined
+
+
 def test_a_piecewise_index_is_proved_across_its_condition_as_its_fmax_form_is():
     """phi = x - 1.8 from x = 1.5 on, else x / 2 - 1.05 (equal at 1.5): as if_else it
     used to stay unknown, every box on x = 1.5 bounded by 0; now it is proved like the
@@ -185,7 +216,10 @@ def random_expression(rng, x, depth):
               lambda s, t: ca.if_else(ca.logic_and(s < 1, t > 0), s, -t),
               lambda s, t: ca.if_else(ca.logic_not(s > 0.3), t, s * t), ca.copysign,
               lambda s, t: ca.fmod(s, 0.7), lambda s, t: ca.remainder(s, 1 + t**2),
-              lambda s, t: ca.power(1 + s**2, ca.tanh(t))]  # fmt: skip
+              lambda s, t: ca.power(1 + s**2, ca.tanh(t)),
+              lambda s, t: ca.if_else(s < t, s, 0) + ca.if_else(t <= s, 0.5 * t, 0),
+              lambda s, t: ca.if_else(ca.sqrt(s) < 1, t, 0) + ca.if_else(1 <= ca.sqrt(s), s, 0),
+              lambda s, t: ca.if_else(s == t, s, 0) + ca.if_else(s != t, t - 1, 0)]  # fmt: skip
     if rng.random() < 0.4:
         return unary[int(rng.integers(len(unary)))](a)
     return binary[int(rng.integers(len(binary)))](a, b)

@@ -273,28 +273,60 @@ def _pow(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
     return _unknown(_nan_in(a, b, c, d), lo, hi)
 
 
-def _if_else_joins(program: list) -> dict[int, tuple[int, int]]:  # type: ignore[type-arg]
+def _complementary(p: tuple, q: tuple) -> bool:  # type: ignore[type-arg]
+    """Whether comparisons p and q, each (name, first operand, second operand), are each
+    other's negation for numbers: x < y and y <= x, x == y and x != y."""
+    (n, a, b), (m, c, d) = p, q
+    if {n, m} == {"OP_LT", "OP_LE"}:
+        return (a, b) == (d, c)
+    return {n, m} == {"OP_EQ", "OP_NE"} and (a, b) in ((c, d), (d, c))
+
+
+def _if_else_joins(program: list) -> dict[int, tuple[int, int, int | None]]:  # type: ignore[type-arg]
     """The additions that join the two halves of an ``if_else(c, a, b)``: CasADi writes it
     ``(c ? a : 0) + ((!c) ? b : 0)``, whose bounds, where a box straddles the condition,
     hold 0 beside both branches (so a box on the condition's edge could never be decided).
-    Maps the addition's position to the positions of the halves (c's first); the joined
-    bounds are a's, b's or their hull (:func:`_join`). Registers are tracked by the
-    instruction that last wrote them, so a reused register is never mistaken."""
+    Maps the addition's position to the positions of the halves (c's first) and a guard;
+    the joined bounds are a's, b's or their hull (:func:`_join`). Registers are tracked by
+    the instruction that last wrote them, so a reused register is never mistaken.
+
+    Halves written by hand with complementary comparisons, ``(x < y ? a : 0) +
+    (y <= x ? b : 0)``, are joined too, but only where the comparison's operands are
+    numbers: with a NaN operand both comparisons are false and the sum is 0. The guard is
+    then the position of c's comparison, whose operands must have finite bounds for the
+    join to hold (an operand that may be NaN has [-inf, inf] or NaN bounds); elsewhere the
+    sum is the two halves added. For the logical not the guard is None."""
     writer: dict[int, int] = {}  # register -> position of the instruction that wrote it
     negates: dict[int, int] = {}  # position of a not -> position of its operand's writer
     half: dict[int, int] = {}  # position of an if_else_zero -> its condition's writer
-    joins: dict[int, tuple[int, int]] = {}
+    compares: dict[int, tuple] = {}  # type: ignore[type-arg]  # position -> (name, operands)
+    joins: dict[int, tuple[int, int, int | None]] = {}
+
+    def operand(register: int) -> tuple:  # type: ignore[type-arg]
+        """A constant by its value (CasADi may write one twice), else by its writer."""
+        w = writer[register]
+        return ("const", program[w][3]) if program[w][0] == "OP_CONST" else ("at", w)
+
     for pos, (name, ins, outs, _) in enumerate(program):
         if name == "OP_NOT" and ins[0] in writer:
             negates[pos] = writer[ins[0]]
+        elif name in ("OP_LT", "OP_LE", "OP_EQ", "OP_NE") and all(r in writer for r in ins):
+            compares[pos] = (name, operand(ins[0]), operand(ins[1]))
         elif name == "OP_IF_ELSE_ZERO" and ins[0] in writer:
             half[pos] = writer[ins[0]]
         elif name == "OP_ADD" and ins[0] in writer and ins[1] in writer:
             p, q = writer[ins[0]], writer[ins[1]]
             for then, other in ((p, q), (q, p)):
-                if then in half and other in half and negates.get(half[other]) == half[then]:
-                    joins[pos] = (then, other)
+                if then not in half or other not in half:
+                    continue
+                c, not_c = half[then], half[other]
+                if negates.get(not_c) == c:
+                    joins[pos] = (then, other, None)
                     break
+                if c in compares and not_c in compares:
+                    if _complementary(compares[c], compares[not_c]):
+                        joins[pos] = (then, other, c)
+                        break
         for o in outs:
             writer[o] = pos
     return joins
@@ -350,7 +382,7 @@ class IntervalFunction:
                     consts.pop(o, None)
             self._program.append((name, ins, outs, const))
         self._joins = _if_else_joins(self._program)
-        self._stashed = {k for pair in self._joins.values() for k in pair}
+        self._stashed = {k for join in self._joins.values() for k in join if k is not None}
         self.n_in = int(self._in_offsets[-1])
         self.n_out = int(self._out_offsets[-1])
 
@@ -374,8 +406,15 @@ class IntervalFunction:
                 w_hi[outs[0]] = np.full(b, const)
                 continue
             if pos in self._joins:
-                then, other = self._joins[pos]
-                w_lo[outs[0]], w_hi[outs[0]] = _join(*stash[then], *stash[other][2:])
+                then, other, guard = self._joins[pos]
+                lo_, hi_ = _join(*stash[then], *stash[other][2:])
+                if guard is not None:  # hand-written halves: joined where both are numbers
+                    sums = _apply(
+                        name, (w_lo[ins[0]], w_hi[ins[0]]), (w_lo[ins[1]], w_hi[ins[1]]), None
+                    )
+                    numbers = np.all(np.isfinite(np.stack(stash[guard])), axis=0)
+                    lo_, hi_ = np.where(numbers, lo_, sums[0]), np.where(numbers, hi_, sums[1])
+                w_lo[outs[0]], w_hi[outs[0]] = lo_, hi_
                 continue
             x = (w_lo[ins[0]], w_hi[ins[0]])
             y = (w_lo[ins[1]], w_hi[ins[1]]) if len(ins) > 1 and ins[1] >= 0 else None

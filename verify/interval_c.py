@@ -169,13 +169,21 @@ def _lines(ifn: IntervalFunction) -> tuple[list[str], list[str]]:
     """The C statements of the bounds program and of the point program."""
     bounds, points = [], []
     for pos, (name, ins, outs, const) in enumerate(ifn._program):
-        if pos in ifn._stashed:  # an if_else half: keep its operands for the join
+        if pos in ifn._stashed:  # an if_else half or its guard: keep its operands
             x, y = ins[0], ins[1]
             bounds.append(f"double s{pos}[4] = {{wl[{x}], wh[{x}], wl[{y}], wh[{y}]}};")
         if pos in ifn._joins:  # points: the addition itself, as CasADi computes it
-            then, other = ifn._joins[pos]
+            then, other, guard = ifn._joins[pos]
             join = f"s{then}[0], s{then}[1], s{then}[2], s{then}[3], s{other}[2], s{other}[3]"
-            bounds.append(f"iv_join({join}, &wl[{outs[0]}], &wh[{outs[0]}]);")
+            o, (i, j) = outs[0], ins[:2]
+            if guard is None:
+                bounds.append(f"iv_join({join}, &wl[{o}], &wh[{o}]);")
+            else:  # hand-written halves: joined where the comparison's operands are numbers
+                bounds.append(
+                    f"{{ double l, h; iv_join({join}, &l, &h); if (iv_finite4(s{guard})) "
+                    f"{{ wl[{o}] = l; wh[{o}] = h; }} else "
+                    f"iv_add(wl[{i}], wh[{i}], wl[{j}], wh[{j}], &wl[{o}], &wh[{o}]); }}"
+                )
             points.append(_point_line(name, list(ins), outs[0]))
         elif name == "OP_INPUT":
             col = int(ifn._in_offsets[ins[0]] + ins[1])

@@ -311,3 +311,9 @@ static inline void iv_join(double c_lo, double c_hi, double a_lo, double a_hi, d
     *lo = sure ? a_lo : (never ? b_lo : mn(a_lo, b_lo));
     *hi = sure ? a_hi : (never ? b_hi : mx(a_hi, b_hi));
 }
+
+/* all four stashed bounds finite: the operands of a hand-written pair of halves' comparison
+ * are numbers at every point, so the two comparisons are each other's negation */
+static inline int iv_finite4(const double *s) {
+    return isfinite(s[0]) && isfinite(s[1]) && isfinite(s[2]) && isfinite(s[3]);
+}
