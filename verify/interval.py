@@ -364,7 +364,9 @@ class IntervalFunction:
             if name not in _SUPPORTED:
                 raise NotImplementedError(
                     f"interval arithmetic does not support CasADi operation {name} "
-                    "(erfinv and calls to other functions are the ones it lacks); "
+                    "(erfinv and calls to other functions are the ones it lacks: "
+                    "CasADi's erfinv is its own approximation, some 1e-11 off the exact "
+                    "value, far beyond the few ulps the bounds allow for); "
                     "rewrite the index without it: arithmetic, powers, sqrt, hypot, exp "
                     "and log (and expm1, log1p), the trigonometric and hyperbolic "
                     "functions and their inverses, atan2, erf, fabs, sign, copysign, "
