@@ -1,7 +1,8 @@
 """verify: the filters' laws as properties, the interval certificate, falsification.
 
 - :func:`certify` proves or refutes, by sound interval branch and bound, that every state
-  in a box with phi >= 0 admits a control with phi_dot <= -eta phi (:class:`Certificate`).
+  in a box with phi >= 0 admits a control with phi_dot <= -eta phi (:class:`Certificate`);
+  SSA's claim, and with ``everywhere=True`` a CBF's, at every state of the box.
 - :func:`falsify` searches for a counterexample by sampling (:class:`Falsification`).
 - :func:`synthesize` searches an index family's parameters for one ``certify`` proves.
 - :mod:`verify.laws` and :mod:`verify.strategies`: the filters' laws and hypothesis
