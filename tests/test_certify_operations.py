@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 from conftest import lp_violation, sampled_ok
 
-from safefilter import ControlAffineSystem, StateIndex
-from safefilter.errors import RelativeDegreeError
+from safefilter import CBF, SSA, ControlAffineSystem, StateIndex
+from safefilter.errors import RelativeDegreeError, UndefinedIndexError
 from verify import certify
 from verify.bounds import centred_form_applies
+from verify.falsify import violation
 from verify.interval import IntervalFunction
 
 _x = ca.SX.sym("x", 2)
@@ -309,10 +310,11 @@ def test_a_power_with_an_infinite_or_nan_exponent_bounds_nothing():
             assert (blo[0, 0], bhi[0, 0]) == (-np.inf, np.inf), (exponent, evaluator.__name__)
 
 
-def certify_random_indices(seed, n):
+def certify_random_indices(seed, n, everywhere=False):
     """Certify n random indices and drifts built of every operation, on random boxes: each
-    "proved" must hold at sampled states by the filter's exact LP, and each "refuted" come
-    with a state where the LP finds no safe control. Returns the verdicts."""
+    "proved" must hold at sampled states by the filter's exact LP (SSA's, or with
+    ``everywhere`` the CBF's, at every state), and each "refuted" come with a state where
+    that LP finds no safe control. Returns the verdicts."""
     rng = np.random.default_rng(seed)
     x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 2)
     verdicts = []
@@ -332,15 +334,22 @@ def certify_random_indices(seed, n):
         except RelativeDegreeError:  # a phi of floor or sign alone: L_g phi is 0
             continue
         eta = float(rng.choice([0.1, 0.5, 2.0]))
-        cert = certify(index, box, None, eta=eta, max_boxes=3_000)
+        filt = CBF(index, gamma=eta) if everywhere else SSA(index, eta)
+        try:
+            cert = certify(index, box, None, eta=eta, everywhere=everywhere, max_boxes=3_000)
+        except UndefinedIndexError:  # NaN at a state of the claim: no claim to make
+            continue
         if cert.status == "proved":
-            assert sampled_ok(index, eta, box, n=200, seed=1), (phi, box, eta)
+            points = [np.asarray(box[0]), np.asarray(box[1]), *rng.uniform(*box, (200, 2))]
+            worst = max(violation(filt, p, np.zeros(0)) for p in points)
+            assert worst <= 1e-9, (phi, box, eta, everywhere)
         elif cert.status == "refuted":
-            assert lp_violation(index, eta, cert.counterexample[0]) > 0, (phi, box, eta)
+            assert violation(filt, cert.counterexample[0], np.zeros(0)) > 0, (phi, box, eta)
         verdicts.append(cert.status)
     return verdicts
 
 
-def test_random_indices_of_every_operation_are_never_falsely_proved():
-    verdicts = certify_random_indices(seed=15, n=24)
+@pytest.mark.parametrize("everywhere", [False, True], ids=["ssa", "cbf"])
+def test_random_indices_of_every_operation_are_never_falsely_proved(everywhere):
+    verdicts = certify_random_indices(seed=15, n=24, everywhere=everywhere)
     assert verdicts.count("proved") >= 3 and verdicts.count("refuted") >= 3, verdicts  # can fail
