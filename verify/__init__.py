@@ -3,6 +3,8 @@
 - :func:`certify` proves or refutes, by sound interval branch and bound, that every state
   in a box with phi >= 0 admits a control with phi_dot <= -eta phi (:class:`Certificate`);
   SSA's claim, and with ``everywhere=True`` a CBF's, at every state of the box.
+- :func:`certify_filter` certifies each index of a filter with the claim its rows make
+  (SSA's or a CBF's, with the filter's decay rates) (:class:`FilterCertificate`).
 - :func:`falsify` searches for a counterexample by sampling (:class:`Falsification`).
 - :func:`synthesize` searches an index family's parameters for one ``certify`` proves.
 - :mod:`verify.laws` and :mod:`verify.strategies`: the filters' laws and hypothesis
@@ -10,6 +12,7 @@
 """
 
 from .certify import Certificate, UnsupportedControlSet, certify
+from .claims import FilterCertificate, certify_filter
 from .falsify import Falsification, falsify
 from .laws import Simulation, simulate
 from .synthesize import Synthesis, distance_family, synthesize
@@ -17,10 +20,12 @@ from .synthesize import Synthesis, distance_family, synthesize
 __all__ = [
     "Certificate",
     "Falsification",
+    "FilterCertificate",
     "Simulation",
     "Synthesis",
     "UnsupportedControlSet",
     "certify",
+    "certify_filter",
     "distance_family",
     "falsify",
     "simulate",
