@@ -12,7 +12,7 @@ from safefilter import (
     SafetyIndex,
     StateIndex,
 )
-from verify import FilterCertificate, certify_filter
+from verify import FilterCertificate, certify, certify_filter
 from verify.falsify import violation
 
 
@@ -76,3 +76,18 @@ def test_what_the_filter_decides_is_not_an_option():
         certify_filter(ProbabilisticShield(avoid), ([0] * 4, [0] * 4), ([0] * 4, [0] * 4))
     with pytest.raises(TypeError, match="needs a safety filter"):
         certify_filter(index, box)
+
+
+def test_side_conditions_in_symbols_an_index_lacks_are_named():
+    """A distance range in the obstacle's symbols, given to every index of a filter with a
+    state index: refused before anything is certified, with the symbols and the fix."""
+    system = ControlAffineSystem.double_integrator(2, u_max=0.04, v_max=None)
+    obstacle = ObstacleModel.constant_velocity(2)
+    avoid = SafetyIndex.distance(system, obstacle, d_min=0.12, k=1.0)
+    speed = StateIndex.box(system, system.state[2:], -0.01, 0.01, name="speed")
+    d = ca.norm_2(system.state[:2] - obstacle.state[:2])
+    boxes = ([0, 0, -0.01, -0.01], [0, 0, 0.01, 0.01]), ([-0.18, -0.18, 0, 0], [0.18] * 2 + [0, 0])
+    with pytest.raises(ValueError, match=r"uses symbols \['o_0', 'o_1'\].*function of each index"):
+        certify_filter(SSA([avoid, speed]), *boxes, where=[d - 0.03])
+    with pytest.raises(ValueError, match="not the robot state of index 'speed"):
+        certify(speed, boxes[0], None, 0.5, where=[d - 0.03])

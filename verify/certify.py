@@ -287,6 +287,7 @@ def certify(
         raise ValueError(f"tighten must be True, False or 'phi'; got {tighten!r}.")
     if not isinstance(everywhere, bool):
         raise ValueError(f"everywhere must be True or False; got {everywhere!r}.")
+    check_where(index, where)
     fn = margin_function(index, eta, where, everywhere)
     grad_fn = gradient_function(index, fn, kinks=tighten != "phi") if tighten else None
     ifn = interval_evaluator(fn, compiled, grad_fn)
@@ -452,6 +453,21 @@ def _certify_rows(
         float(np.mean([c.proved_fraction for c in done])),
         sum(c.seconds for c in done),
     )
+
+
+def check_where(index: SafetyIndex | StateIndex, where: Sequence[ca.SX]) -> None:
+    """Each side condition must be an expression in the index's states only."""
+    states = ca.vertcat(index.system.state, obstacle_state(index))
+    allowed = {s.name() for s in ca.symvar(states)}
+    for i, w in enumerate(where):
+        extra = sorted({s.name() for s in ca.symvar(ca.SX(w))} - allowed)
+        if extra:
+            what = "robot and obstacle states" if index.per_obstacle else "robot state"
+            raise ValueError(
+                f"where[{i}] ({w}) uses symbols {extra} that are not the {what} of index "
+                f"{index.name!r}; write it in those (a state index has no obstacle state), "
+                "or give certify_filter where as a function of each index."
+            )
 
 
 def interval_evaluator(

@@ -20,7 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from safefilter import ProbabilisticShield, SafetyFilter, SafetyIndex, StateIndex
 
-from .certify import Certificate, certify
+from .certify import Certificate, certify, check_where
 
 
 @dataclass(frozen=True)
@@ -90,13 +90,15 @@ def certify_filter(
             f"({[i.name for i in filt.obstacle_indices]}): pass o_box, the obstacle's bounds."
         )
     everywhere = bool(filt.constrain_all)
+    conditions = [where(index) if callable(where) else where for index in filt.indices]
+    for index, these in zip(filt.indices, conditions, strict=True):
+        check_where(index, these)  # before any index is certified
     done: dict[str, Certificate] = {}
     status = "proved"
-    for index, decay in zip(filt.indices, filt.decays, strict=True):
-        conditions = where(index) if callable(where) else where
+    for index, decay, these in zip(filt.indices, filt.decays, conditions, strict=True):
         cert = certify(
             index, x_box, o_box if index.per_obstacle else None, float(decay),
-            where=conditions, everywhere=everywhere, **options,
+            where=these, everywhere=everywhere, **options,
         )  # fmt: skip
         done[index.name] = cert
         if cert.status == "refuted":
