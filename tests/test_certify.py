@@ -183,3 +183,13 @@ def test_everywhere_proves_a_cbf_that_is_feasible_at_every_state():
     assert max(violation(CBF(index, gamma=0.1), p, np.zeros(0)) for p in points) <= 1e-9
     two_rows = StateIndex(index.system, [index.phi[0], -3.5 - index.system.state[0]])
     assert certify(two_rows, region, None, eta=0.1, everywhere=True).status == "proved"
+
+
+@pytest.mark.parametrize("eta", ["0.5", None, float("nan"), float("inf"), [0.5], -1, True])
+def test_a_bad_eta_is_named_before_anything_is_built(eta):
+    with pytest.raises(ValueError, match=r"eta must be a finite number >= 0 .* got "):
+        certify(pushed(0.5), ([-3.0], [2.0]), None, eta)
+
+
+def test_a_one_state_region_may_be_given_as_two_numbers():
+    assert certify(pushed(0.5), (-3.0, 2.0), None, 0.1, everywhere=True).status == "proved"

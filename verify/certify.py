@@ -50,6 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from safefilter import CBF, SSA, SafetyIndex, StateIndex
 from safefilter.errors import CodegenError, CompilerNotFoundError, UndefinedIndexError
+from safefilter.index import is_real_number
 from safefilter.qp import min_violation
 
 from .bounds import NumpyStep, gradient_function, obstacle_state, splittable
@@ -285,6 +286,11 @@ def certify(
     start = time.perf_counter()
     if tighten not in (True, False, "phi"):
         raise ValueError(f"tighten must be True, False or 'phi'; got {tighten!r}.")
+    if not (is_real_number(eta) and math.isfinite(eta) and eta >= 0):
+        raise ValueError(
+            f"eta must be a finite number >= 0 (the decay rate in phi_dot <= -eta phi; a "
+            f"CBF's gamma with everywhere=True); got {eta!r}."
+        )
     if not isinstance(everywhere, bool):
         raise ValueError(f"everywhere must be True or False; got {everywhere!r}.")
     check_where(index, where)
@@ -292,8 +298,8 @@ def certify(
     grad_fn = gradient_function(index, fn, kinks=tighten != "phi") if tighten else None
     ifn = interval_evaluator(fn, compiled, grad_fn)
     n_x = index.system.n_x
-    lo = np.concatenate([np.asarray(x_box[0], float), np.asarray(o_box[0], float)])
-    hi = np.concatenate([np.asarray(x_box[1], float), np.asarray(o_box[1], float)])
+    lo = np.concatenate([np.atleast_1d(np.asarray(b[0], float)) for b in (x_box, o_box)])
+    hi = np.concatenate([np.atleast_1d(np.asarray(b[1], float)) for b in (x_box, o_box)])
     if lo.shape != (ifn.n_in,) or hi.shape != lo.shape or np.any(lo > hi):
         raise ValueError(
             f"x_box and o_box must bound {n_x} and {ifn.n_in - n_x} states with lo <= hi; "
@@ -313,8 +319,6 @@ def certify(
     scale = np.where(hi > lo, hi - lo, 1.0)
     free = hi > lo
     total = float(np.prod(scale[free])) if free.any() else 1.0
-    if not eta >= 0:
-        raise ValueError(f"eta must be >= 0; got {eta}.")
     # the confirming LP is the filter's own; SSA and CBF need eta > 0, and 1e-12 phi is far
     # below the LP's 1e-12 decision threshold for the bounded phi of a region
     filt = (CBF if everywhere else SSA)(index, max(eta, 1e-12))
