@@ -193,3 +193,18 @@ def test_a_bad_eta_is_named_before_anything_is_built(eta):
 
 def test_a_one_state_region_may_be_given_as_two_numbers():
     assert certify(pushed(0.5), (-3.0, 2.0), None, 0.1, everywhere=True).status == "proved"
+
+
+def test_falsify_checks_its_region_and_budget_as_certify_does():
+    """A reversed or infinite box used to be sampled silently (or a NaN passed on to the
+    filter); a bad budget failed in NumPy; an index in place of a filter, in an attribute."""
+    filt = SSA(pushed(0.5), 0.5)
+    for box, message in ((([2.0], [-1.0]), "lo <= hi"), (([-np.inf], [1.0]), "must be finite"),
+                         ((["a"], [1.0]), r"each be \(lo, hi\)")):  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            falsify(filt, box, None)
+    with pytest.raises(ValueError, match="samples must be an integer >= 1; got 0"):
+        falsify(filt, ([-1.0], [2.0]), None, samples=0)
+    with pytest.raises(TypeError, match="falsify needs a safety filter"):
+        falsify(pushed(0.5), ([-1.0], [2.0]), None)
+    assert not falsify(filt, (-1.0, 2.0), None).found  # two numbers bound one state

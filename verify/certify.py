@@ -298,19 +298,7 @@ def certify(
     grad_fn = gradient_function(index, fn, kinks=tighten != "phi") if tighten else None
     ifn = interval_evaluator(fn, compiled, grad_fn)
     n_x = index.system.n_x
-    lo = np.concatenate([np.atleast_1d(np.asarray(b[0], float)) for b in (x_box, o_box)])
-    hi = np.concatenate([np.atleast_1d(np.asarray(b[1], float)) for b in (x_box, o_box)])
-    if lo.shape != (ifn.n_in,) or hi.shape != lo.shape or np.any(lo > hi):
-        raise ValueError(
-            f"x_box and o_box must bound {n_x} and {ifn.n_in - n_x} states with lo <= hi; "
-            f"got lo={lo.tolist()}, hi={hi.tolist()}."
-        )
-    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-        raise ValueError(
-            f"the region's bounds must be finite numbers; got lo={lo.tolist()}, "
-            f"hi={hi.tolist()}. Interval bounds over an infinite box prove nothing about its "
-            "interior; bound the region (the states the claim is about)."
-        )
+    lo, hi = read_region(x_box, o_box, n_x, ifn.n_in - n_x)
     if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
         raise ValueError(f"batch must be a positive integer; got {batch!r}.")
     if isinstance(max_boxes, bool) or not isinstance(max_boxes, int) or max_boxes < 0:
@@ -457,6 +445,33 @@ def _certify_rows(
         float(np.mean([c.proved_fraction for c in done])),
         sum(c.seconds for c in done),
     )
+
+
+def read_region(
+    x_box: tuple[ArrayLike, ArrayLike], o_box: tuple[ArrayLike, ArrayLike], n_x: int, n_o: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The region's (lo, hi) over (x, o), checked: the right sizes, lo <= hi, finite (interval
+    bounds over an infinite box prove nothing about its interior, and sampling needs one)."""
+    try:
+        lo = np.concatenate([np.atleast_1d(np.asarray(b[0], float)) for b in (x_box, o_box)])
+        hi = np.concatenate([np.atleast_1d(np.asarray(b[1], float)) for b in (x_box, o_box)])
+    except (TypeError, ValueError, IndexError) as exc:
+        raise ValueError(
+            f"x_box and o_box must each be (lo, hi) of {n_x} and {n_o} numbers; got "
+            f"x_box={x_box!r}, o_box={o_box!r} ({exc})."
+        ) from None
+    if lo.shape != (n_x + n_o,) or hi.shape != lo.shape or np.any(lo > hi):
+        raise ValueError(
+            f"x_box and o_box must bound {n_x} and {n_o} states with lo <= hi; "
+            f"got lo={lo.tolist()}, hi={hi.tolist()}."
+        )
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ValueError(
+            f"the region's bounds must be finite numbers; got lo={lo.tolist()}, "
+            f"hi={hi.tolist()}. Interval bounds over an infinite box prove nothing about its "
+            "interior; bound the region (the states the claim is about)."
+        )
+    return lo, hi
 
 
 def check_where(index: SafetyIndex | StateIndex, where: Sequence[ca.SX]) -> None:

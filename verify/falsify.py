@@ -19,6 +19,7 @@ from safefilter import EmptyControlSetError, SafetyFilter, UndefinedIndexError
 from safefilter.qp import min_violation
 
 from .bounds import obstacle_state
+from .certify import read_region
 
 
 @dataclass(frozen=True)
@@ -62,6 +63,14 @@ def falsify(
 ) -> Falsification:
     """Search the box for the state of largest phase-one violation (see module docstring).
     ``o_box`` is None for a filter of state indices only (no obstacle)."""
+    if not isinstance(filt, SafetyFilter):
+        raise TypeError(
+            f"falsify needs a safety filter (SSA(index, eta), CBF(index, gamma), ...); got "
+            f"{type(filt).__name__}."
+        )
+    for name, value, least in (("samples", samples, 1), ("refine", refine, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise ValueError(f"{name} must be an integer >= {least}; got {value!r}.")
     rng = np.random.default_rng(seed)
     idx = filt.index
     if o_box is None:
@@ -70,9 +79,8 @@ def falsify(
                 "o_box is None, but the filter's per-obstacle index needs the obstacle's bounds."
             )
         o_box = (np.zeros(0), np.zeros(0))
-    lo = np.concatenate([np.asarray(x_box[0], float), np.asarray(o_box[0], float)])
-    hi = np.concatenate([np.asarray(x_box[1], float), np.asarray(o_box[1], float)])
     n_x = idx.system.n_x
+    lo, hi = read_region(x_box, o_box, n_x, obstacle_state(idx).numel())
     cond = ca.Function(
         "where",
         [idx.system.state, obstacle_state(idx)],
