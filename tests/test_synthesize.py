@@ -2,6 +2,7 @@
 
 import casadi as ca
 import numpy as np
+import pytest
 
 from safefilter import SSA, ControlAffineSystem, ObstacleModel, StateIndex
 from verify import distance_family, synthesize
@@ -65,3 +66,14 @@ def test_everywhere_synthesizes_an_index_a_cbf_is_always_feasible_with():
     assert cbf.status == "proved" and cbf.params == {"c": 4.0}
     assert [c.verdict for c in cbf.candidates[:2]] == ["falsified", "falsified"]
     assert cbf.certificate.status == "proved"
+
+
+@pytest.mark.parametrize("space", [{"k": []}, {"k": 1.0}, {"k": ["a"]}, {"k": [1.0, float("nan")]}])
+def test_a_bad_grid_is_named(space):
+    with pytest.raises(ValueError, match=r"space\['k'\] must be a non-empty list of finite"):
+        synthesize(distance_family(SYSTEM, OBSTACLE), space, X_BOX, O_BOX, 0.5, where=where)
+
+
+def test_a_bad_number_of_rounds_is_named():
+    with pytest.raises(ValueError, match="rounds must be an integer >= 0; got 1.5"):
+        synthesize(distance_family(SYSTEM, OBSTACLE), {"k": [1.0]}, X_BOX, O_BOX, 0.5, rounds=1.5)

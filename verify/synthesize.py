@@ -12,6 +12,7 @@ search goes on, for ``rounds`` rounds.
 from __future__ import annotations
 
 import itertools
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -94,8 +95,20 @@ def synthesize(
     """
     if not space:
         raise ValueError("space needs at least one parameter with candidate values.")
+    if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 0:
+        raise ValueError(f"rounds must be an integer >= 0; got {rounds!r}.")
+    grids: dict[str, list[float]] = {}
+    for name, vals in space.items():
+        try:
+            grids[name] = [float(v) for v in vals]
+        except (TypeError, ValueError):
+            grids[name] = []
+        if not grids[name] or not all(math.isfinite(v) for v in grids[name]):
+            raise ValueError(
+                f"space[{name!r}] must be a non-empty list of finite numbers (the first grid "
+                f"of that parameter); got {vals!r}."
+            )
     start = time.perf_counter()
-    grids = {name: list(map(float, vals)) for name, vals in space.items()}
     tried: list[Candidate] = []
     seen: dict[tuple[float, ...], Candidate] = {}
     names = list(grids)
