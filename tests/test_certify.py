@@ -208,3 +208,21 @@ def test_falsify_checks_its_region_and_budget_as_certify_does():
     with pytest.raises(TypeError, match="falsify needs a safety filter"):
         falsify(pushed(0.5), ([-1.0], [2.0]), None)
     assert not falsify(filt, (-1.0, 2.0), None).found  # two numbers bound one state
+
+
+def test_side_conditions_may_be_one_column_and_bad_options_are_named():
+    """where as one CasADi column counts entry by entry; a string, a matrix entry or an
+    option of the wrong kind is named before anything is built."""
+    index = pushed(0.5)
+    x = index.system.state[0]
+    column = certify(index, ([-3.0], [2.0]), None, 0.1, where=ca.vertcat(x + 3, 2 - x))
+    assert column.status == "proved"
+    for kwargs, error, message in (
+        ({"where": "x > 0"}, TypeError, "where must be a list of CasADi expressions"),
+        ({"where": [ca.vertcat(x, x)]}, ValueError, r"where\[0\] must be one expression"),
+        ({"progress": 3}, TypeError, "progress must be a function"),
+        ({"compiled": "yes"}, ValueError, "compiled must be True, False or None"),
+        ({"max_open": 0}, ValueError, "max_open must be a positive integer"),
+    ):
+        with pytest.raises(error, match=message):
+            certify(index, ([-3.0], [2.0]), None, 0.1, **kwargs)

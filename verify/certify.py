@@ -293,7 +293,15 @@ def certify(
         )
     if not isinstance(everywhere, bool):
         raise ValueError(f"everywhere must be True or False; got {everywhere!r}.")
-    check_where(index, where)
+    where = check_where(index, where)
+    if progress is not None and not callable(progress):
+        raise TypeError(
+            f"progress must be a function of a dict of counts, or None; got {progress!r}."
+        )
+    if compiled not in (True, False, None):
+        raise ValueError(f"compiled must be True, False or None; got {compiled!r}.")
+    if isinstance(max_open, bool) or not isinstance(max_open, int) or max_open < 1:
+        raise ValueError(f"max_open must be a positive integer; got {max_open!r}.")
     fn = margin_function(index, eta, where, everywhere)
     grad_fn = gradient_function(index, fn, kinks=tighten != "phi") if tighten else None
     ifn = interval_evaluator(fn, compiled, grad_fn)
@@ -474,11 +482,27 @@ def read_region(
     return lo, hi
 
 
-def check_where(index: SafetyIndex | StateIndex, where: Sequence[ca.SX]) -> None:
-    """Each side condition must be an expression in the index's states only."""
+def check_where(index: SafetyIndex | StateIndex, where: object) -> list[ca.SX]:
+    """The side conditions as a list of scalar expressions (a list of them, or one CasADi
+    column, whose entries each count), each in the index's states only."""
+    if isinstance(where, ca.SX):
+        where = [where[i] for i in range(where.numel())]
+    elif isinstance(where, (str, bytes)) or not isinstance(where, Sequence):
+        raise TypeError(
+            f"where must be a list of CasADi expressions (or one column of them), each >= 0 "
+            f"at the states that count; got {type(where).__name__}."
+        )
     states = ca.vertcat(index.system.state, obstacle_state(index))
     allowed = {s.name() for s in ca.symvar(states)}
+    conditions = []
     for i, w in enumerate(where):
+        try:
+            w = ca.SX(w)
+        except (NotImplementedError, TypeError, RuntimeError):
+            raise TypeError(f"where[{i}] is not a CasADi expression; got {w!r}.") from None
+        if w.numel() != 1:
+            raise ValueError(f"where[{i}] must be one expression; got a {w.shape} matrix ({w}).")
+        conditions.append(w)
         extra = sorted({s.name() for s in ca.symvar(ca.SX(w))} - allowed)
         if extra:
             what = "robot and obstacle states" if index.per_obstacle else "robot state"
@@ -487,6 +511,7 @@ def check_where(index: SafetyIndex | StateIndex, where: Sequence[ca.SX]) -> None
                 f"{index.name!r}; write it in those (a state index has no obstacle state), "
                 "or give certify_filter where as a function of each index."
             )
+    return conditions
 
 
 def interval_evaluator(

@@ -90,9 +90,9 @@ def certify_filter(
             f"({[i.name for i in filt.obstacle_indices]}): pass o_box, the obstacle's bounds."
         )
     everywhere = bool(filt.constrain_all)
-    conditions = [where(index) if callable(where) else where for index in filt.indices]
-    for index, these in zip(filt.indices, conditions, strict=True):
-        check_where(index, these)  # before any index is certified
+    conditions = [  # each checked before any index is certified
+        check_where(index, where(index) if callable(where) else where) for index in filt.indices
+    ]
     done: dict[str, Certificate] = {}
     status = "proved"
     for index, decay, these in zip(filt.indices, filt.decays, conditions, strict=True):
