@@ -19,7 +19,7 @@ import math
 import mpmath
 import numpy as np
 
-from verify.interval import _MONOTONE, TRANSCENDENTAL_ULPS, TRIG_EXACT_BELOW
+from verify.interval_ops import _MONOTONE, TRANSCENDENTAL_ULPS, TRIG_EXACT_BELOW
 
 mpmath.mp.dps = 40
 

@@ -132,7 +132,7 @@ def test_libm_accuracy_is_within_the_widening(capsys):
     within TRANSCENDENTAL_ULPS of exact, here in NumPy and in the C library."""
     import libm_accuracy
 
-    from verify.interval import TRANSCENDENTAL_ULPS
+    from verify.interval_ops import TRANSCENDENTAL_ULPS
 
     rows = libm_accuracy.main(n=300)
     assert len(rows) == 20 and all(0 < a <= TRANSCENDENTAL_ULPS and 0 < b <= TRANSCENDENTAL_ULPS

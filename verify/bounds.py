@@ -30,7 +30,7 @@ comparisons, fmin, fmax, fabs) and every widening, so functions built of those g
 same bounds, bit for bit (the tests check it on every operation and on special values).
 What is not: exp, log, sin, cos and pow come from NumPy's own implementations in one and
 from the C library in the other, which may differ by an ulp or two; each is widened by
-:data:`~verify.interval.TRANSCENDENTAL_ULPS`, so both enclose the true value, but their
+:data:`~verify.interval_ops.TRANSCENDENTAL_ULPS`, so both enclose the true value, but their
 bounds (``margin_lo``, a box's split) and so the boxes searched may differ. The verdicts
 agree where both decide; a budget may run out after different boxes.
 """
@@ -43,7 +43,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from .interval import IntervalFunction, _down, _mul, _up
+from .interval import IntervalFunction
+from .interval_ops import _down, _mul, _up
 
 Array = NDArray[np.float64]
 

@@ -4,273 +4,42 @@ The function's instruction list is walked once per call; every work register hol
 two arrays (lower and upper bounds, one entry per box). Each operation's result is
 widened outward by one ulp (two for sqrt, four for the transcendental functions), so the
 true value of every expression at every point of a box lies inside the computed
-interval despite floating-point rounding.
+interval despite floating-point rounding. The operations' enclosures are in
+:mod:`verify.interval_ops`.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 
 import casadi as ca
 import numpy as np
-from numpy.typing import NDArray
 
-Array = NDArray[np.float64]
-_INF = np.inf
-
-
-def _down(x: Array, ulps: int = 1) -> Array:
-    for _ in range(ulps):
-        x = np.nextafter(x, -_INF)
-    return x
-
-
-def _up(x: Array, ulps: int = 1) -> Array:
-    for _ in range(ulps):
-        x = np.nextafter(x, _INF)
-    return x
-
-
-def _nan_in(*bounds: Array) -> NDArray[np.bool_]:
-    """Where any operand bound is NaN: the operand is unknown (possibly undefined)."""
-    bad = np.isnan(bounds[0])
-    for x in bounds[1:]:
-        bad = bad | np.isnan(x)
-    return bad
-
-
-def _unknown(bad: NDArray[np.bool_], lo: Array, hi: Array) -> tuple[Array, Array]:
-    """NaN bounds where ``bad``: an unknown operand gives an unknown result, never a
-    number (a box with a NaN bound is never decided). The rule everywhere: NaN never
-    becomes a number, and an operation that can leave its domain on its operand's
-    interval (sqrt or a fractional power below 0, log at or below 0, a division through
-    0) gives [-inf, inf] (:func:`_anything`): the filter gets inf or NaN there, and fmin,
-    fmax and comparisons turn NaN into other numbers (C's fmin(NaN, 1) is 1)."""
-    return np.where(bad, np.nan, lo), np.where(bad, np.nan, hi)
-
-
-def _mul(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
-    with np.errstate(invalid="ignore", over="ignore"):
-        p = np.stack([a * c, a * d, b * c, b * d])
-    p = np.where(np.isnan(p), 0.0, p)  # 0 * inf of finite operands: the factor 0 is exact
-    return _unknown(_nan_in(a, b, c, d), _down(p.min(axis=0)), _up(p.max(axis=0)))
-
-
-def _div(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
-    through_zero = (c <= 0.0) & (d >= 0.0)  # x / 0 is +-inf or NaN for the filter: anything
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        q = np.stack([a / c, a / d, b / c, b / d])
-    q = np.where(np.isnan(q), 0.0, q)
-    lo, hi = _down(q.min(axis=0)), _up(q.max(axis=0))
-    lo, hi = np.where(through_zero, -_INF, lo), np.where(through_zero, _INF, hi)
-    return _unknown(_nan_in(a, b, c, d), lo, hi)
-
-
-def _anything(where: NDArray[np.bool_], lo: Array, hi: Array) -> tuple[Array, Array]:
-    """[-inf, inf] where an operation can leave its domain: the filter gets NaN there, which
-    fmin, fmax and comparisons turn into other numbers, so the result may be anything."""
-    return np.where(where, -_INF, lo), np.where(where, _INF, hi)
-
-
-def _abs_range(a: Array, b: Array) -> tuple[Array, Array]:
-    """The smallest and the largest |x| over [a, b]."""
-    m_lo = np.where((a <= 0) & (b >= 0), 0.0, np.minimum(np.abs(a), np.abs(b)))
-    return m_lo, np.maximum(np.abs(a), np.abs(b))
-
-
-def _indicator(sure: NDArray[np.bool_], never: NDArray[np.bool_], bad: NDArray[np.bool_]):  # type: ignore[no-untyped-def]
-    """The bounds of a 0/1 result: 1 where surely true, 0 where surely false, else [0, 1];
-    NaN where an operand is unknown."""
-    return _unknown(bad, np.where(sure, 1.0, 0.0), np.where(never, 0.0, 1.0))
-
-
-def _multiples(a: Array, b: Array, phase: float) -> tuple[Array, Array]:
-    """The first and last k with ``phase + k pi`` in [a, b], found with a margin so that
-    rounding cannot hide one (none where the last is below the first)."""
-    return np.ceil((a - phase) / np.pi - 1e-9), np.floor((b - phase) / np.pi + 1e-9)
-
-
-def _sq(a: Array, b: Array) -> tuple[Array, Array]:
-    aa, bb = a * a, b * b
-    lo = np.where(a >= 0, aa, np.where(b <= 0, bb, 0.0))
-    hi = np.where(a >= 0, bb, np.where(b <= 0, aa, np.maximum(aa, bb)))
-    return _unknown(_nan_in(a, b), np.maximum(_down(lo), 0.0), _up(hi))  # a square is >= 0
-
-
-TRIG_EXACT_BELOW = 2.0**20
-"""|x| up to which sin and cos bounds locate their extrema from x / pi (its rounding
-error stays far below the 1e-9 margin); beyond it the bounds are [-1, 1]."""
-
-
-TRANSCENDENTAL_ULPS = 4
-"""Widening after the transcendental functions and non-integer powers. NumPy's vectorised
-versions and the C library are accurate to a few ulps, not correctly rounded: against
-mpmath, on 10,000 arguments each, every function used here was within 2
-(``benchmarks/libm_accuracy.py``; ``tests/test_benchmarks.py`` checks a sample)."""
-
-
-def _trig(a: Array, b: Array, fn, phase: float) -> tuple[Array, Array]:  # type: ignore[no-untyped-def]
-    """fn (sin or cos) over [a, b]: endpoint values, widened, and +-1 where an extremum
-    ``phase + k pi`` lies inside (found with a margin, so rounding cannot hide one)."""
-    lo = _down(np.minimum(fn(a), fn(b)), TRANSCENDENTAL_ULPS)
-    hi = _up(np.maximum(fn(a), fn(b)), TRANSCENDENTAL_ULPS)
-    k_lo, k_hi = _multiples(a, b, phase)
-    has = k_hi >= k_lo
-    maxima = has & ((np.mod(k_lo, 2) == 0) | (k_hi > k_lo))  # fn = +1 at even k
-    minima = has & ((np.mod(k_lo, 2) == 1) | (k_hi > k_lo))
-    far = np.maximum(np.abs(a), np.abs(b)) > TRIG_EXACT_BELOW  # x / pi too coarse there
-    wide = ((b - a) >= 2 * np.pi) | far
-    hi = np.where(maxima | wide, 1.0, np.minimum(hi, 1.0))
-    lo = np.where(minima | wide, -1.0, np.maximum(lo, -1.0))
-    return _unknown(_nan_in(a, b), lo, hi)
-
-
-_MONOTONE: dict[str, tuple[Callable[[Array], Array], bool, float, float]] = {
-    "OP_TANH": (np.tanh, True, -1.0, 1.0),
-    "OP_ATAN": (np.arctan, True, -_INF, _INF),
-    "OP_ASIN": (np.arcsin, True, -_INF, _INF),
-    "OP_ACOS": (np.arccos, False, 0.0, _INF),
-    "OP_SINH": (np.sinh, True, -_INF, _INF),
-    "OP_EXPM1": (np.expm1, True, -1.0, _INF),
-    "OP_LOG1P": (np.log1p, True, -_INF, _INF),
-    "OP_ASINH": (np.arcsinh, True, -_INF, _INF),
-    "OP_ACOSH": (np.arccosh, True, 0.0, _INF),
-    "OP_ATANH": (np.arctanh, True, -_INF, _INF),
-    "OP_ERF": (np.vectorize(math.erf, otypes=[float]), True, -1.0, 1.0),  # NumPy has no erf
-}
-"""Monotone functions: (the function, increasing, a floor and a ceiling on the result)."""
-
-_OUTSIDE = {
-    "OP_ASIN": lambda a, b: (a < -1.0) | (b > 1.0),  # NaN outside [-1, 1]
-    "OP_ACOS": lambda a, b: (a < -1.0) | (b > 1.0),
-    "OP_LOG1P": lambda a, b: a <= -1.0,  # -inf at -1, NaN below
-    "OP_ACOSH": lambda a, b: a < 1.0,  # NaN below 1
-    "OP_ATANH": lambda a, b: (a <= -1.0) | (b >= 1.0),  # +-inf at +-1, NaN beyond
-}
-"""Where a box may leave a monotone function's domain: its result may be anything there."""
-
-
-def _monotone(name: str, a: Array, b: Array) -> tuple[Array, Array]:
-    fn, increasing, floor, ceiling = _MONOTONE[name]
-    first, last = (a, b) if increasing else (b, a)
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        lo = np.maximum(_down(fn(first), TRANSCENDENTAL_ULPS), floor)
-        hi = np.minimum(_up(fn(last), TRANSCENDENTAL_ULPS), ceiling)
-    if name in _OUTSIDE:
-        lo, hi = _anything(_OUTSIDE[name](a, b), lo, hi)
-    return _unknown(_nan_in(a, b), lo, hi)
-
-
-def _cosh(a: Array, b: Array) -> tuple[Array, Array]:
-    """cosh over [a, b]: a function of |x|, at least 1."""
-    m_lo, m_hi = _abs_range(a, b)
-    with np.errstate(over="ignore"):
-        lo = np.maximum(_down(np.cosh(m_lo), TRANSCENDENTAL_ULPS), 1.0)
-        hi = _up(np.cosh(m_hi), TRANSCENDENTAL_ULPS)
-    return _unknown(_nan_in(a, b), lo, hi)
-
-
-def _hypot(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
-    """hypot(x, y) = sqrt(x^2 + y^2), increasing in |x| and in |y|."""
-    (x_lo, x_hi), (y_lo, y_hi) = _abs_range(a, b), _abs_range(c, d)
-    lo = np.maximum(_down(np.hypot(x_lo, y_lo), TRANSCENDENTAL_ULPS), 0.0)
-    return _unknown(_nan_in(a, b, c, d), lo, _up(np.hypot(x_hi, y_hi), TRANSCENDENTAL_ULPS))
-
-
-def _tan(a: Array, b: Array) -> tuple[Array, Array]:
-    """tan over [a, b]: increasing between its poles ``pi / 2 + k pi``; [-inf, inf] where
-    a pole may lie inside (found with a margin, as :func:`_trig` finds extrema)."""
-    k_lo, k_hi = _multiples(a, b, np.pi / 2)
-    far = np.maximum(np.abs(a), np.abs(b)) > TRIG_EXACT_BELOW
-    with np.errstate(invalid="ignore"):
-        lo = _down(np.tan(a), TRANSCENDENTAL_ULPS)
-        hi = _up(np.tan(b), TRANSCENDENTAL_ULPS)
-    lo, hi = _anything((k_hi >= k_lo) | far, lo, hi)
-    return _unknown(_nan_in(a, b), lo, hi)
-
-
-def _truth(a: Array, b: Array) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
-    """Where a value in [a, b] is surely nonzero (C's true) and where surely 0 (false)."""
-    return (a > 0) | (b < 0), (a == 0) & (b == 0)
-
-
-def _atan2(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
-    """atan2(y, x) for y in [a, b], x in [c, d]. Where the box holds the origin or crosses
-    the cut (x <= 0, y = 0, where -0.0 gives -pi and +0.0 gives pi) the result is
-    [-pi, pi]; elsewhere the angle is continuous on the box and, the box being convex
-    and free of the origin, takes its extremes at the corners."""
-    with np.errstate(invalid="ignore"):
-        p = np.stack([np.arctan2(a, c), np.arctan2(a, d), np.arctan2(b, c), np.arctan2(b, d)])
-    lo = _down(p.min(axis=0), TRANSCENDENTAL_ULPS)
-    hi = _up(p.max(axis=0), TRANSCENDENTAL_ULPS)
-    cut = (c <= 0) & (a <= 0) & (b >= 0)
-    lo = np.where(cut, _down(np.full_like(a, -np.pi), TRANSCENDENTAL_ULPS), lo)
-    hi = np.where(cut, _up(np.full_like(a, np.pi), TRANSCENDENTAL_ULPS), hi)
-    return _unknown(_nan_in(a, b, c, d), lo, hi)
-
-
-def _copysign(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
-    """copysign(x, y): |x| with y's sign bit, exact. Only y surely > 0 or < 0 fixes the
-    sign: a bound of 0 may be -0.0, which makes the result negative."""
-    m_lo, m_hi = _abs_range(a, b)
-    lo, hi = np.where(c > 0, m_lo, -m_hi), np.where(d < 0, -m_lo, m_hi)
-    return _unknown(_nan_in(a, b, c, d), lo, hi)
-
-
-def _ieee_remainder(x: float, y: float) -> float:
-    """C's remainder (NumPy's is Python's %): NaN for y = 0 or infinite x, as in C."""
-    try:
-        return math.remainder(x, y)
-    except ValueError:
-        return math.nan
-
-
-_REMAINDER = np.vectorize(_ieee_remainder, otypes=[float])
-
-BRANCH_BELOW = 2.0**40
-"""|x| / |y| below which fmod and remainder tell, from their values at a box's ends, whether
-it lies on one branch (the rounding error of that test stays below |y| / 1000)."""
-
-
-def _fmod(a: Array, b: Array, c: Array, d: Array, nearest: bool) -> tuple[Array, Array]:
-    """C's fmod(x, y) (x's sign, |r| < |y|) or, ``nearest``, remainder(x, y) (|r| <= |y| / 2),
-    both exact and at most |x| in size; x itself where |x| is below those bounds for every
-    y. For a point y (a constant period) and a box on one branch, r = x - n y with one n,
-    so its range is exactly [r(a), r(b)]: the box is on one branch where
-    (b - a) - (r(b) - r(a)), which is (n(b) - n(a)) y, is below |y| / 2. NaN for y = 0 or
-    infinite x: [-inf, inf] where the box may hold either."""
-    (_, x_hi), (y_lo, y_hi) = _abs_range(a, b), _abs_range(c, d)
-    with np.errstate(over="ignore", invalid="ignore"):
-        if nearest:
-            size = np.minimum(_up(0.5 * y_hi), x_hi)
-            lo, hi = -size, size
-            same = 2.0 * x_hi <= y_lo  # ties round to the even quotient, 0
-        else:
-            lo = np.where(a >= 0, 0.0, np.maximum(a, -y_hi))
-            hi = np.where(b <= 0, 0.0, np.minimum(b, y_hi))
-            same = x_hi < y_lo
-        lo, hi = np.where(same, a, lo), np.where(same, b, hi)
-        r_a, r_b = (
-            (_REMAINDER(a, c), _REMAINDER(b, c)) if nearest else (np.fmod(a, c), np.fmod(b, c))
-        )
-        one = (c == d) & (x_hi < BRANCH_BELOW * y_lo) & (np.abs((b - a) - (r_b - r_a)) < 0.5 * y_lo)
-    lo, hi = np.where(one, r_a, lo), np.where(one, r_b, hi)
-    lo, hi = _anything((y_lo == 0) | np.isinf(x_hi), lo, hi)
-    return _unknown(_nan_in(a, b, c, d), lo, hi)
-
-
-def _pow(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
-    """x^y with y a variable: exp(y log x) for x > 0, each step enclosed; [-inf, inf]
-    where x may be <= 0 (C's pow is NaN there for a fractional y, inf at 0 for y < 0)."""
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        log_lo = _down(np.log(np.maximum(a, 0.0)), TRANSCENDENTAL_ULPS)
-        log_hi = _up(np.log(np.maximum(b, 0.0)), TRANSCENDENTAL_ULPS)
-        e_lo, e_hi = _mul(log_lo, log_hi, c, d)
-        lo = np.maximum(_down(np.exp(e_lo), TRANSCENDENTAL_ULPS), 0.0)
-        hi = _up(np.exp(e_hi), TRANSCENDENTAL_ULPS)
-    lo, hi = _anything(a <= 0, lo, hi)
-    return _unknown(_nan_in(a, b, c, d), lo, hi)
+from .interval_ops import (
+    _MONOTONE,
+    TRANSCENDENTAL_ULPS,
+    Array,
+    _abs_range,
+    _anything,
+    _atan2,
+    _copysign,
+    _cosh,
+    _div,
+    _down,
+    _fmod,
+    _hypot,
+    _indicator,
+    _monotone,
+    _mul,
+    _nan_in,
+    _pow,
+    _sq,
+    _tan,
+    _trig,
+    _truth,
+    _unknown,
+    _up,
+)
 
 
 def _complementary(p: tuple, q: tuple) -> bool:  # type: ignore[type-arg]

@@ -1,4 +1,4 @@
-/* Sound interval operations, the C twin of verify/interval.py.
+/* Sound interval operations, the C twin of verify/interval_ops.py.
  *
  * Each operation computes its result in round-to-nearest and then moves every bound
  * outward by whole ulps (dn/up are nextafter towards -inf/+inf), exactly as the NumPy
@@ -33,7 +33,7 @@ static inline double dnk(double x, int k) { while (k-- > 0) x = dn(x); return x;
 static inline double upk(double x, int k) { while (k-- > 0) x = up(x); return x; }
 
 static inline double nz(double x) { return x != x ? 0.0 : x; } /* 0 * inf: the 0 is exact */
-/* as verify.interval._unknown: a NaN operand bound gives NaN bounds (never a number);
+/* as verify.interval_ops._unknown: a NaN operand bound gives NaN bounds (never a number);
  * an operation that can leave its domain on its operand's interval gives [-inf, inf]. */
 static inline int nan4(double a, double b, double c, double d) {
     return a != a || b != b || c != c || d != d;
@@ -68,7 +68,7 @@ static inline void iv_sq(double a, double b, double *lo, double *hi) {
 
 #define IV_TULPS 4 /* sin, cos, exp, log, pow: accurate to a few ulps, not correctly rounded */
 
-#define IV_TRIG_EXACT_BELOW 1048576.0 /* = verify.interval.TRIG_EXACT_BELOW, 2^20 */
+#define IV_TRIG_EXACT_BELOW 1048576.0 /* = verify.interval_ops.TRIG_EXACT_BELOW, 2^20 */
 
 /* the smallest and the largest |x| over [a, b] */
 static inline double iv_abs_lo(double a, double b) {
@@ -76,7 +76,7 @@ static inline double iv_abs_lo(double a, double b) {
 }
 static inline double iv_abs_hi(double a, double b) { return mx(fabs(a), fabs(b)); }
 
-/* the first and last k with phase + k pi in [a, b], with a margin (verify.interval._multiples) */
+/* the first and last k with phase + k pi in [a, b], with a margin (verify.interval_ops._multiples) */
 static inline void iv_multiples(double a, double b, double phase, double *k_lo, double *k_hi) {
     *k_lo = ceil((a - phase) / IV_PI - 1e-9);
     *k_hi = floor((b - phase) / IV_PI + 1e-9);
@@ -168,7 +168,7 @@ static inline void iv_add(double a, double b, double c, double d, double *lo, do
 static inline double sgn(double x) { return x > 0 ? 1.0 : (x < 0 ? -1.0 : x); }
 
 /* tanh, atan, asin, sinh, expm1, log1p, asinh, acosh, atanh, erf (increasing) and acos
- * (decreasing), as verify.interval._monotone, with its domains (_OUTSIDE): asin and acos
+ * (decreasing), as verify.interval_ops._monotone, with its domains (_OUTSIDE): asin and acos
  * are NaN outside [-1, 1], log1p at and below -1 is -inf or NaN, acosh is NaN below 1,
  * atanh is +-inf at +-1 and NaN beyond, so [-inf, inf] there. */
 static inline void iv_monotone(double a, double b, int op, double *lo, double *hi) {
@@ -206,9 +206,9 @@ static inline void iv_copysign(double a, double b, double c, double d, double *l
     *hi = d < 0 ? -iv_abs_lo(a, b) : iv_abs_hi(a, b);
 }
 
-#define IV_BRANCH_BELOW 1099511627776.0 /* = verify.interval.BRANCH_BELOW, 2^40 */
+#define IV_BRANCH_BELOW 1099511627776.0 /* = verify.interval_ops.BRANCH_BELOW, 2^40 */
 
-/* fmod(x, y) or, nearest, remainder(x, y), as verify.interval._fmod: exact, at most |x|,
+/* fmod(x, y) or, nearest, remainder(x, y), as verify.interval_ops._fmod: exact, at most |x|,
  * below |y| (fmod, x's sign) or |y| / 2 (remainder); x itself where |x| is below that for
  * every y; exactly [r(a), r(b)] for a constant y and a box on one branch; [-inf, inf]
  * where y may be 0 or x infinite (NaN). */
@@ -232,7 +232,7 @@ static inline void iv_fmod(double a, double b, double c, double d, int nearest, 
     *hi = b <= 0 ? 0.0 : mn(b, y_hi);
 }
 
-/* pow(x, y) with y a variable, as verify.interval._pow: exp(y log x) for x > 0 */
+/* pow(x, y) with y a variable, as verify.interval_ops._pow: exp(y log x) for x > 0 */
 static inline void iv_vpow(double a, double b, double c, double d, double *lo, double *hi) {
     if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
     if (a <= 0) IV_ANYTHING(lo, hi); /* NaN for a fractional y below 0, inf at 0 for y < 0 */
