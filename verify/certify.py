@@ -503,7 +503,7 @@ def check_where(index: SafetyIndex | StateIndex, where: object) -> list[ca.SX]:
         if w.numel() != 1:
             raise ValueError(f"where[{i}] must be one expression; got a {w.shape} matrix ({w}).")
         conditions.append(w)
-        extra = sorted({s.name() for s in ca.symvar(ca.SX(w))} - allowed)
+        extra = sorted({s.name() for s in ca.symvar(w)} - allowed)
         if extra:
             what = "robot and obstacle states" if index.per_obstacle else "robot state"
             raise ValueError(
