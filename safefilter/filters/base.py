@@ -283,17 +283,30 @@ class SafetyFilter:
         raise AssertionError("row out of range")  # pragma: no cover
 
     def constraints(
-        self, x: ArrayLike, obstacles: ArrayLike | None
+        self, x: ArrayLike, obstacles: ArrayLike | None, rows: ArrayLike | None = None
     ) -> tuple[Constraints, NDArray[np.float64], NDArray[np.bool_]]:
-        """The rows the filter would impose at this state: ``(constraints, phi, active)``."""
+        """The rows the filter would impose at this state: ``(constraints, phi, active)``;
+        with ``rows``, a mask over every row (the order of :attr:`rows`), those instead."""
         xa, oa, _ = self.check_inputs(x, obstacles)
-        return self._constraints(xa, oa)
+        mask = None
+        if rows is not None:
+            mask = np.asarray(rows)
+            n = self.rows.size(oa.shape[0])
+            if mask.dtype != bool or mask.shape != (n,):
+                raise ValueError(
+                    f"rows must be a mask of {n} booleans, one per row of this call "
+                    f"(in the order of filter.rows); got {rows!r}."
+                )
+        return self._constraints(xa, oa, mask)
 
     def _constraints(
-        self, x: NDArray[np.float64], obstacles: NDArray[np.float64]
+        self,
+        x: NDArray[np.float64],
+        obstacles: NDArray[np.float64],
+        rows: NDArray[np.bool_] | None = None,
     ) -> tuple[Constraints, NDArray[np.float64], NDArray[np.bool_]]:
         phi, lf, lg = self.evaluate_index(x, obstacles)
-        active = self._select(phi)
+        active = self._select(phi) if rows is None else rows
         decay: Any = self.decay if self.decay is not None else self.row_decays(obstacles.shape[0])
         if self.decay is None:
             decay = decay[active]

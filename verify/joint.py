@@ -1,0 +1,421 @@
+"""Certify a filter's rows together: wherever it constrains some, one control meets all.
+
+:func:`~verify.claims.certify_filter` decides each index on its own. A filter with several
+constraints can still find no control where two rows that each have one ask for opposite
+ones (a headway that must brake and a minimum speed that must accelerate).
+:func:`certify_jointly` decides, over a box of robot and obstacle states (and side
+conditions ``where`` >= 0)::
+
+    wherever the filter constrains a row at (x, o):
+        exists u in U(x):  L_f phi_i + L_g phi_i u <= -c_i phi_i  for every row i it constrains
+
+with the rows of its state indices and of each per-obstacle index for the one obstacle o
+(several obstacles at once are not covered), c_i each index's decay rate, and "constrains"
+read from the filter: phi_i >= 0 for SSA and its variants, every row for a CBF.
+
+No closed form gives the best control for several rows, so every box carries a witness,
+one control u*: the phase-one LP's (:func:`safefilter.qp.min_violation`: the control of U
+that maximises the smallest normalised slack) at the box's centre, over the rows that may
+be constrained somewhere in the box. The box is proved when interval arithmetic
+(:mod:`verify.interval`) shows, for every state in it, that u* lies in U(x) (the control
+box and every input constraint, of any shape) and meets every row that may be
+constrained there. A box that is not is split in two on its widest side relative to the
+region; its children try their parent's witness first, then their own. Where the filter's
+own LP over the rows it constrains at a centre finds no control (slack above 1e-12, as
+:func:`~verify.certify.certify` confirms), that centre is the counterexample.
+
+The witness makes the claim's "exists" a "for all" over a box, which natural interval
+bounds decide once boxes are small against the slack, so a claim that holds with no slack
+somewhere (the rows' controls meet in one point) is left ``unknown`` near there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Sequence
+
+import casadi as ca
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from safefilter import ProbabilisticShield, SafetyFilter, SafetyIndex, StateIndex
+from safefilter.errors import (
+    CodegenError,
+    CompilerNotFoundError,
+    EmptyControlSetError,
+    UndefinedIndexError,
+)
+from safefilter.qp import min_violation
+
+from .bounds import _kink_form, centred_form_applies, obstacle_state, splittable
+from .certify import Certificate, check_where, read_region
+from .frontier import Frontier
+from .interval import IntervalFunction
+from .interval_c import CompiledIntervalFunction
+from .interval_ops import _down, _mul, _up
+
+Array = NDArray[np.float64]
+Evaluator = IntervalFunction | CompiledIntervalFunction
+
+
+def joint_function(filt: SafetyFilter, where: Sequence[ca.SX] = ()) -> ca.Function:
+    """(x, o, u) -> [phi_1..k, r_1..k, hard..., where...] over the filter's rows for one
+    obstacle: ``r_i = L_f phi_i + L_g phi_i u + c_i phi_i`` (a row is met where r_i <= 0)
+    and ``hard`` the input constraints as ``A(x) u - upper(x)`` and ``lower(x) - A(x) u``
+    (u is in U(x) where all are <= 0 and u is in the control box)."""
+    sys = filt.system
+    x, u = sys.state, ca.SX.sym("u", sys.n_u)
+    o = obstacle_state(filt.obstacle_indices[0]) if filt.obstacle_indices else obstacle_state(None)
+    decay = {id(i): c for i, c in zip(filt.indices, filt.decays, strict=True)}
+    phis, rows = [], []
+    indices: list[SafetyIndex | StateIndex] = [*filt.obstacle_indices, *filt.state_indices]
+    for index in indices:
+        phi, lf, lg = index.phi, index.lf, index.lg
+        if isinstance(index, SafetyIndex):  # each per-obstacle index reads the first's o
+            phi, lf, lg = (ca.substitute(e, index.obstacle.state, o) for e in (phi, lf, lg))
+        for r in range(phi.numel()):
+            phis.append(phi[r])
+            rows.append(lf[r] + ca.mtimes(lg[r, :], u) + decay[id(index)] * phi[r])
+    hard = []
+    if sys.n_input_constraints:
+        lower, a, upper = sys.input_constraint_fn(x)
+        au = ca.mtimes(a, u)
+        hard = [au - upper, lower - au]
+    outs = ca.vertcat(*phis, *rows, *hard, *[ca.SX(w) for w in where])
+    return ca.Function("certify_jointly", [x, o, u], [outs])
+
+
+def joint_gradient(fn: ca.Function, k: int) -> ca.Function | None:
+    """(x, o, u) -> d[phi_1..k, r_1..k] / d(x, o), output by output, for the centred form
+    (:mod:`verify.bounds`); None where it does not apply (a jump in phi or a row)."""
+    x, o, u = (ca.SX.sym(fn.name_in(i), fn.size1_in(i)) for i in range(3))
+    first = ca.Function("rows", [x, o, u], [ca.SX(fn(x, o, u))[: 2 * k]])
+    if not centred_form_applies(first):
+        return None
+    grads = ca.jacobian(_kink_form(first, [x, o, u]), ca.vertcat(x, o))
+    return ca.Function("certify_jointly_gradients", [x, o, u], [ca.densify(ca.vec(grads.T))])
+
+
+def _evaluator(fn: ca.Function, compiled: bool | None) -> Evaluator:
+    """Interval bounds of ``fn`` in C (True), NumPy (False) or C where a compiler is."""
+    if compiled is False:
+        return IntervalFunction(fn)
+    try:
+        return CompiledIntervalFunction(fn)
+    except (CodegenError, CompilerNotFoundError):
+        if compiled:
+            raise
+        return IntervalFunction(fn)
+
+
+class _Claim:
+    """The claim over boxes of (x, o) for one filter: bounds, witnesses, confirmations."""
+
+    def __init__(self, filt: SafetyFilter, where: list[ca.SX], compiled: bool | None) -> None:
+        self.filt, self.n_where = filt, len(where)
+        self.fn = joint_function(filt, where)
+        self.ifn = _evaluator(self.fn, compiled)
+        self.k = filt.rows.size(1 if filt.obstacle_indices else 0)
+        grad = joint_gradient(self.fn, self.k)
+        self.gfn = None if grad is None else _evaluator(grad, compiled)
+        self.n_x, self.n_u = filt.system.n_x, filt.system.n_u
+        self.n_o = self.ifn.n_in - self.n_x - self.n_u
+        self.u_min, self.u_max = filt.system.u_min, filt.system.u_max
+
+    def obstacles(self, o: Array) -> Array | None:
+        return o[None, :] if self.filt.obstacle_indices else None
+
+    def decided(
+        self, lo: Array, hi: Array, u: Array
+    ) -> tuple[NDArray[np.bool_], Array, Array | None]:
+        """Which boxes are proved with witness ``u`` (one per box), each box's upper bounds
+        of phi (which rows may be constrained) and, where the centred form applies, each
+        side's share of the bounds of the rows left open (where to split)."""
+        zlo, zhi = np.hstack([lo, u]), np.hstack([hi, u])
+        olo, ohi = self.ifn(zlo, zhi)
+        has_u = np.all(np.isfinite(u), axis=1)
+        done, phi_hi = self._judge(ohi, has_u)
+        if self.gfn is None or done.all():
+            return done, phi_hi, None
+        n, k = lo.shape[1], self.k
+        b = np.flatnonzero(~done)
+        glo, ghi = self.gfn(zlo[b], zhi[b])
+        c = 0.5 * (zlo[b] + zhi[b])
+        clo, chi = self.ifn(c, c)
+        d_lo, d_hi = _down(lo[b] - c[:, :n]), _up(hi[b] - c[:, :n])
+        spread = []
+        for j in range(2 * k):
+            s_lo, s_hi = clo[:, j], chi[:, j]
+            g_lo, g_hi = glo[:, j * n : (j + 1) * n], ghi[:, j * n : (j + 1) * n]
+            for i in range(n):
+                p_lo, p_hi = _mul(g_lo[:, i], g_hi[:, i], d_lo[:, i], d_hi[:, i])
+                s_lo, s_hi = _down(s_lo + p_lo), _up(s_hi + p_hi)
+            with np.errstate(invalid="ignore", over="ignore"):  # NaN keeps the natural one
+                ohi[b, j] = np.where(s_hi < ohi[b, j], s_hi, ohi[b, j])
+                olo[b, j] = np.where(s_lo > olo[b, j], s_lo, olo[b, j])
+                spread.append(np.maximum(np.abs(g_lo), np.abs(g_hi)) * (hi[b] - lo[b]))
+        done[b], phi_hi[b] = self._judge(ohi[b], has_u[b])
+        # split where the rows left open change most: a row is open where it may be
+        # constrained and unmet; under SSA, phi's own change counts while it straddles 0
+        share = np.zeros((len(b), n))
+        with np.errstate(invalid="ignore", over="ignore"):
+            for j in range(k):
+                row_open = (ohi[b, k + j] > 0) & ~(ohi[b, j] < 0)
+                share += np.where(row_open[:, None], spread[k + j], 0.0)
+                if not self.filt.constrain_all:
+                    straddles = row_open & ~(olo[b, j] >= 0)
+                    share += np.where(straddles[:, None], spread[j], 0.0)
+        smear = np.full(lo.shape, np.nan)
+        smear[b] = share
+        return done, phi_hi, smear
+
+    def _judge(self, ohi: Array, has_u: NDArray[np.bool_]) -> tuple[NDArray[np.bool_], Array]:
+        """From the upper bounds over each box: proved, and phi's upper bounds."""
+        k, w = self.k, self.n_where
+        phi_hi, r_hi = ohi[:, :k], ohi[:, k : 2 * k]
+        hard_hi, where_hi = ohi[:, 2 * k : ohi.shape[1] - w], ohi[:, ohi.shape[1] - w :]
+        outside = np.any(where_hi < 0, axis=1)
+        if self.filt.constrain_all:
+            free = np.zeros(len(ohi), bool)
+            met = np.all(r_hi <= 0, axis=1)
+        else:
+            free = np.all(phi_hi < 0, axis=1)  # no row constrained anywhere in the box
+            met = np.all((phi_hi < 0) | (r_hi <= 0), axis=1)
+        met &= np.all(hard_hi <= 0, axis=1) & has_u
+        return outside | free | met, phi_hi.copy()
+
+    def inside(self, centre: Array) -> NDArray[np.bool_]:
+        """Whether each centre meets the side conditions."""
+        if not self.n_where:
+            return np.ones(len(centre), bool)
+        pts = np.hstack([centre, np.zeros((len(centre), self.n_u))])  # where has no u
+        return np.all(self.ifn.point(pts)[:, self.ifn.n_out - self.n_where :] >= 0, axis=1)
+
+    def corners(self, centre: Array, phi_hi: Array) -> tuple[Array, NDArray[np.bool_]]:
+        """The best corner of the control box at each centre (the one whose largest row,
+        over the rows that may be constrained in the box, is least), all centres at once,
+        and whether it meets those rows and U(x) there (NaN where the box is not finite
+        or has more than 2^6 corners)."""
+        m, b = self.n_u, len(centre)
+        if m > 6 or not (np.all(np.isfinite(self.u_min)) and np.all(np.isfinite(self.u_max))):
+            return np.full((b, m), np.nan), np.zeros(b, bool)
+        grid = np.array(np.meshgrid(*zip(self.u_min, self.u_max, strict=True), indexing="ij"))
+        corner = grid.reshape(m, -1).T  # (2^m, m)
+        q = len(corner)
+        out = self.ifn.point(np.hstack([np.repeat(centre, q, 0), np.tile(corner, (b, 1))]))
+        k, w = self.k, self.n_where
+        r = out[:, k : 2 * k].reshape(b, q, k)
+        hard = out[:, 2 * k : out.shape[1] - w].reshape(b, q, out.shape[1] - w - 2 * k)
+        maybe = np.ones_like(phi_hi, bool) if self.filt.constrain_all else ~(phi_hi < 0)
+        with np.errstate(invalid="ignore"):
+            score = np.max(np.where(maybe[:, None, :], r, -np.inf), axis=2)
+            score = np.where(np.all(hard <= 0, axis=2), score, np.inf)
+        score = np.where(np.isnan(score), np.inf, score)
+        best = np.argmin(score, axis=1)
+        return corner[best], score[np.arange(b), best] <= 0
+
+    def witness(self, centre: Array, phi_hi: Array) -> tuple[Array, bool]:
+        """The LP's control at the centre over the rows that may be constrained in the box
+        (NaN where there is none, or U is empty there), and whether it meets them all
+        there (then the rows the filter constrains at the centre have a control too)."""
+        x, o = centre[: self.n_x], centre[self.n_x :]
+        rows = np.ones(self.k, bool) if self.filt.constrain_all else ~(phi_hi < 0)
+        if not rows.any():
+            return np.full(self.n_u, np.nan), False
+        try:
+            c, _, _ = self.filt.constraints(x, self.obstacles(o), rows)
+        except UndefinedIndexError:  # no witness where phi is undefined
+            return np.full(self.n_u, np.nan), False
+        # the LP's answer is a vertex, on the input constraints as often as not, and one
+        # rounding past them fails the interval check: solve with them pulled in a little
+        inward = dataclasses.replace(c, input_b=c.input_b - 1e-9 * (1.0 + np.abs(c.input_b)))
+        for lp in (inward, c):
+            try:
+                t_star, u = min_violation(lp)
+            except ValueError:  # U(x) empty here (or the LP not certified)
+                continue
+            return np.clip(u, self.u_min, self.u_max), bool(t_star <= 0)
+        return np.full(self.n_u, np.nan), False
+
+    def refutes(self, centre: Array) -> float | None:
+        """The filter's own slack at the centre where it finds no control, else None."""
+        x, o = centre[: self.n_x], centre[self.n_x :]
+        c, _, active = self.filt.constraints(x, self.obstacles(o))
+        if not active.any():
+            return None
+        try:
+            t_star, _ = min_violation(c)
+        except EmptyControlSetError:
+            return math.inf
+        return t_star if t_star > 1e-12 else None
+
+
+def certify_jointly(
+    filt: SafetyFilter,
+    x_box: tuple[ArrayLike, ArrayLike],
+    o_box: tuple[ArrayLike, ArrayLike] | None = None,
+    *,
+    where: Sequence[ca.SX] = (),
+    max_boxes: int = 200_000,
+    batch: int = 512,
+    compiled: bool | None = None,
+    progress: Callable[[dict[str, float]], None] | None = None,
+    max_open: int = 2_000_000,
+) -> Certificate:
+    """Decide the claim in the module docstring over ``x_box`` x ``o_box``.
+
+    Args:
+        filt: an :class:`~safefilter.SSA`, :class:`~safefilter.AdaptedSSA`,
+            :class:`~safefilter.CBF` or :class:`~safefilter.LinearCBF`.
+        x_box, o_box: (lo, hi) of the robot state and of the one obstacle (None when the
+            filter has no per-obstacle index).
+        where: expressions in the robot state (and the first per-obstacle index's obstacle
+            state); only states where all are >= 0 count.
+        max_boxes: budget of evaluated boxes; then the result is ``"unknown"``.
+        batch: boxes bounded per vectorised step (each undecided one solves one or two
+            small LPs).
+        compiled, progress, max_open: as for :func:`~verify.certify.certify`.
+
+    Returns a :class:`~verify.certify.Certificate` whose ``violation`` is, at a
+    counterexample, the filter's slack there (``inf`` where U(x) is empty) and which
+    cannot be resumed (its ``token`` is empty).
+    """
+    start = time.perf_counter()
+    if isinstance(filt, ProbabilisticShield):
+        raise ValueError(
+            "a ProbabilisticShield has no Lie-derivative rows to certify: it scores candidate "
+            "velocities instead; certify the index it scores with certify(index, ...)."
+        )
+    if not isinstance(filt, SafetyFilter):
+        raise TypeError(f"certify_jointly needs a safety filter; got {type(filt).__name__}.")
+    if filt.obstacle_indices and o_box is None:
+        raise ValueError(
+            f"{type(filt).__name__} has per-obstacle indices "
+            f"({[i.name for i in filt.obstacle_indices]}): pass o_box, the obstacle's bounds."
+        )
+    if not filt.obstacle_indices and o_box is not None:
+        raise ValueError(
+            f"{type(filt).__name__} has no per-obstacle index; pass o_box=None (got {o_box!r})."
+        )
+    first: SafetyIndex | StateIndex = (filt.obstacle_indices or filt.indices)[0]
+    conditions = check_where(first, where)
+    for name, value, least in (
+        ("max_boxes", max_boxes, 0),
+        ("batch", batch, 1),
+        ("max_open", max_open, 1),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise ValueError(f"{name} must be an integer >= {least}; got {value!r}.")
+    if progress is not None and not callable(progress):
+        raise TypeError(f"progress must be a function of a dict of counts; got {progress!r}.")
+    if compiled not in (True, False, None):
+        raise ValueError(f"compiled must be True, False or None; got {compiled!r}.")
+    claim = _Claim(filt, conditions, compiled)
+    empty = (np.zeros(0), np.zeros(0))
+    lo, hi = read_region(x_box, empty if o_box is None else o_box, claim.n_x, claim.n_o)
+    return _search(claim, lo, hi, max_boxes, batch, progress, max_open, start)
+
+
+def _witnesses(
+    claim: _Claim, blo: Array, bhi: Array, u: Array
+) -> tuple[NDArray[np.bool_], Array, NDArray[np.bool_], Array, Array, NDArray[np.bool_]]:
+    """Try each box's witnesses in turn: its parent's, the best corner of the control box,
+    the LP's (also where the centre is outside ``where``: a box across its edge needs one
+    too). Returns which boxes are proved, the witness each keeps, whether it meets the
+    rows at the centre, the split shares, the centres and which meet ``where``."""
+    m = claim.n_u
+    done, phi_hi, _ = claim.decided(blo, bhi, u)
+    smear = np.full(blo.shape, np.nan)
+    centre = 0.5 * (blo + bhi)
+    inside = np.zeros(len(blo), bool)
+    inside[~done] = claim.inside(centre[~done])
+    met = np.zeros(len(blo), bool)
+
+    def attempt(which: NDArray[np.intp], cand: Array, ok: NDArray[np.bool_]) -> None:
+        if len(which):
+            done[which], _, sm = claim.decided(blo[which], bhi[which], cand)
+            u[which], met[which] = cand, met[which] | ok
+            if sm is not None:
+                smear[which] = sm
+
+    todo = np.flatnonzero(~done)
+    attempt(todo, *claim.corners(centre[todo], phi_hi[todo]))
+    todo = np.flatnonzero(~done)
+    lp = [claim.witness(centre[i], phi_hi[i]) for i in todo]
+    cand = np.array([w for w, _ in lp]).reshape(-1, m)
+    attempt(todo, cand, np.array([t for _, t in lp], bool))
+    return done, u, met, smear, centre, inside
+
+
+def _search(
+    claim: _Claim,
+    lo: Array,
+    hi: Array,
+    max_boxes: int,
+    batch: int,
+    progress: Callable[[dict[str, float]], None] | None,
+    max_open: int,
+    start: float,
+) -> Certificate:
+    """The branch and bound; boxes are (x, o) then the witness u (never split)."""
+    n, m = len(lo), claim.n_u
+    scale = np.where(hi > lo, hi - lo, 1.0)
+    free = hi > lo
+    total = float(np.prod(scale[free])) if free.any() else 1.0
+    frontier = Frontier(n + m, max_open)
+    u0 = np.full(m, np.nan)  # no witness yet: the root box finds its own
+    frontier.push(np.concatenate([lo, u0])[None], np.concatenate([hi, u0])[None], np.ones(1))
+    boxes, decided = 0, 0.0
+    stuck: list[tuple[Array, Array]] = []
+    while len(frontier) and boxes < max_boxes:
+        blo, bhi, _ = frontier.pop(min(batch, max_boxes - boxes))
+        boxes += len(blo)
+        blo, bhi, u = blo[:, :n], bhi[:, :n], blo[:, n:]
+        done, u, met, smear, centre, inside = _witnesses(claim, blo, bhi, u)
+        volume = np.prod(np.where(free, bhi - blo, 1.0), axis=1)
+        decided += float(np.sum(volume[done])) / total
+        for i in np.flatnonzero(~done & inside & ~met):
+            slack = claim.refutes(centre[i])
+            if slack is not None:
+                x, o = centre[i, : claim.n_x], centre[i, claim.n_x :]
+                seconds = time.perf_counter() - start
+                return Certificate("refuted", (x, o), slack, [], boxes, decided, seconds)
+        rest = np.flatnonzero(~done)
+        r_lo, r_hi, witness, sm = blo[rest], bhi[rest], u[rest], smear[rest]
+        can = splittable(r_lo, r_hi)
+        atomic = ~can.any(axis=1)
+        stuck += list(zip(r_lo[atomic], r_hi[atomic], strict=True))
+        r_lo, r_hi, can = r_lo[~atomic], r_hi[~atomic], can[~atomic]
+        witness, sm = witness[~atomic], np.where(can, sm[~atomic], 0.0)
+        rows = np.arange(len(r_lo))
+        dim = np.argmax(np.where(can, (r_hi - r_lo) / scale, -1.0), axis=1)
+        ok = np.all(np.isfinite(sm), axis=1) & (sm.max(axis=1, initial=0.0) > 0)
+        dim = np.where(ok, np.argmax(np.where(ok[:, None], sm, 0.0), axis=1), dim)
+        mid = 0.5 * (r_lo[rows, dim] + r_hi[rows, dim])
+        left_hi, right_lo = r_hi.copy(), r_lo.copy()
+        left_hi[rows, dim], right_lo[rows, dim] = mid, mid
+        size = np.prod(np.where(free, (r_hi - r_lo) / scale, 1.0), axis=1)
+        frontier.push(
+            np.hstack([np.vstack([r_lo, right_lo]), np.vstack([witness, witness])]),
+            np.hstack([np.vstack([left_hi, r_hi]), np.vstack([witness, witness])]),
+            np.concatenate([0.5 * size, 0.5 * size]),
+        )
+        if progress is not None:
+            progress(
+                {
+                    "boxes": boxes,
+                    "frontier": len(frontier),
+                    "decided": decided,
+                    "seconds": time.perf_counter() - start,
+                }
+            )
+    seconds = time.perf_counter() - start
+    if not len(frontier) and not stuck:
+        return Certificate("proved", None, -np.inf, [], boxes, 1.0, seconds)
+    left = [(b[0][:n], b[1][:n]) for b in frontier.boxes()] + stuck
+    return Certificate("unknown", None, np.nan, left, boxes, decided, seconds)
+
+
+__all__ = ["certify_jointly", "joint_function"]
