@@ -20,6 +20,7 @@ def no_control(filt, x, o=None):
     """The filter's own verdict at a state: it finds no control."""
     u_ref = np.zeros(filt.system.n_u)
     obstacles = None if o is None or not filt.obstacle_indices else np.atleast_2d(o)
+    assert obstacles is None or obstacles.shape[1] == filt.n_obstacle
     return filt(x, obstacles, u_ref).status == "infeasible"
 
 
@@ -90,6 +91,24 @@ def test_an_obstacle_row_and_a_wall_row():
     assert clear.status == "proved"
 
 
+def test_two_obstacles_at_once():
+    """One obstacle within 0.6 of the robot always leaves it a way out; two, one on each
+    side, can close it: ``obstacles=2`` searches both obstacles' states at once."""
+    system = line()
+    obstacle = ObstacleModel.constant_velocity(1)
+    gap = system.state[0] - obstacle.state[0]
+    filt = SSA(SafetyIndex(system, obstacle, 0.25 - gap**2, name="avoid"), eta=0.5)
+    x_box, o_box, far = ([-0.1], [0.1]), ([-0.6, 0.0], [0.6, 0.0]), [gap**2 - 0.01]
+    assert certify_jointly(filt, x_box, o_box, where=far).status == "proved"
+    two = certify_jointly(filt, x_box, o_box, where=far, obstacles=2)
+    assert two.status == "refuted"
+    x, o = two.counterexample
+    p = o.reshape(2, 2)[:, 0]
+    assert o.shape == (4,) and min(p) < x[0] < max(p)  # one on each side
+    assert np.all(np.abs(x[0] - p) >= 0.1)  # each obstacle meets the side condition
+    assert no_control(filt, x, o.reshape(2, 2))
+
+
 def test_a_control_set_that_couples_the_controls():
     """u1 + u2 <= s: certify reads U(x) only as a box per control, the joint claim reads
     any input constraint; two rows each asking for one control >= 0.4 fit when s = 1 and
@@ -154,6 +173,8 @@ def test_bad_input_is_named():
         certify_jointly(SSA(wall, 0.5), ([0.0], [np.inf]))
     with pytest.raises(ValueError, match="max_boxes must be an integer"):
         certify_jointly(SSA(wall, 0.5), ([0.0], [1.0]), max_boxes=-1)
+    with pytest.raises(ValueError, match="obstacles must be an integer >= 1"):
+        certify_jointly(SSA(wall, 0.5), ([0.0], [1.0]), obstacles=0)
     with pytest.raises(TypeError, match="needs a safety filter"):
         certify_jointly(wall, ([0.0], [1.0]))
     obstacle = ObstacleModel.constant_velocity(1)

@@ -9,9 +9,10 @@ conditions ``where`` >= 0)::
     wherever the filter constrains a row at (x, o):
         exists u in U(x):  L_f phi_i + L_g phi_i u <= -c_i phi_i  for every row i it constrains
 
-with the rows of its state indices and of each per-obstacle index for the one obstacle o
-(several obstacles at once are not covered), c_i each index's decay rate, and "constrains"
-read from the filter: phi_i >= 0 for SSA and its variants, every row for a CBF.
+with the rows of its state indices and of each per-obstacle index for each of the
+``obstacles`` obstacles o (one by default; their states stacked, each in the same box),
+c_i each index's decay rate, and "constrains" read from the filter: phi_i >= 0 for SSA and
+its variants, every row for a CBF.
 
 No closed form gives the best control for several rows, so every box carries a witness,
 one control u*: the phase-one LP's (:func:`safefilter.qp.min_violation`: the control of U
@@ -49,7 +50,7 @@ from safefilter.errors import (
 )
 from safefilter.qp import min_violation
 
-from .bounds import _kink_form, centred_form_applies, obstacle_state, splittable
+from .bounds import _kink_form, centred_form_applies, splittable
 from .certify import Certificate, check_where, read_region
 from .frontier import Frontier
 from .interval import IntervalFunction
@@ -60,30 +61,50 @@ Array = NDArray[np.float64]
 Evaluator = IntervalFunction | CompiledIntervalFunction
 
 
-def joint_function(filt: SafetyFilter, where: Sequence[ca.SX] = ()) -> ca.Function:
-    """(x, o, u) -> [phi_1..k, r_1..k, hard..., where...] over the filter's rows for one
-    obstacle: ``r_i = L_f phi_i + L_g phi_i u + c_i phi_i`` (a row is met where r_i <= 0)
-    and ``hard`` the input constraints as ``A(x) u - upper(x)`` and ``lower(x) - A(x) u``
-    (u is in U(x) where all are <= 0 and u is in the control box)."""
+def joint_function(
+    filt: SafetyFilter, where: Sequence[ca.SX] = (), obstacles: int = 1
+) -> ca.Function:
+    """(x, o, u) -> [phi_1..k, r_1..k, hard..., where...] over the filter's rows with
+    ``obstacles`` obstacles, whose states o stacks (in the order of :attr:`~safefilter.
+    SafetyFilter.rows`): ``r_i = L_f phi_i + L_g phi_i u + c_i phi_i`` (a row is met where
+    r_i <= 0) and ``hard`` the input constraints as ``A(x) u - upper(x)`` and ``lower(x) -
+    A(x) u`` (u is in U(x) where all are <= 0 and u is in the control box). A side
+    condition in the obstacle's state holds for each obstacle."""
     sys = filt.system
     x, u = sys.state, ca.SX.sym("u", sys.n_u)
-    o = obstacle_state(filt.obstacle_indices[0]) if filt.obstacle_indices else obstacle_state(None)
+    n_o = filt.n_obstacle
+    count = obstacles if filt.obstacle_indices else 0
+    o = ca.SX.sym("o", n_o * count)
+    each = [o[j * n_o : (j + 1) * n_o] for j in range(count)]
     decay = {id(i): c for i, c in zip(filt.indices, filt.decays, strict=True)}
     phis, rows = [], []
-    indices: list[SafetyIndex | StateIndex] = [*filt.obstacle_indices, *filt.state_indices]
-    for index in indices:
-        phi, lf, lg = index.phi, index.lf, index.lg
-        if isinstance(index, SafetyIndex):  # each per-obstacle index reads the first's o
-            phi, lf, lg = (ca.substitute(e, index.obstacle.state, o) for e in (phi, lf, lg))
+
+    def add(phi: ca.SX, lf: ca.SX, lg: ca.SX, c: float) -> None:
         for r in range(phi.numel()):
             phis.append(phi[r])
-            rows.append(lf[r] + ca.mtimes(lg[r, :], u) + decay[id(index)] * phi[r])
+            rows.append(lf[r] + ca.mtimes(lg[r, :], u) + c * phi[r])
+
+    for index in filt.obstacle_indices:  # index by index, each obstacle in turn
+        for o_j in each:
+            parts = (index.phi, index.lf, index.lg)
+            phi, lf, lg = (ca.substitute(e, index.obstacle.state, o_j) for e in parts)
+            add(phi, lf, lg, decay[id(index)])
+    for sidx in filt.state_indices:
+        add(sidx.phi, sidx.lf, sidx.lg, decay[id(sidx)])
     hard = []
     if sys.n_input_constraints:
         lower, a, upper = sys.input_constraint_fn(x)
         au = ca.mtimes(a, u)
         hard = [au - upper, lower - au]
-    outs = ca.vertcat(*phis, *rows, *hard, *[ca.SX(w) for w in where])
+    conditions = []
+    first = filt.obstacle_indices[0].obstacle.state if filt.obstacle_indices else None
+    for w in where:
+        w = ca.SX(w)
+        if first is None or not ca.depends_on(w, first):
+            conditions.append(w)
+        else:
+            conditions += [ca.substitute(w, first, o_j) for o_j in each]
+    outs = ca.vertcat(*phis, *rows, *hard, *conditions)
     return ca.Function("certify_jointly", [x, o, u], [outs])
 
 
@@ -113,11 +134,15 @@ def _evaluator(fn: ca.Function, compiled: bool | None) -> Evaluator:
 class _Claim:
     """The claim over boxes of (x, o) for one filter: bounds, witnesses, confirmations."""
 
-    def __init__(self, filt: SafetyFilter, where: list[ca.SX], compiled: bool | None) -> None:
-        self.filt, self.n_where = filt, len(where)
-        self.fn = joint_function(filt, where)
+    def __init__(
+        self, filt: SafetyFilter, where: list[ca.SX], obstacles: int, compiled: bool | None
+    ) -> None:
+        self.filt = filt
+        self.count = obstacles if filt.obstacle_indices else 0
+        self.fn = joint_function(filt, where, obstacles)
         self.ifn = _evaluator(self.fn, compiled)
-        self.k = filt.rows.size(1 if filt.obstacle_indices else 0)
+        self.k = filt.rows.size(self.count)
+        self.n_where = self.ifn.n_out - 2 * self.k - 2 * filt.system.n_input_constraints
         grad = joint_gradient(self.fn, self.k)
         self.gfn = None if grad is None else _evaluator(grad, compiled)
         self.n_x, self.n_u = filt.system.n_x, filt.system.n_u
@@ -125,7 +150,8 @@ class _Claim:
         self.u_min, self.u_max = filt.system.u_min, filt.system.u_max
 
     def obstacles(self, o: Array) -> Array | None:
-        return o[None, :] if self.filt.obstacle_indices else None
+        """The obstacle rows the filter takes, from their stacked states."""
+        return o.reshape(self.count, -1) if self.filt.obstacle_indices else None
 
     def decided(
         self, lo: Array, hi: Array, u: Array
@@ -258,6 +284,7 @@ def certify_jointly(
     o_box: tuple[ArrayLike, ArrayLike] | None = None,
     *,
     where: Sequence[ca.SX] = (),
+    obstacles: int = 1,
     max_boxes: int = 200_000,
     batch: int = 512,
     compiled: bool | None = None,
@@ -269,10 +296,13 @@ def certify_jointly(
     Args:
         filt: an :class:`~safefilter.SSA`, :class:`~safefilter.AdaptedSSA`,
             :class:`~safefilter.CBF` or :class:`~safefilter.LinearCBF`.
-        x_box, o_box: (lo, hi) of the robot state and of the one obstacle (None when the
+        x_box, o_box: (lo, hi) of the robot state and of each obstacle (None when the
             filter has no per-obstacle index).
         where: expressions in the robot state (and the first per-obstacle index's obstacle
-            state); only states where all are >= 0 count.
+            state, then for each obstacle); only states where all are >= 0 count.
+        obstacles: how many obstacles at once, each anywhere in ``o_box`` (the claim is
+            over ``x_box`` x ``o_box`` ^ obstacles: one more obstacle adds its state's
+            dimensions to the search).
         max_boxes: budget of evaluated boxes; then the result is ``"unknown"``.
         batch: boxes bounded per vectorised step (each undecided one solves one or two
             small LPs).
@@ -305,6 +335,7 @@ def certify_jointly(
         ("max_boxes", max_boxes, 0),
         ("batch", batch, 1),
         ("max_open", max_open, 1),
+        ("obstacles", obstacles, 1),
     ):
         if isinstance(value, bool) or not isinstance(value, int) or value < least:
             raise ValueError(f"{name} must be an integer >= {least}; got {value!r}.")
@@ -312,9 +343,12 @@ def certify_jointly(
         raise TypeError(f"progress must be a function of a dict of counts; got {progress!r}.")
     if compiled not in (True, False, None):
         raise ValueError(f"compiled must be True, False or None; got {compiled!r}.")
-    claim = _Claim(filt, conditions, compiled)
+    claim = _Claim(filt, conditions, obstacles, compiled)
     empty = (np.zeros(0), np.zeros(0))
-    lo, hi = read_region(x_box, empty if o_box is None else o_box, claim.n_x, claim.n_o)
+    lo, hi = read_region(x_box, empty if o_box is None else o_box, claim.n_x, filt.n_obstacle)
+    n_x, count = claim.n_x, claim.count  # each obstacle anywhere in o_box
+    lo = np.concatenate([lo[:n_x], np.tile(lo[n_x:], count)])
+    hi = np.concatenate([hi[:n_x], np.tile(hi[n_x:], count)])
     return _search(claim, lo, hi, max_boxes, batch, progress, max_open, start)
 
 
