@@ -51,7 +51,13 @@ from safefilter.errors import (
 from safefilter.qp import min_violation
 
 from .bounds import _kink_form, centred_form_applies, splittable
-from .certify import Certificate, check_where, read_region
+from .certify import (
+    Certificate,
+    UnsupportedControlSet,
+    _box_control_set,
+    check_where,
+    read_region,
+)
 from .frontier import Frontier
 from .interval import IntervalFunction
 from .interval_c import CompiledIntervalFunction
@@ -64,12 +70,14 @@ Evaluator = IntervalFunction | CompiledIntervalFunction
 def joint_function(
     filt: SafetyFilter, where: Sequence[ca.SX] = (), obstacles: int = 1
 ) -> ca.Function:
-    """(x, o, u) -> [phi_1..k, r_1..k, hard..., where...] over the filter's rows with
+    """(x, o, u) -> [phi_1..k, r_1..k, hard..., where..., ulo, uhi] over the filter's rows with
     ``obstacles`` obstacles, whose states o stacks (in the order of :attr:`~safefilter.
     SafetyFilter.rows`): ``r_i = L_f phi_i + L_g phi_i u + c_i phi_i`` (a row is met where
     r_i <= 0) and ``hard`` the input constraints as ``A(x) u - upper(x)`` and ``lower(x) -
     A(x) u`` (u is in U(x) where all are <= 0 and u is in the control box). A side
-    condition in the obstacle's state holds for each obstacle."""
+    condition in the obstacle's state holds for each obstacle. ``ulo, uhi``: U(x) as a
+    box per control where it is one (:func:`~verify.certify.certify` reads it so), else
+    the control box: the corners a witness is first looked for among."""
     sys = filt.system
     x, u = sys.state, ca.SX.sym("u", sys.n_u)
     n_o = filt.n_obstacle
@@ -104,7 +112,11 @@ def joint_function(
             conditions.append(w)
         else:
             conditions += [ca.substitute(w, first, o_j) for o_j in each]
-    outs = ca.vertcat(*phis, *rows, *hard, *conditions)
+    try:  # U(x) as a box per control, as certify reads it, where it is one
+        ulo, uhi, _ = _box_control_set(filt.indices[0])
+    except UnsupportedControlSet:  # coupled controls: the control box (the LP does the rest)
+        ulo, uhi = ca.SX(ca.DM(sys.u_min)), ca.SX(ca.DM(sys.u_max))
+    outs = ca.vertcat(*phis, *rows, *hard, *conditions, ulo, uhi)
     return ca.Function("certify_jointly", [x, o, u], [outs])
 
 
@@ -142,10 +154,21 @@ class _Claim:
         self.fn = joint_function(filt, where, obstacles)
         self.ifn = _evaluator(self.fn, compiled)
         self.k = filt.rows.size(self.count)
-        self.n_where = self.ifn.n_out - 2 * self.k - 2 * filt.system.n_input_constraints
+        k = self.k
+        self.n_x, self.n_u = filt.system.n_x, filt.system.n_u
+        m = self.n_u
+        hard_end = 2 * k + 2 * filt.system.n_input_constraints
+        self.hard = slice(2 * k, hard_end)
+        self.where = slice(hard_end, self.ifn.n_out - 2 * m)
+        self.n_where = self.where.stop - self.where.start
+        self.ulo, self.uhi = slice(self.where.stop, -m), slice(self.ifn.n_out - m, None)
         grad = joint_gradient(self.fn, self.k)
         self.gfn = None if grad is None else _evaluator(grad, compiled)
-        self.n_x, self.n_u = filt.system.n_x, filt.system.n_u
+        try:  # U(x) a box per control: the corners hold the best control of one row
+            _box_control_set(filt.indices[0])
+            self.box_form = True
+        except UnsupportedControlSet:
+            self.box_form = False
         self.n_o = self.ifn.n_in - self.n_x - self.n_u
         self.u_min, self.u_max = filt.system.u_min, filt.system.u_max
 
@@ -155,16 +178,18 @@ class _Claim:
 
     def decided(
         self, lo: Array, hi: Array, u: Array
-    ) -> tuple[NDArray[np.bool_], Array, Array | None]:
+    ) -> tuple[NDArray[np.bool_], Array, Array | None, Array]:
         """Which boxes are proved with witness ``u`` (one per box), each box's upper bounds
-        of phi (which rows may be constrained) and, where the centred form applies, each
-        side's share of the bounds of the rows left open (where to split)."""
+        of phi (which rows may be constrained), where the centred form applies each side's
+        share of the bounds of the rows left open (where to split), and the box of
+        controls in U(x) at every state of the box (lo, hi stacked; lo > hi if none)."""
         zlo, zhi = np.hstack([lo, u]), np.hstack([hi, u])
         olo, ohi = self.ifn(zlo, zhi)
+        controls = np.hstack([ohi[:, self.ulo], olo[:, self.uhi]])
         has_u = np.all(np.isfinite(u), axis=1)
         done, phi_hi = self._judge(ohi, has_u)
         if self.gfn is None or done.all():
-            return done, phi_hi, None
+            return done, phi_hi, None, controls
         n, k = lo.shape[1], self.k
         b = np.flatnonzero(~done)
         glo, ghi = self.gfn(zlo[b], zhi[b])
@@ -195,13 +220,13 @@ class _Claim:
                     share += np.where(straddles[:, None], spread[j], 0.0)
         smear = np.full(lo.shape, np.nan)
         smear[b] = share
-        return done, phi_hi, smear
+        return done, phi_hi, smear, controls
 
     def _judge(self, ohi: Array, has_u: NDArray[np.bool_]) -> tuple[NDArray[np.bool_], Array]:
         """From the upper bounds over each box: proved, and phi's upper bounds."""
-        k, w = self.k, self.n_where
+        k = self.k
         phi_hi, r_hi = ohi[:, :k], ohi[:, k : 2 * k]
-        hard_hi, where_hi = ohi[:, 2 * k : ohi.shape[1] - w], ohi[:, ohi.shape[1] - w :]
+        hard_hi, where_hi = ohi[:, self.hard], ohi[:, self.where]
         outside = np.any(where_hi < 0, axis=1)
         if self.filt.constrain_all:
             free = np.zeros(len(ohi), bool)
@@ -212,42 +237,55 @@ class _Claim:
         met &= np.all(hard_hi <= 0, axis=1) & has_u
         return outside | free | met, phi_hi.copy()
 
+    def maybe(self, phi_hi: Array) -> NDArray[np.bool_]:
+        """Which rows may be constrained somewhere in each box."""
+        return np.ones(phi_hi.shape, bool) if self.filt.constrain_all else ~(phi_hi < 0)
+
     def inside(self, centre: Array) -> NDArray[np.bool_]:
         """Whether each centre meets the side conditions."""
         if not self.n_where:
             return np.ones(len(centre), bool)
         pts = np.hstack([centre, np.zeros((len(centre), self.n_u))])  # where has no u
-        return np.all(self.ifn.point(pts)[:, self.ifn.n_out - self.n_where :] >= 0, axis=1)
+        return np.all(self.ifn.point(pts)[:, self.where] >= 0, axis=1)
 
-    def corners(self, centre: Array, phi_hi: Array) -> tuple[Array, NDArray[np.bool_]]:
-        """The best corner of the control box at each centre (the one whose largest row,
-        over the rows that may be constrained in the box, is least), all centres at once,
-        and whether it meets those rows and U(x) there (NaN where the box is not finite
-        or has more than 2^6 corners)."""
+    def corners(
+        self, centre: Array, phi_hi: Array, controls: Array
+    ) -> tuple[Array, NDArray[np.bool_]]:
+        """The best corner of each box's ``controls`` (see :meth:`decided`: in U(x) at
+        every state of the box where U(x) is a box per control) at its centre, the one
+        whose largest row over the rows that may be constrained in the box is least, all
+        boxes at once; and whether it meets those rows and U(x) there (NaN where the box
+        of controls is empty or not finite, or has more than 2^6 corners)."""
         m, b = self.n_u, len(centre)
-        if m > 6 or not (np.all(np.isfinite(self.u_min)) and np.all(np.isfinite(self.u_max))):
+        if m > 6 or not b:
             return np.full((b, m), np.nan), np.zeros(b, bool)
-        grid = np.array(np.meshgrid(*zip(self.u_min, self.u_max, strict=True), indexing="ij"))
-        corner = grid.reshape(m, -1).T  # (2^m, m)
-        q = len(corner)
-        out = self.ifn.point(np.hstack([np.repeat(centre, q, 0), np.tile(corner, (b, 1))]))
-        k, w = self.k, self.n_where
+        low, high = _inward(controls, m)
+        bits = (np.arange(2**m)[:, None] >> np.arange(m)[None, :]) & 1  # (q, m)
+        q = len(bits)
+        corner = np.where(bits[None] == 1, high[:, None, :], low[:, None, :])  # (b, q, m)
+        out = self.ifn.point(np.hstack([np.repeat(centre, q, 0), corner.reshape(b * q, m)]))
+        k = self.k
         r = out[:, k : 2 * k].reshape(b, q, k)
-        hard = out[:, 2 * k : out.shape[1] - w].reshape(b, q, out.shape[1] - w - 2 * k)
-        maybe = np.ones_like(phi_hi, bool) if self.filt.constrain_all else ~(phi_hi < 0)
+        hard = out[:, self.hard].reshape(b, q, -1) if self.hard.stop > self.hard.start else None
+        maybe = self.maybe(phi_hi)
         with np.errstate(invalid="ignore"):
             score = np.max(np.where(maybe[:, None, :], r, -np.inf), axis=2)
-            score = np.where(np.all(hard <= 0, axis=2), score, np.inf)
-        score = np.where(np.isnan(score), np.inf, score)
+            if hard is not None:
+                score = np.where(np.all(hard <= 0, axis=2), score, np.inf)
+        usable = np.all(np.isfinite(controls), axis=1) & np.all(low <= high, axis=1)
+        score = np.where(np.isnan(score) | ~usable[:, None], np.inf, score)
         best = np.argmin(score, axis=1)
-        return corner[best], score[np.arange(b), best] <= 0
+        pick = corner[np.arange(b), best]
+        return np.where(usable[:, None], pick, np.nan), score[np.arange(b), best] <= 0
 
-    def witness(self, centre: Array, phi_hi: Array) -> tuple[Array, bool]:
+    def witness(self, centre: Array, phi_hi: Array, controls: Array) -> tuple[Array, bool]:
         """The LP's control at the centre over the rows that may be constrained in the box
         (NaN where there is none, or U is empty there), and whether it meets them all
-        there (then the rows the filter constrains at the centre have a control too)."""
+        there (then the rows the filter constrains at the centre have a control too).
+        The LP's controls are those of ``controls`` (in U(x) all over the box) where that
+        holds any, else U at the centre."""
         x, o = centre[: self.n_x], centre[self.n_x :]
-        rows = np.ones(self.k, bool) if self.filt.constrain_all else ~(phi_hi < 0)
+        rows = self.maybe(phi_hi[None])[0]
         if not rows.any():
             return np.full(self.n_u, np.nan), False
         try:
@@ -257,7 +295,11 @@ class _Claim:
         # the LP's answer is a vertex, on the input constraints as often as not, and one
         # rounding past them fails the interval check: solve with them pulled in a little
         inward = dataclasses.replace(c, input_b=c.input_b - 1e-9 * (1.0 + np.abs(c.input_b)))
-        for lp in (inward, c):
+        low, high = _inward(controls[None], self.n_u)
+        tries = [inward, c]
+        if np.all(np.isfinite(controls)) and np.all(low <= high):
+            tries.insert(0, dataclasses.replace(inward, u_min=low[0], u_max=high[0]))
+        for lp in tries:
             try:
                 t_star, u = min_violation(lp)
             except ValueError:  # U(x) empty here (or the LP not certified)
@@ -352,6 +394,16 @@ def certify_jointly(
     return _search(claim, lo, hi, max_boxes, batch, progress, max_open, start)
 
 
+def _inward(controls: Array, m: int) -> tuple[Array, Array]:
+    """The boxes of controls (lo, hi stacked per row) pulled in by 1e-9 of their width on
+    each side: a witness on a bound that varies over a box fails the interval check by a
+    rounding."""
+    low, high = controls[:, :m], controls[:, m:]
+    with np.errstate(invalid="ignore", over="ignore"):
+        pull = np.where(high > low, 1e-9 * (high - low), 0.0)
+    return low + pull, high - pull
+
+
 def _witnesses(
     claim: _Claim, blo: Array, bhi: Array, u: Array
 ) -> tuple[NDArray[np.bool_], Array, NDArray[np.bool_], Array, Array, NDArray[np.bool_]]:
@@ -360,7 +412,7 @@ def _witnesses(
     too). Returns which boxes are proved, the witness each keeps, whether it meets the
     rows at the centre, the split shares, the centres and which meet ``where``."""
     m = claim.n_u
-    done, phi_hi, _ = claim.decided(blo, bhi, u)
+    done, phi_hi, _, controls = claim.decided(blo, bhi, u)
     smear = np.full(blo.shape, np.nan)
     centre = 0.5 * (blo + bhi)
     inside = np.zeros(len(blo), bool)
@@ -369,15 +421,17 @@ def _witnesses(
 
     def attempt(which: NDArray[np.intp], cand: Array, ok: NDArray[np.bool_]) -> None:
         if len(which):
-            done[which], _, sm = claim.decided(blo[which], bhi[which], cand)
+            done[which], _, sm, _ = claim.decided(blo[which], bhi[which], cand)
             u[which], met[which] = cand, met[which] | ok
             if sm is not None:
                 smear[which] = sm
 
     todo = np.flatnonzero(~done)
-    attempt(todo, *claim.corners(centre[todo], phi_hi[todo]))
-    todo = np.flatnonzero(~done)
-    lp = [claim.witness(centre[i], phi_hi[i]) for i in todo]
+    attempt(todo, *claim.corners(centre[todo], phi_hi[todo], controls[todo]))
+    # the LP, where a corner may not be the best: several rows, or U(x) not a box
+    several = np.sum(claim.maybe(phi_hi), axis=1) > 1
+    todo = np.flatnonzero(~done & (several | (not claim.box_form)))
+    lp = [claim.witness(centre[i], phi_hi[i], controls[i]) for i in todo]
     cand = np.array([w for w, _ in lp]).reshape(-1, m)
     attempt(todo, cand, np.array([t for _, t in lp], bool))
     return done, u, met, smear, centre, inside
