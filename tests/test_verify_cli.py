@@ -29,6 +29,8 @@ def test_exit_codes(capsys):
         (["--eta", "0"], "--eta must be positive"),
         (["--max-boxes", "0"], "--max-boxes must be positive"),
         (["--eta", "abc"], "invalid float value"),
+        (["--obstacles", "0"], "--obstacles must be a positive integer"),
+        (["--obstacles", "2", "--v-max", "0"], "--obstacles above 1 needs each obstacle"),
     ],
 )
 def test_bad_values_are_usage_errors(args, message, capsys):
@@ -147,3 +149,21 @@ def test_everywhere_is_a_claim_of_its_own(capsys):
     capsys.readouterr()
     assert main(["falsify", "--everywhere"]) == REFUTED  # the paper's k = 1, as a CBF
     assert "every state (a CBF's claim)" in capsys.readouterr().out
+
+
+def test_two_obstacles_at_once_can_leave_no_control(capsys):
+    """The paper's index (k = 4) is proved with one obstacle in range at a time; two closing
+    from opposite sides can leave the one-step robot no control that meets both rows."""
+    assert main(["certify", "--k", "4", "--obstacles", "2", "--json"]) == REFUTED
+    out = json.loads(capsys.readouterr().out)
+    assert out["claim"]["obstacles"] == 2 and out["claim"]["symmetry"] is False
+    robot, obstacles = np.array(out["counterexample"]["robot"]), out["counterexample"]["obstacle"]
+    assert len(obstacles) == 2 and out["counterexample"]["margin"] > 0
+    from safefilter import SSA
+
+    _, _, index, *_ = verify.__main__.build_claim(
+        verify.__main__._parser().parse_args(["certify", "--k", "4"])
+    )
+    assert SSA(index, 0.5)(robot, np.array(obstacles), np.zeros(2)).status == "infeasible"
+    for o in obstacles:  # each obstacle in range, on its own side of the robot
+        assert 0.03 <= np.hypot(o[0] - robot[0], o[1] - robot[1]) <= 0.18

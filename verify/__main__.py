@@ -47,6 +47,7 @@ from safefilter import (
 
 from .certify import Certificate, certify
 from .falsify import falsify
+from .joint import certify_jointly
 from .resume import ResumeError
 
 
@@ -104,6 +105,11 @@ def _parser() -> argparse.ArgumentParser:
         "--resume", type=Path, metavar="FILE",
         help="continue from the undecided boxes of a previous --json result",
     )  # fmt: skip
+    c.add_argument(
+        "--obstacles", type=int, default=1, metavar="K",
+        help="K obstacles in range at once, each anywhere in it: one control must meet "
+        "every row (verify.certify_jointly; the whole region, not an eighth) (1)",
+    )  # fmt: skip
     y = sub.add_parser(
         "synthesize", parents=[shared],
         help="search the distance index's k and d_min margin for one certify proves",
@@ -159,6 +165,16 @@ def _check(args: argparse.Namespace) -> str | None:
             return f"--{name.replace('_', '-')} must be >= 0; got {values[name]}."
     if getattr(args, "max_boxes", 1) < 1:
         return f"--max-boxes must be positive; got {args.max_boxes}."
+    obstacles = getattr(args, "obstacles", 1)
+    if obstacles < 1:
+        return f"--obstacles must be a positive integer; got {obstacles}."
+    if obstacles > 1 and args.v_max == 0:
+        return (
+            "--obstacles above 1 needs each obstacle's own velocity: --v-max 0 searches "
+            "relative velocities, which hold for one obstacle only; give --v-max > 0."
+        )
+    if obstacles > 1 and args.resume is not None:
+        return "--resume continues a one-obstacle claim; drop it or --obstacles."
     if args.d_low >= args.d_high:
         return (
             f"the distance range is empty: --d-low {args.d_low} must be below --d-high "
@@ -230,6 +246,8 @@ def _main(argv: list[str] | None = None) -> int:
     problem = _check(args)
     if problem is not None:
         parser.error(problem)
+    if getattr(args, "obstacles", 1) > 1:
+        args.symmetry = False  # the reflection moves one obstacle into the eighth, not all
     system, obstacle, index, x_box, o_box, where = build_claim(args)
     v_max = args.v_max if args.v_max > 0 else None
     vr, vo = args.robot_speed, args.obstacle_speed
@@ -238,7 +256,8 @@ def _main(argv: list[str] | None = None) -> int:
         f"|u| <= {args.u_max}, "
         f"velocity bound {v_max}, |v_robot| <= {vr}, |v_obstacle| <= {vo}, "
         f"{args.d_low} <= d <= {args.d_high}"
-        + (", every state (a CBF's claim)" if getattr(args, "everywhere", False) else ""),
+        + (", every state (a CBF's claim)" if getattr(args, "everywhere", False) else "")
+        + (f", {args.obstacles} obstacles at once" if getattr(args, "obstacles", 1) > 1 else ""),
         file=sys.stderr if getattr(args, "json", False) else sys.stdout,
     )
     if args.command == "synthesize":
@@ -285,11 +304,18 @@ def _main(argv: list[str] | None = None) -> int:
             parser.error(f"--resume {args.resume}: not a --json result of certify ({exc}).")
     start = time.perf_counter()
     try:
-        cert = certify(
-            index, x_box, o_box, args.eta, where=where, everywhere=args.everywhere,
-            max_boxes=args.max_boxes, progress=None if args.json else progress,
-            resume_from=saved_cert,
-        )  # fmt: skip
+        if args.obstacles > 1:
+            filt = (CBF if args.everywhere else SSA)(index, args.eta)
+            cert = certify_jointly(
+                filt, x_box, o_box, where=where, obstacles=args.obstacles,
+                max_boxes=args.max_boxes, progress=None if args.json else progress,
+            )  # fmt: skip
+        else:
+            cert = certify(
+                index, x_box, o_box, args.eta, where=where, everywhere=args.everywhere,
+                max_boxes=args.max_boxes, progress=None if args.json else progress,
+                resume_from=saved_cert,
+            )  # fmt: skip
     except ResumeError as exc:
         parser.error(f"--resume {args.resume}: {exc}")
     except UndefinedIndexError as exc:
@@ -297,7 +323,12 @@ def _main(argv: list[str] | None = None) -> int:
     code = {"proved": PROVED, "refuted": REFUTED}.get(cert.status, UNKNOWN)
     example = None
     if cert.counterexample is not None:
-        example = _user_coordinates(*cert.counterexample, relative=v_max is None, vr=vr, vo=vo)
+        x, o = cert.counterexample
+        if args.obstacles > 1:  # absolute coordinates (checked): each obstacle's own state
+            each = o.reshape(args.obstacles, -1).tolist()
+            example = {"robot": x.tolist(), "obstacle": each, "relative_velocity": None}
+        else:
+            example = _user_coordinates(x, o, relative=v_max is None, vr=vr, vo=vo)
         example["margin"] = float(cert.violation)
     if args.json:
         claim = {k: v for k, v in vars(args).items() if k not in ("command", "json", "resume")}
@@ -319,10 +350,16 @@ def _main(argv: list[str] | None = None) -> int:
         return code
     print(f"{cert.status} after {cert.boxes:,} boxes in {time.perf_counter() - start:.1f} s")
     if example is not None:
-        print(
-            f"counterexample: robot {example['robot']}, obstacle {example['obstacle']}; with "
-            f"the best control phi_dot + eta phi = {example['margin']:.4g} > 0"
-        )
+        if args.obstacles > 1:
+            print(
+                f"counterexample: robot {example['robot']}, obstacles {example['obstacle']}; "
+                f"no control meets every row: the filter's LP slack is {example['margin']:.4g}"
+            )
+        else:
+            print(
+                f"counterexample: robot {example['robot']}, obstacle {example['obstacle']}; "
+                f"with the best control phi_dot + eta phi = {example['margin']:.4g} > 0"
+            )
         if v_max is None:
             print(
                 f"  (searched in relative coordinates: robot velocity minus obstacle velocity "

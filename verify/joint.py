@@ -164,6 +164,7 @@ class _Claim:
         self.ulo, self.uhi = slice(self.where.stop, -m), slice(self.ifn.n_out - m, None)
         grad = joint_gradient(self.fn, self.k)
         self.gfn = None if grad is None else _evaluator(grad, compiled)
+        self.lp_only = False
         try:  # U(x) a box per control: the corners hold the best control of one row
             _box_control_set(filt.indices[0])
             self.box_form = True
@@ -332,6 +333,7 @@ def certify_jointly(
     compiled: bool | None = None,
     progress: Callable[[dict[str, float]], None] | None = None,
     max_open: int = 2_000_000,
+    witnesses: str = "auto",
 ) -> Certificate:
     """Decide the claim in the module docstring over ``x_box`` x ``o_box``.
 
@@ -349,6 +351,9 @@ def certify_jointly(
         batch: boxes bounded per vectorised step (each undecided one solves one or two
             small LPs).
         compiled, progress, max_open: as for :func:`~verify.certify.certify`.
+        witnesses: ``"auto"`` (the parent's, then the best corner, then the LP's where a
+            corner may not be best) or ``"lp"`` (the LP's at every box the parent's does
+            not decide: the simple way, kept to measure against).
 
     Returns a :class:`~verify.certify.Certificate` whose ``violation`` is, at a
     counterexample, the filter's slack there (``inf`` where U(x) is empty) and which
@@ -385,7 +390,10 @@ def certify_jointly(
         raise TypeError(f"progress must be a function of a dict of counts; got {progress!r}.")
     if compiled not in (True, False, None):
         raise ValueError(f"compiled must be True, False or None; got {compiled!r}.")
+    if witnesses not in ("auto", "lp"):
+        raise ValueError(f"witnesses must be 'auto' or 'lp'; got {witnesses!r}.")
     claim = _Claim(filt, conditions, obstacles, compiled)
+    claim.lp_only = witnesses == "lp"
     empty = (np.zeros(0), np.zeros(0))
     lo, hi = read_region(x_box, empty if o_box is None else o_box, claim.n_x, filt.n_obstacle)
     n_x, count = claim.n_x, claim.count  # each obstacle anywhere in o_box
@@ -426,11 +434,11 @@ def _witnesses(
             if sm is not None:
                 smear[which] = sm
 
-    todo = np.flatnonzero(~done)
+    todo = np.flatnonzero(~done & (not claim.lp_only))
     attempt(todo, *claim.corners(centre[todo], phi_hi[todo], controls[todo]))
     # the LP, where a corner may not be the best: several rows, or U(x) not a box
     several = np.sum(claim.maybe(phi_hi), axis=1) > 1
-    todo = np.flatnonzero(~done & (several | (not claim.box_form)))
+    todo = np.flatnonzero(~done & (several | (not claim.box_form) | claim.lp_only))
     lp = [claim.witness(centre[i], phi_hi[i], controls[i]) for i in todo]
     cand = np.array([w for w, _ in lp]).reshape(-1, m)
     attempt(todo, cand, np.array([t for _, t in lp], bool))
