@@ -6,8 +6,10 @@ import pytest
 
 from examples import cruise_control
 from safefilter import CBF, SSA, ControlAffineSystem, ObstacleModel, SafetyIndex, StateIndex
+from safefilter.errors import UndefinedIndexError
 from verify import certify_filter, certify_jointly
 from verify.certify import UnsupportedControlSet
+from verify.falsify import violation
 
 
 def line(u_box=1.0, **kw):
@@ -181,3 +183,43 @@ def test_bad_input_is_named():
     avoid = SafetyIndex(system, obstacle, 0.25 - (system.state[0] - obstacle.state[0]) ** 2)
     with pytest.raises(ValueError, match="pass o_box"):
         certify_jointly(SSA([avoid, wall], 0.5), ([0.0], [1.0]))
+
+
+@pytest.mark.parametrize("kind", [SSA, CBF])
+def test_random_rows_of_every_operation_are_never_falsely_proved(kind):
+    """Two random rows built of every operation the interval bounds read (jumps, kinks,
+    transcendental functions) on a random box: a proof holds at sampled states and at the
+    box's corners by the filter's exact LP, a counterexample is a state where it finds
+    no control; both verdicts come up. In NumPy, to skip 120 compilations (the C bounds
+    are checked against NumPy's operation by operation in test_certify_operations)."""
+    from test_certify_operations import random_expression
+
+    rng = np.random.default_rng(7)
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 2)
+    verdicts = []
+    for _ in range(30):
+        drift = 0.3 * ca.tanh(ca.vertcat(*(random_expression(rng, x, 2) for _ in range(2))))
+        system = ControlAffineSystem.from_dynamics(
+            x, u, x_dot=drift + u, u_min=[-1, -1], u_max=[1, 1]
+        )
+        lo = rng.uniform(-2, 1, 2)
+        box = (lo, lo + rng.uniform(0.3, 1.5, 2))
+        rows, grid = [], rng.uniform(*box, (64, 2)).T
+        for _ in range(2):
+            phi = random_expression(rng, x, 3)
+            values = np.asarray(ca.Function("phi", [x], [phi]).map(64)(grid))
+            if np.isfinite(values).all() and ca.depends_on(phi, x):
+                rows.append(phi - float(np.median(values)))  # phi >= 0 on part of the box
+        try:
+            filt = kind(StateIndex(system, rows, name="rows"), float(rng.choice([0.1, 0.5, 2.0])))
+            cert = certify_jointly(filt, box, max_boxes=1_000, compiled=False)
+        except (ValueError, UndefinedIndexError):  # no rows, L_g phi = 0, or NaN in the box
+            continue
+        if cert.status == "proved":
+            corners = np.array(np.meshgrid(*zip(*box, strict=True))).reshape(2, -1).T
+            for z in [*corners, *rng.uniform(*box, (200, 2))]:
+                assert violation(filt, z, np.zeros(0)) <= 1e-9, (rows, box, z)
+        elif cert.status == "refuted":
+            assert violation(filt, cert.counterexample[0], np.zeros(0)) > 0, (rows, box)
+        verdicts.append(cert.status)
+    assert verdicts.count("proved") >= 3 and verdicts.count("refuted") >= 3, verdicts
