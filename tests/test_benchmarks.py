@@ -138,3 +138,17 @@ def test_libm_accuracy_is_within_the_widening(capsys):
     assert len(rows) == 20 and all(0 < a <= TRANSCENDENTAL_ULPS and 0 < b <= TRANSCENDENTAL_ULPS
                                    for _, a, b in rows)  # fmt: skip
     assert "| erf |" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+def test_joint_witness_runs(capsys):
+    import joint_witness
+
+    rows = joint_witness.main(quick=True)
+    assert [r[1] for r in rows] == ["certify", "joint, LP", "joint", "joint, LP", "joint"]
+    # both witness ways decide the cruise pair; the same budget, the same claim, for the
+    # one-row paper claim: the corners decide as much of it as the LP's witnesses
+    assert rows[3][2] == rows[4][2] == "proved"
+    share = [float(r[2].split("(")[1].split("%")[0]) for r in rows[:3]]
+    assert share[2] >= share[1] > 0
+    assert "| cruise: headway + minimum speed | joint |" in capsys.readouterr().out

@@ -15,15 +15,20 @@ c_i each index's decay rate, and "constrains" read from the filter: phi_i >= 0 f
 its variants, every row for a CBF.
 
 No closed form gives the best control for several rows, so every box carries a witness,
-one control u*: the phase-one LP's (:func:`safefilter.qp.min_violation`: the control of U
-that maximises the smallest normalised slack) at the box's centre, over the rows that may
-be constrained somewhere in the box. The box is proved when interval arithmetic
-(:mod:`verify.interval`) shows, for every state in it, that u* lies in U(x) (the control
-box and every input constraint, of any shape) and meets every row that may be
-constrained there. A box that is not is split in two on its widest side relative to the
-region; its children try their parent's witness first, then their own. Where the filter's
-own LP over the rows it constrains at a centre finds no control (slack above 1e-12, as
-:func:`~verify.certify.certify` confirms), that centre is the counterexample.
+one control u*, tried in turn: its parent's; the best corner, at the box's centre, of
+the controls in U(x) at every state of the box (U(x) read as a box per control as
+:func:`~verify.certify.certify` reads it, its bounds enclosed over the box); and, where a
+corner may not be best (several rows may be constrained, or U(x) is not such a box), the
+phase-one LP's (:func:`safefilter.qp.min_violation`: the control that maximises the
+smallest normalised slack) at the centre over the rows that may be constrained in the
+box. The box is proved when interval arithmetic (:mod:`verify.interval`, natural and
+centred form) shows, for every state in it, that u* lies in U(x) (the control box and
+every input constraint, of any shape) and meets every row that may be constrained there.
+A box that is not is split in two, on the side with the largest share of the bounds of
+the rows left open (the widest side relative to the region where that is unknown). Where
+the filter's own LP over the rows it constrains at a centre finds no control (slack above
+1e-12, as :func:`~verify.certify.certify` confirms), that centre is the counterexample.
+For one row a corner is the best control, so the claim costs about what certify's does.
 
 The witness makes the claim's "exists" a "for all" over a box, which natural interval
 bounds decide once boxes are small against the slack, so a claim that holds with no slack
