@@ -32,6 +32,7 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -321,7 +322,7 @@ def _main(argv: list[str] | None = None) -> int:
     except UndefinedIndexError as exc:
         parser.error(str(exc))
     code = {"proved": PROVED, "refuted": REFUTED}.get(cert.status, UNKNOWN)
-    example = None
+    example: dict[str, Any] | None = None
     if cert.counterexample is not None:
         x, o = cert.counterexample
         if args.obstacles > 1:  # absolute coordinates (checked): each obstacle's own state

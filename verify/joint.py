@@ -243,6 +243,19 @@ class _Claim:
         met &= np.all(hard_hi <= 0, axis=1) & has_u
         return outside | free | met, phi_hi.copy()
 
+    def worst(self, centre: Array, u: Array) -> Array:
+        """Each witness's largest row at its box's centre over the rows the filter
+        constrains there (-inf where none is, or there is no witness)."""
+        if not len(centre):
+            return np.zeros(0)
+        out = self.ifn.point(np.hstack([centre, u]))
+        k = self.k
+        phi, r = out[:, :k], out[:, k : 2 * k]
+        on = np.ones(phi.shape, bool) if self.filt.constrain_all else phi >= 0
+        with np.errstate(invalid="ignore"):
+            score = np.max(np.where(on, r, -np.inf), axis=1)
+        return np.where(np.isnan(score), -np.inf, score)
+
     def maybe(self, phi_hi: Array) -> NDArray[np.bool_]:
         """Which rows may be constrained somewhere in each box."""
         return np.ones(phi_hi.shape, bool) if self.filt.constrain_all else ~(phi_hi < 0)
@@ -471,7 +484,7 @@ def _search(
     boxes, decided = 0, 0.0
     stuck: list[tuple[Array, Array]] = []
     while len(frontier) and boxes < max_boxes:
-        blo, bhi, _ = frontier.pop(min(batch, max_boxes - boxes))
+        blo, bhi, dived = frontier.pop(min(batch, max_boxes - boxes))
         boxes += len(blo)
         blo, bhi, u = blo[:, :n], bhi[:, :n], blo[:, n:]
         done, u, met, smear, centre, inside = _witnesses(claim, blo, bhi, u)
@@ -488,6 +501,7 @@ def _search(
         can = splittable(r_lo, r_hi)
         atomic = ~can.any(axis=1)
         stuck += list(zip(r_lo[atomic], r_hi[atomic], strict=True))
+        keep = rest[~atomic]
         r_lo, r_hi, can = r_lo[~atomic], r_hi[~atomic], can[~atomic]
         witness, sm = witness[~atomic], np.where(can, sm[~atomic], 0.0)
         rows = np.arange(len(r_lo))
@@ -497,11 +511,26 @@ def _search(
         mid = 0.5 * (r_lo[rows, dim] + r_hi[rows, dim])
         left_hi, right_lo = r_hi.copy(), r_lo.copy()
         left_hi[rows, dim], right_lo[rows, dim] = mid, mid
-        size = np.prod(np.where(free, (r_hi - r_lo) / scale, 1.0), axis=1)
+        # as certify's search (verify.frontier): half of each batch is a dive, whose
+        # batch // 4 likeliest violations (the witness's worst row at the centre) keep
+        # their children in it; the rest go to the buckets, largest first
+        deep = frontier.crowded
+        dive = np.flatnonzero(dived[keep] | deep)
+        dive = dive[np.argsort(-claim.worst(centre[keep[dive]], witness[dive]), kind="stable")]
+        if not deep:
+            dive = dive[: max(1, batch // 4)]
+        lo_w, hi_w = np.hstack([r_lo, witness]), np.hstack([r_hi, witness])
+        left_w, right_w = np.hstack([left_hi, witness]), np.hstack([right_lo, witness])
+        frontier.push_dive(
+            np.concatenate([lo_w[dive], right_w[dive]]), np.concatenate([left_w[dive], hi_w[dive]])
+        )
+        best = np.ones(len(r_lo), bool)
+        best[dive] = False
+        size = 0.5 * np.prod(np.where(free, (r_hi[best] - r_lo[best]) / scale, 1.0), axis=1)
         frontier.push(
-            np.hstack([np.vstack([r_lo, right_lo]), np.vstack([witness, witness])]),
-            np.hstack([np.vstack([left_hi, r_hi]), np.vstack([witness, witness])]),
-            np.concatenate([0.5 * size, 0.5 * size]),
+            np.concatenate([lo_w[best], right_w[best]]),
+            np.concatenate([left_w[best], hi_w[best]]),
+            np.concatenate([size, size]),
         )
         if progress is not None:
             progress(
