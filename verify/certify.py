@@ -395,28 +395,9 @@ def certify(
             dive = dive[np.argsort(-rest["margin_lo"][dive], kind="stable")]
             if not deep:
                 dive = dive[: max(1, batch // 4)]
-            frontier.push_dive(
-                np.concatenate([rest_lo[dive], right_lo[dive]]),
-                np.concatenate([left_hi[dive], rest_hi[dive]]),
-            )
-            best = np.ones(len(rest_lo), bool)
-            best[dive] = False
-            size = np.prod(np.where(free, (rest_hi[best] - rest_lo[best]) / scale, 1.0), axis=1)
-            priority = 0.5 * size  # each child has half its parent's volume
-            frontier.push(
-                np.concatenate([rest_lo[best], right_lo[best]]),
-                np.concatenate([left_hi[best], rest_hi[best]]),
-                np.concatenate([priority, priority]),
-            )
-        if progress is not None:
-            progress(
-                {
-                    "boxes": boxes,
-                    "frontier": len(frontier),
-                    "decided": decided,
-                    "seconds": time.perf_counter() - start,
-                }
-            )
+            size = np.prod(np.where(free, (rest_hi - rest_lo) / scale, 1.0), axis=1)
+            frontier.push_halves(rest_lo, rest_hi, left_hi, right_lo, dive, size)
+        report(progress, boxes, len(frontier), decided, start)
     seconds = time.perf_counter() - start
     if not len(frontier) and not stuck:
         return Certificate("proved", None, -np.inf, [], boxes, 1.0, seconds, claim)
@@ -453,6 +434,19 @@ def _certify_rows(
         float(np.mean([c.proved_fraction for c in done])),
         sum(c.seconds for c in done),
     )
+
+
+def report(
+    progress: Callable[[dict[str, float]], None] | None,
+    boxes: int,
+    open_boxes: int,
+    decided: float,
+    start: float,
+) -> None:
+    """Call ``progress`` (if any) with the counts of a search after a step."""
+    if progress is not None:
+        seconds = time.perf_counter() - start
+        progress({"boxes": boxes, "frontier": open_boxes, "decided": decided, "seconds": seconds})
 
 
 def read_region(

@@ -75,6 +75,25 @@ class Frontier:
             self.diving += len(lo)
             self.size += len(lo)
 
+    def push_halves(
+        self, lo: Array, hi: Array, left_hi: Array, right_lo: Array, dive: NDArray[np.intp],
+        size: Array,
+    ) -> None:  # fmt: skip
+        """Push both halves of each box (``lo``..``left_hi`` and ``right_lo``..``hi``):
+        those of the boxes ``dive`` (indices, the first popped first) on the dive, the
+        others in the buckets, each half with half its parent's ``size`` as priority."""
+        self.push_dive(
+            np.concatenate([lo[dive], right_lo[dive]]), np.concatenate([left_hi[dive], hi[dive]])
+        )
+        rest = np.ones(len(lo), bool)
+        rest[dive] = False
+        half = 0.5 * size[rest]
+        self.push(
+            np.concatenate([lo[rest], right_lo[rest]]),
+            np.concatenate([left_hi[rest], hi[rest]]),
+            np.concatenate([half, half]),
+        )
+
     def pop(self, n: int) -> tuple[Array, Array, NDArray[np.bool_]]:
         """Up to ``n`` boxes and which of them belong to the dive: half the batch from the
         dive (all of it while the buckets hold over ``max_open``), the rest from the

@@ -62,6 +62,7 @@ from .certify import (
     _box_control_set,
     check_where,
     read_region,
+    report,
 )
 from .frontier import Frontier
 from .interval import IntervalFunction
@@ -519,28 +520,12 @@ def _search(
         dive = dive[np.argsort(-claim.worst(centre[keep[dive]], witness[dive]), kind="stable")]
         if not deep:
             dive = dive[: max(1, batch // 4)]
-        lo_w, hi_w = np.hstack([r_lo, witness]), np.hstack([r_hi, witness])
-        left_w, right_w = np.hstack([left_hi, witness]), np.hstack([right_lo, witness])
-        frontier.push_dive(
-            np.concatenate([lo_w[dive], right_w[dive]]), np.concatenate([left_w[dive], hi_w[dive]])
+        size = np.prod(np.where(free, (r_hi - r_lo) / scale, 1.0), axis=1)
+        lo_w, hi_w, left_w, right_w = (  # the children carry the witness as fixed sides
+            np.hstack([b, witness]) for b in (r_lo, r_hi, left_hi, right_lo)
         )
-        best = np.ones(len(r_lo), bool)
-        best[dive] = False
-        size = 0.5 * np.prod(np.where(free, (r_hi[best] - r_lo[best]) / scale, 1.0), axis=1)
-        frontier.push(
-            np.concatenate([lo_w[best], right_w[best]]),
-            np.concatenate([left_w[best], hi_w[best]]),
-            np.concatenate([size, size]),
-        )
-        if progress is not None:
-            progress(
-                {
-                    "boxes": boxes,
-                    "frontier": len(frontier),
-                    "decided": decided,
-                    "seconds": time.perf_counter() - start,
-                }
-            )
+        frontier.push_halves(lo_w, hi_w, left_w, right_w, dive, size)
+        report(progress, boxes, len(frontier), decided, start)
     seconds = time.perf_counter() - start
     if not len(frontier) and not stuck:
         return Certificate("proved", None, -np.inf, [], boxes, 1.0, seconds)
