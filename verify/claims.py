@@ -5,7 +5,8 @@ row at every state, with its gamma. :func:`certify_filter` reads which from the 
 (``constrain_all`` and ``decays``) and certifies each of its indices with that claim, so a
 CBF is never judged by SSA's claim. Each index is decided on its own, and a per-obstacle
 index for one obstacle at a time, as :func:`~verify.certify.certify` does: that every row
-always has a control of its own, not that several rows at once share one.
+always has a control of its own, not that several rows at once share one (that is
+:func:`~verify.joint.certify_jointly`'s claim).
 """
 
 from __future__ import annotations
