@@ -7,7 +7,7 @@ import pytest
 from examples import cruise_control
 from safefilter import CBF, SSA, ControlAffineSystem, ObstacleModel, SafetyIndex, StateIndex
 from safefilter.errors import UndefinedIndexError
-from verify import certify_filter, certify_jointly
+from verify import certify_filter, certify_jointly, falsify
 from verify.certify import UnsupportedControlSet
 from verify.falsify import violation
 
@@ -21,8 +21,9 @@ def line(u_box=1.0, **kw):
 def no_control(filt, x, o=None):
     """The filter's own verdict at a state: it finds no control."""
     u_ref = np.zeros(filt.system.n_u)
-    obstacles = None if o is None or not filt.obstacle_indices else np.atleast_2d(o)
-    assert obstacles is None or obstacles.shape[1] == filt.n_obstacle
+    obstacles = (
+        None if o is None or not filt.obstacle_indices else np.reshape(o, (-1, filt.n_obstacle))
+    )
     return filt(x, obstacles, u_ref).status == "infeasible"
 
 
@@ -109,6 +110,9 @@ def test_two_obstacles_at_once():
     assert o.shape == (4,) and min(p) < x[0] < max(p)  # one on each side
     assert np.all(np.abs(x[0] - p) >= 0.1)  # each obstacle meets the side condition
     assert no_control(filt, x, o.reshape(2, 2))
+    quick = falsify(filt, x_box, o_box, where=far, obstacles=2, seed=1)  # the sampling search
+    assert quick.found and quick.o.shape == (4,) and no_control(filt, quick.x, quick.o)
+    assert not falsify(filt, x_box, o_box, where=far, seed=1).found
 
 
 def test_a_control_set_that_couples_the_controls():

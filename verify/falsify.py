@@ -2,8 +2,9 @@
 
 Random states in the box (those meeting ``where``) are scored by the filter's own exact
 phase one, ``t* = min_{u in U(x)} max_i (L_f phi_i + L_g phi_i u + eta phi_i)`` for one
-obstacle; the worst ones are then improved by a shrinking random local search. A
-positive result is a real counterexample; a non-positive one proves nothing.
+obstacle (or ``obstacles`` at once, their states stacked in ``o``); the worst ones are
+then improved by a shrinking random local search. A positive result is a real
+counterexample; a non-positive one proves nothing.
 """
 
 from __future__ import annotations
@@ -38,9 +39,11 @@ class Falsification:
 
 
 def violation(filt: SafetyFilter, x: NDArray[np.float64], o: NDArray[np.float64]) -> float:
-    """The filter's phase-one optimum at (x, o); -inf where no constraint is active."""
+    """The filter's phase-one optimum at (x, o); -inf where no constraint is active. ``o``
+    is one obstacle's state or several stacked (the filter's obstacle rows, flattened)."""
     try:
-        c, _, active = filt.constraints(x, o[None, :])
+        rows = o.reshape(-1, filt.n_obstacle) if filt.n_obstacle else o[None, :]
+        c, _, active = filt.constraints(x, rows)
     except UndefinedIndexError:
         return -np.inf
     if not active.any():
@@ -60,15 +63,22 @@ def falsify(
     samples: int = 2000,
     refine: int = 200,
     seed: int | np.random.Generator = 0,
+    obstacles: int = 1,
 ) -> Falsification:
     """Search the box for the state of largest phase-one violation (see module docstring).
-    ``o_box`` is None for a filter of state indices only (no obstacle)."""
+    ``o_box`` is None for a filter of state indices only (no obstacle); with
+    ``obstacles`` = K each of K obstacles is anywhere in it and meets ``where``, and the
+    result's ``o`` stacks their states."""
     if not isinstance(filt, SafetyFilter):
         raise TypeError(
             f"falsify needs a safety filter (SSA(index, eta), CBF(index, gamma), ...); got "
             f"{type(filt).__name__}."
         )
-    for name, value, least in (("samples", samples, 1), ("refine", refine, 0)):
+    for name, value, least in (
+        ("samples", samples, 1),
+        ("refine", refine, 0),
+        ("obstacles", obstacles, 1),
+    ):
         if isinstance(value, bool) or not isinstance(value, int) or value < least:
             raise ValueError(f"{name} must be an integer >= {least}; got {value!r}.")
     rng = np.random.default_rng(seed)
@@ -79,8 +89,10 @@ def falsify(
                 "o_box is None, but the filter's per-obstacle index needs the obstacle's bounds."
             )
         o_box = (np.zeros(0), np.zeros(0))
-    n_x = idx.system.n_x
-    lo, hi = read_region(x_box, o_box, n_x, obstacle_state(idx).numel())
+    n_x, n_o = idx.system.n_x, obstacle_state(idx).numel()
+    lo, hi = read_region(x_box, o_box, n_x, n_o)
+    count = obstacles if idx.per_obstacle else 1
+    lo, hi = np.r_[lo[:n_x], np.tile(lo[n_x:], count)], np.r_[hi[:n_x], np.tile(hi[n_x:], count)]
     cond = ca.Function(
         "where",
         [idx.system.state, obstacle_state(idx)],
@@ -88,7 +100,8 @@ def falsify(
     )
 
     def score(z: NDArray[np.float64]) -> float:
-        if where and np.any(np.asarray(cond(z[:n_x], z[n_x:])) < 0):
+        each = z[n_x:].reshape(count, n_o)
+        if where and any(np.any(np.asarray(cond(z[:n_x], o)) < 0) for o in each):
             return -np.inf
         return violation(filt, z[:n_x], z[n_x:])
 
