@@ -181,6 +181,8 @@ def test_bad_input_is_named():
         certify_jointly(SSA(wall, 0.5), ([0.0], [1.0]), max_boxes=-1)
     with pytest.raises(ValueError, match="obstacles must be an integer >= 1"):
         certify_jointly(SSA(wall, 0.5), ([0.0], [1.0]), obstacles=0)
+    with pytest.raises(ValueError, match="rows must be a mask of 1 booleans"):
+        SSA(wall, 0.5).constraints([0.5], None, rows=[1])
     with pytest.raises(TypeError, match="needs a safety filter"):
         certify_jointly(wall, ([0.0], [1.0]))
     obstacle = ObstacleModel.constant_velocity(1)

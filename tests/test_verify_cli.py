@@ -31,6 +31,7 @@ def test_exit_codes(capsys):
         (["--eta", "abc"], "invalid float value"),
         (["--obstacles", "0"], "--obstacles must be a positive integer"),
         (["--obstacles", "2", "--v-max", "0"], "--obstacles above 1 needs each obstacle"),
+        (["--obstacles", "2", "--boundary", "1e-3"], "--boundary is a one-obstacle claim"),
     ],
 )
 def test_bad_values_are_usage_errors(args, message, capsys):

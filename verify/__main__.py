@@ -176,6 +176,11 @@ def _check(args: argparse.Namespace) -> str | None:
         )
     if obstacles > 1 and args.resume is not None:
         return "--resume continues a one-obstacle claim; drop it or --obstacles."
+    if obstacles > 1 and args.boundary is not None:
+        return (
+            "--boundary is a one-obstacle claim (the band of one row); with --obstacles the "
+            "claim is over every state where some row is constrained: drop --boundary."
+        )
     if args.d_low >= args.d_high:
         return (
             f"the distance range is empty: --d-low {args.d_low} must be below --d-high "
