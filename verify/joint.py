@@ -38,6 +38,7 @@ somewhere (the rows' controls meet in one point) is left ``unknown`` near there.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -69,6 +70,7 @@ from .interval import IntervalFunction
 from .interval_c import CompiledIntervalFunction
 from .interval_ops import _down, _mul, _up
 
+log = logging.getLogger("verify.joint")
 Array = NDArray[np.float64]
 Evaluator = IntervalFunction | CompiledIntervalFunction
 
@@ -143,9 +145,10 @@ def _evaluator(fn: ca.Function, compiled: bool | None) -> Evaluator:
         return IntervalFunction(fn)
     try:
         return CompiledIntervalFunction(fn)
-    except (CodegenError, CompilerNotFoundError):
+    except (CodegenError, CompilerNotFoundError) as exc:
         if compiled:
             raise
+        log.info("certify_jointly evaluates boxes in NumPy (%s)", exc)
         return IntervalFunction(fn)
 
 
