@@ -57,6 +57,8 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
         assert "CBF claim on the safe set: proved" in text and "whole box: refuted" in text
         assert "each row alone: proved" in text and "together: refuted" in text
         assert "leader at 11 m/s or more: proved" in text
+        assert "leader at 5 m/s: infeasible from t =" in text
+        assert "leader at 12 m/s: never infeasible" in text
     else:
         assert images == 1, f"the closed loop; drew {images}"
         assert "refuted" in text or "proved" in text
