@@ -7,7 +7,7 @@ import pytest
 from examples import cruise_control
 from safefilter import CBF, SSA, ControlAffineSystem, ObstacleModel, SafetyIndex, StateIndex
 from safefilter.errors import UndefinedIndexError
-from verify import certify_filter, certify_jointly, falsify
+from verify import certify, certify_filter, certify_jointly, falsify
 from verify.certify import UnsupportedControlSet
 from verify.falsify import violation
 
@@ -229,3 +229,27 @@ def test_random_rows_of_every_operation_are_never_falsely_proved(kind):
             assert violation(filt, cert.counterexample[0], np.zeros(0)) > 0, (rows, box)
         verdicts.append(cert.status)
     assert verdicts.count("proved") >= 3 and verdicts.count("refuted") >= 3, verdicts
+
+
+def test_an_unknown_result_resumes_and_a_forged_one_is_refused():
+    import dataclasses
+
+    from verify.resume import ResumeError
+
+    car = cruise_control.system()
+    headway = cruise_control.headway(car)
+    slow = StateIndex(car, [10.0 - car.state[0]], name="min_speed")
+    filt = CBF([headway, slow], gamma=cruise_control.GAMMA)
+    safe, box = [-headway.phi[0], -slow.phi[0]], ([10.0, 11.0, 0.0], [30.0, 30.0, 200.0])
+    part = certify_jointly(filt, box, where=safe, max_boxes=500)
+    assert part.status == "unknown" and part.token and part.undecided
+    rest = certify_jointly(filt, box, where=safe, resume_from=part)
+    assert rest.status == "proved" and rest.proved_fraction == 1.0
+    forged = dataclasses.replace(part, undecided=part.undecided[1:])  # a box dropped
+    with pytest.raises(ResumeError, match="token"):
+        certify_jointly(filt, box, where=safe, resume_from=forged)
+    ssa = SSA([headway, slow], eta=cruise_control.GAMMA)  # the same rows, SSA's claim
+    with pytest.raises(ResumeError, match="another claim"):
+        certify_jointly(ssa, box, where=safe, resume_from=part)
+    with pytest.raises(ResumeError, match="another claim"):  # certify's claim is not this
+        certify(headway, box, None, eta=1.0, everywhere=True, resume_from=part)

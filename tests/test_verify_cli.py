@@ -168,3 +168,15 @@ def test_two_obstacles_at_once_can_leave_no_control(capsys):
     assert SSA(index, 0.5)(robot, np.array(obstacles), np.zeros(2)).status == "infeasible"
     for o in obstacles:  # each obstacle in range, on its own side of the robot
         assert 0.03 <= np.hypot(o[0] - robot[0], o[1] - robot[1]) <= 0.18
+
+
+def test_a_two_obstacle_claim_resumes_and_only_its_own(tmp_path, capsys):
+    two = ["certify", "--k", "4", "--obstacles", "2", "--json"]
+    assert main([*two, "--max-boxes", "300"]) == UNKNOWN
+    saved = tmp_path / "two.json"
+    saved.write_text(capsys.readouterr().out)
+    assert main([*two, "--resume", str(saved)]) == REFUTED
+    assert json.loads(capsys.readouterr().out)["counterexample"]["margin"] > 0
+    with pytest.raises(SystemExit) as info:  # the one-obstacle claim is another claim
+        main(["certify", "--k", "4", "--no-symmetry", "--resume", str(saved)])
+    assert info.value.code == USAGE and "another claim" in capsys.readouterr().err

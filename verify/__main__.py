@@ -174,8 +174,6 @@ def _check(args: argparse.Namespace) -> str | None:
             "--obstacles above 1 needs each obstacle's own velocity: --v-max 0 searches "
             "relative velocities, which hold for one obstacle only; give --v-max > 0."
         )
-    if obstacles > 1 and args.resume is not None:
-        return "--resume continues a one-obstacle claim; drop it or --obstacles."
     if obstacles > 1 and args.boundary is not None:
         return (
             "--boundary is a one-obstacle claim (the band of one row); with --obstacles the "
@@ -315,6 +313,7 @@ def _main(argv: list[str] | None = None) -> int:
             cert = certify_jointly(
                 filt, x_box, o_box, where=where, obstacles=args.obstacles,
                 max_boxes=args.max_boxes, progress=None if args.json else progress,
+                resume_from=saved_cert,
             )  # fmt: skip
         else:
             cert = certify(

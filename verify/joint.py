@@ -38,6 +38,7 @@ somewhere (the rows' controls meet in one point) is left ``unknown`` near there.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
 import math
 import time
@@ -69,6 +70,8 @@ from .frontier import Frontier
 from .interval import IntervalFunction
 from .interval_c import CompiledIntervalFunction
 from .interval_ops import _down, _mul, _up
+from .resume import check as check_resume
+from .resume import claim_digest, token
 
 log = logging.getLogger("verify.joint")
 Array = NDArray[np.float64]
@@ -356,6 +359,7 @@ def certify_jointly(
     progress: Callable[[dict[str, float]], None] | None = None,
     max_open: int = 2_000_000,
     witnesses: str = "auto",
+    resume_from: Certificate | None = None,
 ) -> Certificate:
     """Decide the claim in the module docstring over ``x_box`` x ``o_box``.
 
@@ -376,10 +380,13 @@ def certify_jointly(
         witnesses: ``"auto"`` (the parent's, then the best corner, then the LP's where a
             corner may not be best) or ``"lp"`` (the LP's at every box the parent's does
             not decide: the simple way, kept to measure against).
+        resume_from: the :class:`~verify.certify.Certificate` of an unknown result of this
+            same joint claim, to search its undecided boxes instead of the whole region;
+            refused unless its claim and token check (:mod:`verify.resume`), so a proof
+            after a resume covers the whole region.
 
     Returns a :class:`~verify.certify.Certificate` whose ``violation`` is, at a
-    counterexample, the filter's slack there (``inf`` where U(x) is empty) and which
-    cannot be resumed (its ``token`` is empty).
+    counterexample, the filter's slack there (``inf`` where U(x) is empty).
     """
     start = time.perf_counter()
     if isinstance(filt, ProbabilisticShield):
@@ -421,7 +428,13 @@ def certify_jointly(
     n_x, count = claim.n_x, claim.count  # each obstacle anywhere in o_box
     lo = np.concatenate([lo[:n_x], np.tile(lo[n_x:], count)])
     hi = np.concatenate([hi[:n_x], np.tile(hi[n_x:], count)])
-    return _search(claim, lo, hi, max_boxes, batch, progress, max_open, start)
+    # the program holds the rows, decays, control set, side conditions and obstacles; which
+    # rows count where (SSA's or a CBF's) is the filter's, so it joins the digest
+    mode = "joint, every row" if filt.constrain_all else "joint, rows with phi >= 0"
+    digest = hashlib.sha256((claim_digest(claim.fn, lo, hi) + mode).encode()).hexdigest()
+    if resume_from is not None:
+        check_resume(resume_from, digest, len(lo), lo, hi)
+    return _search(claim, lo, hi, max_boxes, batch, progress, max_open, start, digest, resume_from)
 
 
 def _inward(controls: Array, m: int) -> tuple[Array, Array]:
@@ -476,6 +489,8 @@ def _search(
     progress: Callable[[dict[str, float]], None] | None,
     max_open: int,
     start: float,
+    digest: str,
+    resume_from: Certificate | None,
 ) -> Certificate:
     """The branch and bound; boxes are (x, o) then the witness u (never split)."""
     n, m = len(lo), claim.n_u
@@ -483,9 +498,16 @@ def _search(
     free = hi > lo
     total = float(np.prod(scale[free])) if free.any() else 1.0
     frontier = Frontier(n + m, max_open)
-    u0 = np.full(m, np.nan)  # no witness yet: the root box finds its own
-    frontier.push(np.concatenate([lo, u0])[None], np.concatenate([hi, u0])[None], np.ones(1))
-    boxes, decided = 0, 0.0
+    decided = 0.0
+    if resume_from is None:
+        slo, shi = lo[None], hi[None]
+    else:  # checked by the caller: the whole remainder of this claim's search
+        slo = np.array([np.asarray(b[0], float) for b in resume_from.undecided])
+        shi = np.array([np.asarray(b[1], float) for b in resume_from.undecided])
+        decided = float(resume_from.proved_fraction)
+    u0 = np.full((len(slo), m), np.nan)  # no witness yet: each box finds its own
+    frontier.push(np.hstack([slo, u0]), np.hstack([shi, u0]), np.full(len(slo), np.inf))
+    boxes = 0
     stuck: list[tuple[Array, Array]] = []
     while len(frontier) and boxes < max_boxes:
         blo, bhi, dived = frontier.pop(min(batch, max_boxes - boxes))
@@ -499,7 +521,7 @@ def _search(
             if slack is not None:
                 x, o = centre[i, : claim.n_x], centre[i, claim.n_x :]
                 seconds = time.perf_counter() - start
-                return Certificate("refuted", (x, o), slack, [], boxes, decided, seconds)
+                return Certificate("refuted", (x, o), slack, [], boxes, decided, seconds, digest)
         rest = np.flatnonzero(~done)
         r_lo, r_hi, witness, sm = blo[rest], bhi[rest], u[rest], smear[rest]
         can = splittable(r_lo, r_hi)
@@ -531,9 +553,12 @@ def _search(
         report(progress, boxes, len(frontier), decided, start)
     seconds = time.perf_counter() - start
     if not len(frontier) and not stuck:
-        return Certificate("proved", None, -np.inf, [], boxes, 1.0, seconds)
+        return Certificate("proved", None, -np.inf, [], boxes, 1.0, seconds, digest)
     left = [(b[0][:n], b[1][:n]) for b in frontier.boxes()] + stuck
-    return Certificate("unknown", None, np.nan, left, boxes, decided, seconds)
+    return Certificate(
+        "unknown", None, np.nan, left, boxes, decided, seconds, digest,
+        token(digest, left, decided),
+    )  # fmt: skip
 
 
 __all__ = ["certify_jointly", "joint_function"]
