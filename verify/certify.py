@@ -86,7 +86,8 @@ class Certificate:
     claim: str = field(default="", repr=False)
     """SHA-256 of the claim (:func:`verify.resume.claim_digest`)."""
     token: str = field(default="", repr=False)
-    """For an unknown result, the HMAC that lets :func:`certify` resume it
+    """For an unknown result, the HMAC that lets :func:`certify` (or
+    :func:`~verify.joint.certify_jointly`, for its own claims) resume it
     (:mod:`verify.resume`); empty otherwise."""
 
 
