@@ -182,7 +182,6 @@ class _Claim:
             self.box_form = True
         except UnsupportedControlSet:
             self.box_form = False
-        self.n_o = self.ifn.n_in - self.n_x - self.n_u
         self.u_min, self.u_max = filt.system.u_min, filt.system.u_max
 
     def obstacles(self, o: Array) -> Array | None:
