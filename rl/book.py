@@ -35,8 +35,10 @@ from .records import (
     move_aside,
     open_append,
     read_lines,
+    reclaim,
     same_episode,
     save_checkpoint,
+    still_writing,
     truncate_torn,
     write_atomic,
 )
@@ -210,6 +212,9 @@ class RunBook:
         self.recorded, self.records = self.records, self.records[: trainer.episode]
         self._last_save = time.monotonic()
         self._out = open_append(paths.records)
+        with open(paths.records, "rb") as f:
+            self._head = f.readline()  # the header line as the file has it
+        self._size = len(self._written())
 
     def _check_source(self, episode: int) -> None:
         """A run is resumed by the sources that started it (older headers have no digest),
@@ -256,18 +261,40 @@ class RunBook:
                 )
             rec = self.recorded[i]
         else:
+            self._keep_file()
             line = episode_line(rec)
             self._out.write(line + "\n")
             self._out.flush()
             self.lines.append(line)
+            self._size += len(line.encode()) + 1
+            self._keep_file()
         self.records.append(rec)
         return rec
+
+    def _written(self) -> bytes:
+        """What the records file holds by now: the header line and every episode line."""
+        return self._head + "".join(line + "\n" for line in self.lines).encode()
+
+    def _keep_file(self) -> None:
+        """If the records path no longer names the file this run appends to at the size
+        it wrote (replaced by ``git stash`` or ``checkout``, an editor or a copy, truncated
+        or deleted), put back what the run wrote and append there from now on
+        (:func:`rl.records.reclaim`, which refuses a file that is not an earlier state of
+        this one)."""
+        path = self.paths.records
+        if still_writing(self._out, path, self._size):
+            return
+        found = reclaim(path, self._written())
+        self._out.close()
+        self._out = open_append(path)
+        log.warning("%s was replaced or cut while its run wrote it: %s", path, found)
 
     def checkpoint_due(self) -> bool:
         """Whether to checkpoint now (the run finished, or the interval has passed)."""
         return self.finished or time.monotonic() - self._last_save >= self.checkpoint_seconds
 
     def save(self, state: dict[str, Any]) -> None:
+        self._keep_file()  # the checkpoint binds to lines the file must hold
         save_checkpoint(
             self.paths.checkpoint, state, self.paths.records, self.lines[: len(self.records)]
         )

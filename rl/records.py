@@ -21,6 +21,14 @@ How it is kept:
   deterministic); the file is appended to, never rewritten.
 - **Temporary files** are created exclusively with unique names in the target folder
   (``mkstemp``) and renamed over the target; nothing is written through a symbolic link.
+- **The file stays the run's while it writes.** Before and after each append the run
+  checks that the path still names the file it appends to, at the size it wrote (a
+  ``git stash``, ``git checkout``, an editor or a copy can put another file there, and a
+  writer holding the old one would go on writing into a deleted file). A replacement that
+  holds an earlier state of the run's file (an identical copy, a rolled-back commit, a
+  truncation, a deletion) gets back everything the run wrote; any other file is left
+  where it is, the run's own lines are saved beside it and the run stops, saying so
+  (:func:`reclaim`).
 - **Damage is moved aside, not repaired.** A records file that breaks the invariant is
   renamed to ``<name>.damaged-<UTC time>`` with its checkpoint and the run refuses,
   saying so; running again starts the run afresh.
@@ -182,6 +190,46 @@ def open_append(path: Path) -> io.TextIOWrapper:
         os.close(fd)
         raise RecordsError(f"{path} is not a regular file.")
     return os.fdopen(fd, "a")
+
+
+def still_writing(out: io.TextIOWrapper, path: Path, size: int) -> bool:
+    """Whether ``path`` still names the open file ``out`` and holds ``size`` bytes."""
+    try:
+        there, mine = os.stat(path, follow_symlinks=False), os.fstat(out.fileno())
+    except FileNotFoundError:
+        return False
+    return (there.st_dev, there.st_ino) == (mine.st_dev, mine.st_ino) and there.st_size == size
+
+
+def reclaim(path: Path, ours: bytes) -> str:
+    """Put back at ``path`` what a run wrote there (``ours``) after the file was replaced,
+    truncated or deleted under it; returns what was found, for the log.
+
+    Raises:
+        RecordsError: ``path`` now holds something that is not an earlier state of the
+            run's file (another run's records, an edited line): it is left as it is and
+            ``ours`` is written beside it, to ``<name>.reclaimed-<UTC time>``.
+    """
+    theirs: bytes | None = b""
+    if not path.is_symlink() and path.exists():
+        try:
+            theirs = path.read_bytes()
+        except OSError:  # a folder, say: not a records file
+            theirs = None
+    if theirs is not None and ours.startswith(theirs):
+        if theirs != ours:
+            write_atomic(path, ours)
+        lost, total = ours[len(theirs) :].count(b"\n"), ours.count(b"\n")
+        return f"{lost} of its {total} line(s) were missing and are written back"
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    side = path.with_name(f"{path.name}.reclaimed-{stamp}")
+    write_atomic(side, ours)
+    raise RecordsError(
+        f"{path} was replaced while its run was writing it, by a file that is not an earlier "
+        f"state of it (another run's records, or edited lines). It is left as it is; the run "
+        f"stopped and its own records are in {side}: move that file back to {path} to resume "
+        "the run from its checkpoint, or move both aside to restart it."
+    )
 
 
 def truncate_torn(path: Path) -> None:
