@@ -163,7 +163,7 @@ def run_population(
                 trainer = Trainer(configs[i])
                 trainer.own_torch_stream()
                 book.start(trainer)
-            except (ValueError, OSError) as exc:  # RecordsError is a ValueError
+            except (ValueError, OSError, RecordsError) as exc:  # it alone fails
                 lock.close()
                 failed[i] = f"{type(exc).__name__}: {exc}".replace("\n", " ")
                 continue
@@ -180,14 +180,15 @@ def run_population(
                 m = active[slot]
                 try:
                     rec = m.book.add(m.trainer.end_episode())
-                except RecordsError as exc:  # its recomputed episode differs: it alone stops
+                    if on_episode is not None:
+                        on_episode(m.index, rec)
+                    if m.book.checkpoint_due():
+                        m.book.save(pop.state(slot))
+                except RecordsError as exc:  # a recomputed episode differs, its file was
+                    # replaced by another, its checkpoint could not be written: it alone stops
                     failed[m.index] = f"RecordsError: {exc}".replace("\n", " ")
                     leaving.append(slot)
                     continue
-                if on_episode is not None:
-                    on_episode(m.index, rec)
-                if m.book.checkpoint_due():
-                    m.book.save(pop.state(slot))
                 if m.book.finished:
                     leaving.append(slot)
                 else:

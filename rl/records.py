@@ -331,7 +331,10 @@ def load_checkpoint(path: Path, records: Path, lines: list[str]) -> dict[str, An
     if k > len(lines):
         raise RecordsError(
             f"checkpoint {path} is at episode {k}, but {records} holds {len(lines)} episodes: "
-            "the records were deleted, truncated or rolled back."
+            "the records were deleted, truncated or rolled back. Put the missing lines back "
+            f"if you can (from git, say); else remove {path} and run again: the run restarts "
+            f"from episode 0 and checks each recomputed episode against the {len(lines)} still "
+            "recorded."
         )
     if digest(lines[:k]) != state["records_digest"]:
         raise RecordsError(

@@ -1,6 +1,7 @@
 """The population trainer: members that never depend on each other, checkpoints that are
 a single run's, resume after SIGKILL that is exact."""
 
+import contextlib
 import json
 import os
 import signal
@@ -16,7 +17,7 @@ from rl_helpers import TINY_TD3, tiny
 
 from rl.config import RunConfig, StopRule, TD3Config
 from rl.population import run_population
-from rl.records import load_checkpoint
+from rl.records import load_checkpoint, run_lock, save_checkpoint
 from rl.runner import RunPaths, read_records, run
 from rl.stacked import StackedTD3
 from rl.td3 import TD3, Batch
@@ -150,14 +151,32 @@ def test_bad_populations_are_refused(tmp_path):
         RunConfig(variant="CPO", trainer="population")
 
 
-def test_a_member_that_cannot_start_fails_alone(tmp_path):
+@pytest.mark.parametrize(
+    "why, says",
+    [
+        ("another config's records", "someone-else"),
+        ("another writer", "RunLockedError"),  # a second sweep on the same run
+        ("a checkpoint ahead of its records", "deleted, truncated or rolled back"),
+    ],
+)
+def test_a_member_that_cannot_start_fails_alone(tmp_path, why, says):
     cfgs = [member("RL", 0), member("SSA+RL", 1)]
-    bad = RunPaths.of(cfgs[0], tmp_path, tmp_path / "ck")
-    bad.records.parent.mkdir(parents=True)
-    bad.records.write_text('{"header": {"config_hash": "someone-else"}}\n')
     paths = [RunPaths.of(c, tmp_path, tmp_path / "ck") for c in cfgs]
-    done, failed = run_population(cfgs, StopRule(min_episodes=2), paths, checkpoint_seconds=0)
-    assert list(failed) == [0] and "someone-else" in failed[0]
+    bad = paths[0]
+    bad.records.parent.mkdir(parents=True)
+    held = contextlib.ExitStack()
+    if why == "another config's records":
+        bad.records.write_text('{"header": {"config_hash": "someone-else"}}\n')
+    elif why == "another writer":
+        held.enter_context(run_lock(bad.records))
+    else:  # the checkpoint of episode 2 over a file that holds none
+        want = cfgs[0].config_hash()
+        bad.records.write_text(json.dumps({"header": {"config_hash": want}}) + "\n")
+        state = {"config_hash": want, "episode": 2}
+        save_checkpoint(bad.checkpoint, state, bad.records, ["{}", "{}"])
+    with held:
+        done, failed = run_population(cfgs, StopRule(min_episodes=2), paths, checkpoint_seconds=0)
+    assert list(failed) == [0] and says in failed[0]
     assert [r["episode"] for r in done[1]] == [0, 1]
 
 

@@ -98,8 +98,11 @@ def test_records_deleted_or_rolled_back_under_a_checkpoint_are_refused(reference
         mine.records.unlink()
     else:
         mine.records.write_text("\n".join(lines[:3]) + "\n")  # episodes 0, 1 of 4
-    with pytest.raises(RecordsError, match="deleted, truncated or rolled back"):
+    with pytest.raises(RecordsError, match="deleted, truncated or rolled back") as err:
         run(cfg, StopRule(min_episodes=6), mine)
+    assert f"else remove {mine.checkpoint} and run again" in str(err.value)  # what to do
+    mine.checkpoint.unlink()  # as it says: the run restarts and checks what is recorded
+    assert strip(run(cfg, StopRule(min_episodes=4), mine)) == reference[3]
 
 
 @pytest.mark.parametrize(
