@@ -19,7 +19,7 @@ from pathlib import Path
 from rl import experiments
 
 OUT = Path(__file__).resolve().parent / "table2"
-QUEUES = {  # each slot about 300,000 environment steps from 11:04 (the runs' estimates)
+QUEUES = {  # 11:04, each slot about 300,000 environment steps (the runs' estimates)
     "A": [
         ("LfD+SSA+RL", 7), ("RND+SSA+RL", 6), ("PSN+RL", 9), ("Penalty+SSA+RL", 9),
         ("LfD+SSA+RL", 9),
@@ -28,6 +28,10 @@ QUEUES = {  # each slot about 300,000 environment steps from 11:04 (the runs' es
         ("SSA+RL", 7), ("SSA+RL", 9), ("RND+SSA+RL", 9), ("RL", 8), ("Adapted SSA+RL", 9),
         ("PSN+SSA+RL", 9),
     ],
+    # 11:54: B's runs were shorter than estimated: A's last three move to a queue of their
+    # own (A was restarted with its first two, which resumed from their checkpoints)
+    "A2": [("LfD+SSA+RL", 7), ("RND+SSA+RL", 6)],
+    "C": [("PSN+RL", 9), ("Penalty+SSA+RL", 9), ("LfD+SSA+RL", 9)],
 }  # fmt: skip
 every_config = experiments._configs
 
