@@ -220,6 +220,8 @@ def reclaim(path: Path, ours: bytes) -> str:
         if theirs != ours:
             write_atomic(path, ours)
         lost, total = ours[len(theirs) :].count(b"\n"), ours.count(b"\n")
+        if not lost and theirs == ours:
+            return f"an identical copy of its {total} line(s); the run appends to it now"
         return f"{lost} of its {total} line(s) were missing and are written back"
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     side = path.with_name(f"{path.name}.reclaimed-{stamp}")

@@ -96,8 +96,11 @@ def _single(reference, tmp_path, how):
     ["identical copy", "older commit", "header only", "torn copy", "deleted",
      "truncated in place"],
 )  # fmt: skip
-def test_an_earlier_state_put_in_its_place_gets_back_every_line(reference, tmp_path, how):
-    cfg, paths, want, got = _single(reference, tmp_path, how)
+def test_an_earlier_state_put_in_its_place_gets_back_every_line(reference, tmp_path, how, caplog):
+    with caplog.at_level("WARNING", logger="rl.runner"):
+        cfg, paths, want, got = _single(reference, tmp_path, how)
+    said = "an identical copy" if how == "identical copy" else "missing and are written back"
+    assert [str(paths.records) in m and said in m for m in caplog.messages] == [True]
     assert strip(got) == want
     assert strip(read_records(paths.records)[1]) == want  # every episode is in the file
     longer = run(cfg, StopRule(min_episodes=EPISODES + 2), paths)  # and the run resumes
