@@ -326,14 +326,11 @@ def certify(
     if resume_from is None:
         frontier.push(lo[None, :], hi[None, :], np.array([np.inf]))
     else:
-        check_resume(resume_from, claim, len(lo), lo, hi)
-        slo = np.array([np.asarray(b[0], float) for b in resume_from.undecided])  # type: ignore[attr-defined]
-        shi = np.array([np.asarray(b[1], float) for b in resume_from.undecided])  # type: ignore[attr-defined]
+        slo, shi, decided = check_resume(resume_from, claim, len(lo), lo, hi)
         if search == "depth":
             frontier.push_dive(slo, shi)
         else:
             frontier.push(slo, shi, np.full(len(slo), np.inf))
-        decided = float(resume_from.proved_fraction)  # type: ignore[attr-defined]
     boxes = 0
     stuck: list[tuple[NDArray[np.float64], NDArray[np.float64]]] = []
     while len(frontier) and boxes < max_boxes:
@@ -451,10 +448,15 @@ def report(
 
 
 def read_region(
-    x_box: tuple[ArrayLike, ArrayLike], o_box: tuple[ArrayLike, ArrayLike], n_x: int, n_o: int
+    x_box: tuple[ArrayLike, ArrayLike],
+    o_box: tuple[ArrayLike, ArrayLike],
+    n_x: int,
+    n_o: int,
+    obstacles: int = 1,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The region's (lo, hi) over (x, o), checked: the right sizes, lo <= hi, finite (interval
-    bounds over an infinite box prove nothing about its interior, and sampling needs one)."""
+    bounds over an infinite box prove nothing about its interior, and sampling needs one).
+    With ``obstacles`` = K the o part is K obstacles' states stacked, each in ``o_box``."""
     try:
         lo = np.concatenate([np.atleast_1d(np.asarray(b[0], float)) for b in (x_box, o_box)])
         hi = np.concatenate([np.atleast_1d(np.asarray(b[1], float)) for b in (x_box, o_box)])
@@ -474,7 +476,10 @@ def read_region(
             f"hi={hi.tolist()}. Interval bounds over an infinite box prove nothing about its "
             "interior; bound the region (the states the claim is about)."
         )
-    return lo, hi
+    return (
+        np.concatenate([lo[:n_x], np.tile(lo[n_x:], obstacles)]),
+        np.concatenate([hi[:n_x], np.tile(hi[n_x:], obstacles)]),
+    )
 
 
 def check_where(index: SafetyIndex | StateIndex, where: object) -> list[ca.SX]:

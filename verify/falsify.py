@@ -90,9 +90,8 @@ def falsify(
             )
         o_box = (np.zeros(0), np.zeros(0))
     n_x, n_o = idx.system.n_x, obstacle_state(idx).numel()
-    lo, hi = read_region(x_box, o_box, n_x, n_o)
     count = obstacles if idx.per_obstacle else 1
-    lo, hi = np.r_[lo[:n_x], np.tile(lo[n_x:], count)], np.r_[hi[:n_x], np.tile(hi[n_x:], count)]
+    lo, hi = read_region(x_box, o_box, n_x, n_o, count)
     cond = ca.Function(
         "where",
         [idx.system.state, obstacle_state(idx)],

@@ -423,17 +423,17 @@ def certify_jointly(
     claim = _Claim(filt, conditions, obstacles, compiled)
     claim.lp_only = witnesses == "lp"
     empty = (np.zeros(0), np.zeros(0))
-    lo, hi = read_region(x_box, empty if o_box is None else o_box, claim.n_x, filt.n_obstacle)
-    n_x, count = claim.n_x, claim.count  # each obstacle anywhere in o_box
-    lo = np.concatenate([lo[:n_x], np.tile(lo[n_x:], count)])
-    hi = np.concatenate([hi[:n_x], np.tile(hi[n_x:], count)])
+    lo, hi = read_region(  # each obstacle anywhere in o_box
+        x_box, empty if o_box is None else o_box, claim.n_x, filt.n_obstacle, claim.count
+    )
     # the program holds the rows, decays, control set, side conditions and obstacles; which
     # rows count where (SSA's or a CBF's) is the filter's, so it joins the digest
     mode = "joint, every row" if filt.constrain_all else "joint, rows with phi >= 0"
     digest = hashlib.sha256((claim_digest(claim.fn, lo, hi) + mode).encode()).hexdigest()
+    seeds = (lo[None], hi[None], 0.0)  # the whole region, or what a resumed search left
     if resume_from is not None:
-        check_resume(resume_from, digest, len(lo), lo, hi)
-    return _search(claim, lo, hi, max_boxes, batch, progress, max_open, start, digest, resume_from)
+        seeds = check_resume(resume_from, digest, len(lo), lo, hi)
+    return _search(claim, lo, hi, seeds, max_boxes, batch, progress, max_open, start, digest)
 
 
 def _inward(controls: Array, m: int) -> tuple[Array, Array]:
@@ -483,27 +483,22 @@ def _search(
     claim: _Claim,
     lo: Array,
     hi: Array,
+    seeds: tuple[Array, Array, float],
     max_boxes: int,
     batch: int,
     progress: Callable[[dict[str, float]], None] | None,
     max_open: int,
     start: float,
     digest: str,
-    resume_from: Certificate | None,
 ) -> Certificate:
-    """The branch and bound; boxes are (x, o) then the witness u (never split)."""
+    """The branch and bound from ``seeds`` (lo rows, hi rows, the fraction decided);
+    boxes are (x, o) then the witness u (never split)."""
     n, m = len(lo), claim.n_u
     scale = np.where(hi > lo, hi - lo, 1.0)
     free = hi > lo
     total = float(np.prod(scale[free])) if free.any() else 1.0
     frontier = Frontier(n + m, max_open)
-    decided = 0.0
-    if resume_from is None:
-        slo, shi = lo[None], hi[None]
-    else:  # checked by the caller: the whole remainder of this claim's search
-        slo = np.array([np.asarray(b[0], float) for b in resume_from.undecided])
-        shi = np.array([np.asarray(b[1], float) for b in resume_from.undecided])
-        decided = float(resume_from.proved_fraction)
+    slo, shi, decided = seeds
     u0 = np.full((len(slo), m), np.nan)  # no witness yet: each box finds its own
     frontier.push(np.hstack([slo, u0]), np.hstack([shi, u0]), np.full(len(slo), np.inf))
     boxes = 0

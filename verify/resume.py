@@ -95,8 +95,12 @@ def token(
     return mac.hexdigest()
 
 
-def check(certificate: object, claim: str, n_dims: int, lo: NDArray, hi: NDArray) -> None:
-    """Raise :class:`ResumeError` unless ``certificate`` may be resumed for ``claim``."""
+def check(
+    certificate: object, claim: str, n_dims: int, lo: NDArray, hi: NDArray
+) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+    """The undecided boxes of ``certificate`` (their ``lo`` and ``hi`` rows) and the
+    fraction it had decided, once it is checked that it may be resumed for ``claim``;
+    :class:`ResumeError` otherwise."""
     status = getattr(certificate, "status", None)
     if status is None or not hasattr(certificate, "undecided"):
         raise ResumeError(
@@ -130,3 +134,11 @@ def check(certificate: object, claim: str, n_dims: int, lo: NDArray, hi: NDArray
             "the result to resume does not carry a valid token: it was not written by "
             "certify for this claim on this account, or it was edited since. Certify afresh."
         )
+    rows = [(np.asarray(b[0], dtype=float), np.asarray(b[1], dtype=float)) for b in boxes]
+    return (
+        np.array([b[0] for b in rows]),
+        np.array([b[1] for b in rows]),
+        float(
+            certificate.proved_fraction  # type: ignore[attr-defined]
+        ),
+    )
