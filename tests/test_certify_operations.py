@@ -86,8 +86,9 @@ def test_every_operation_encloses_its_values_in_numpy_and_c(name):
         with np.errstate(all="ignore"):
             blo, bhi = (b[:, 0] for b in evaluator(fn)(lo, hi))
         inside = (blo <= value) & (value <= bhi)
-        nan_covered = np.isnan(value) & (blo == -np.inf) & (bhi == np.inf)
-        assert (inside | nan_covered).all(), (evaluator.__name__, lo[~inside][:3], hi[~inside][:3])
+        unknown = np.isnan(blo) & np.isnan(bhi)  # may be NaN somewhere: never decided
+        assert (inside | unknown).all(), (evaluator.__name__, lo[~inside][:3], hi[~inside][:3])
+        assert unknown[np.isnan(value)].all(), evaluator.__name__  # NaN is in no range
         finite = np.isfinite(bhi - blo)
         assert finite.mean() > 0.3  # enclosures, not [-inf, inf] everywhere
 
@@ -176,13 +177,14 @@ def test_halves_written_by_hand_with_complementary_conditions_are_joined():
 
 def test_halves_by_hand_stay_apart_where_the_comparison_may_see_nan():
     """With sqrt(y) compared, y < 0 makes both comparisons false (NaN) and the sum 0: the
-    bounds over a box through y < 0 must hold 0, not only the branches' 5 and 6."""
+    bounds over a box through y < 0 must not be only the branches' 5 and 6 (they are
+    unknown: sqrt may be NaN there)."""
     root = ca.sqrt(_a)
     fn = ca.Function("nan", [_x], [ca.if_else(root < 1, 5, 0) + ca.if_else(1 <= root, 6, 0)])
     assert np.asarray(fn([-0.5, 0.0])).item() == 0.0
     for evaluator in evaluators():
         blo, bhi = evaluator(fn)(np.array([[-1.0, 0.0]]), np.array([[2.0, 0.0]]))
-        assert blo[0, 0] <= 0.0 and bhi[0, 0] >= 6.0, evaluator.__name__
+        assert np.isnan(blo[0, 0]) and np.isnan(bhi[0, 0]), evaluator.__name__
         blo, bhi = evaluator(fn)(np.array([[0.25, 0.0]]), np.array([[2.0, 0.0]]))
         assert (blo[0, 0], bhi[0, 0]) == (5.0, 6.0), evaluator.__name__  # numbers: joined
 
@@ -246,11 +248,14 @@ def test_random_expressions_of_every_operation_enclose_their_values():
             with np.errstate(all="ignore"):
                 blo, bhi = evaluator(fn)(lo, hi)
             inside = (blo <= value) & (value <= bhi)
-            nan_covered = np.isnan(value) & (blo == -np.inf) & (bhi == np.inf)
-            unknown = np.isnan(blo) & np.isnan(bhi)  # never decided
-            assert (inside | nan_covered | unknown).all(), (evaluator.__name__, fn)
+            unknown = np.isnan(blo) & np.isnan(bhi)  # may be NaN somewhere: never decided
+            assert (inside | unknown).all(), (evaluator.__name__, fn)
+            assert unknown[np.isnan(value)].all(), (evaluator.__name__, fn)
             unknowns.append(unknown.mean())
-    assert joins > 10 and np.mean(unknowns) < 0.05  # bounds, not NaN: the test can fail
+    # bounds, not NaN, for most boxes: the test can fail. 5.7% are unknown here: the boxes
+    # that may hold a NaN (0 / 0, 0 * inf, a root below 0...), which had [-inf, inf], or a
+    # finite range made of it by a bounded operation, before no range could stand for NaN
+    assert joins > 10 and np.mean(unknowns) < 0.1
 
 
 def test_fmod_and_remainder_by_a_constant_are_exact_on_one_branch():
@@ -300,14 +305,15 @@ def test_indices_of_the_newer_operations_are_proved_and_refuted_as_the_lp_says(n
 
 
 def test_a_power_with_an_infinite_or_nan_exponent_bounds_nothing():
-    """x^inf is 0 below |x| = 1 and inf above, x^nan NaN: the bounds are [-inf, inf] (the
-    C evaluator once gave [inf, inf] over [-2, 3], where x^inf is 0 at 0.5)."""
+    """x^inf is 0 below |x| = 1 and inf above, x^nan NaN: the bounds are unknown for an
+    exponent that is not a finite number (the C evaluator once gave [inf, inf] over
+    [-2, 3], where x^inf is 0 at 0.5)."""
     lo, hi = np.array([[-2.0, 0.0]]), np.array([[3.0, 0.0]])
     for exponent in (np.inf, -np.inf, np.nan):
         fn = ca.Function("p", [_x], [_a**exponent])
         for evaluator in evaluators():
             blo, bhi = evaluator(fn)(lo, hi)
-            assert (blo[0, 0], bhi[0, 0]) == (-np.inf, np.inf), (exponent, evaluator.__name__)
+            assert np.isnan(blo[0, 0]) and np.isnan(bhi[0, 0]), (exponent, evaluator.__name__)
 
 
 def certify_random_indices(seed, n, everywhere=False):

@@ -143,18 +143,23 @@ def test_proved_means_no_sampled_state_lacks_a_safe_control(rows, k, u_max):
 def test_interval_comparisons_and_negative_powers_are_sound():
     x = ca.SX.sym("x", 2)
     exprs = [
-        ca.jacobian(ca.fmin(x[0], x[1]) ** 2 + ca.fmax(x[0], 0.1), x),  # uses OP_LE
+        # uses OP_LE; CasADi's derivative of fmin divides by a sum of indicators, [0, 2]
+        # on boxes that straddle x0 = x1, where 0 / 0 is possible: unknown there
+        ca.jacobian(ca.fmin(x[0], x[1]) ** 2 + ca.fmax(x[0], 0.1), x),
+        (x[0] <= x[1]) * x[0] + (x[1] < x[0]) * 2.0,
         x[0] ** -0.5 + x[1] ** -2,
         ca.if_else(x[0] < x[1], x[0] * 3, 0),
     ]
     rng = np.random.default_rng(1)
-    for e in exprs:
+    for i, e in enumerate(exprs):
         fn = ca.Function("f", [x], [ca.vec(e)])
         ifn = IntervalFunction(fn)
         lo = rng.uniform(0.05, 2.0, (200, 2))
         hi = lo + rng.uniform(0, 1.0, (200, 2))
         olo, ohi = ifn(lo, hi)
+        unknown = np.isnan(olo) & np.isnan(ohi)
+        assert unknown.mean() < (0.5 if i == 0 else 1e-9), (e, unknown.mean())
         for _ in range(20):
             pt = rng.uniform(lo, hi)
             val = np.asarray(fn.map(200)(pt.T)).T
-            assert np.all(val >= olo - 1e-12) and np.all(val <= ohi + 1e-12)
+            assert np.all(unknown | ((val >= olo - 1e-12) & (val <= ohi + 1e-12)))

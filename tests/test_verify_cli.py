@@ -180,3 +180,47 @@ def test_a_two_obstacle_claim_resumes_and_only_its_own(tmp_path, capsys):
     with pytest.raises(SystemExit) as info:  # the one-obstacle claim is another claim
         main(["certify", "--k", "4", "--no-symmetry", "--resume", str(saved)])
     assert info.value.code == USAGE and "another claim" in capsys.readouterr().err
+
+
+FLOAT_OPTIONS = ["--d-min", "--k", "--eta", "--u-max", "--v-max", "--robot-speed",
+                 "--obstacle-speed", "--d-low", "--d-high", "--boundary"]  # fmt: skip
+
+
+def _strict(text: str):
+    def refuse(constant):
+        raise ValueError(f"not JSON: {constant}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+@pytest.mark.parametrize("value", ["5e-324", "1e100", "1e101", "0"])
+@pytest.mark.parametrize("option", FLOAT_OPTIONS)
+def test_every_option_value_gets_a_documented_exit_and_json(option, value, capsys, monkeypatch):
+    """0, 1 or 2 with strict JSON whose exit_code is the exit, or 64 with a message:
+    never 70 (an internal error) for a value the parser accepts. NumPy evaluates the
+    boxes here (a C program per claim would cost seconds each)."""
+    from safefilter.errors import CompilerNotFoundError
+    from verify import interval_c
+
+    def no_compiler(*args, **kwargs):
+        raise CompilerNotFoundError("the test evaluates in NumPy")
+
+    monkeypatch.setattr(interval_c.CompiledIntervalFunction, "__init__", no_compiler)
+    for extra in ([], ["--robot-model", "continuous"]):
+        try:
+            code = main(["certify", option, value, *extra, "--max-boxes", "300", "--json"])
+        except SystemExit as exc:
+            code = exc.code
+        captured = capsys.readouterr()
+        assert code in (PROVED, REFUTED, UNKNOWN, USAGE), (option, value, extra, captured.err)
+        if code == USAGE:
+            assert "error:" in captured.err
+        else:
+            assert _strict(captured.out)["exit_code"] == code
+
+
+def test_an_index_without_the_control_in_phi_dot_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["certify", "--k", "0", "--robot-model", "continuous"])
+    assert info.value.code == USAGE
+    assert "give --k > 0" in capsys.readouterr().err

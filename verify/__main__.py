@@ -42,6 +42,7 @@ from safefilter import (
     SSA,
     ControlAffineSystem,
     ObstacleModel,
+    RelativeDegreeError,
     SafetyIndex,
     UndefinedIndexError,
 )
@@ -153,6 +154,12 @@ def _check(args: argparse.Namespace) -> str | None:
     for name, value in values.items():
         if not math.isfinite(value):
             return f"--{name.replace('_', '-')} must be a finite number; got {value}."
+        if abs(value) > LARGEST:
+            return (
+                f"--{name.replace('_', '-')} must be at most {LARGEST:g} in size; got {value} "
+                "(the claim squares distances and multiplies speeds: beyond that double "
+                "precision overflows)."
+            )
     boundary = getattr(args, "boundary", None)
     positive = ("d_min", "u_max", "d_high") + (() if boundary is not None else ("eta",))
     nonneg = ("k", "v_max", "robot_speed", "obstacle_speed", "d_low", "eta")
@@ -233,6 +240,10 @@ def build_claim(args: argparse.Namespace):  # type: ignore[no-untyped-def]
 INTERNAL = 70
 """An unexpected error (EX_SOFTWARE): never 1, which means refuted."""
 
+LARGEST = 1e100
+"""The largest size of a numeric option: the claim squares distances and multiplies them
+by speeds and gains, and every value must stay a finite double."""
+
 
 def main(argv: list[str] | None = None) -> int:
     try:
@@ -252,7 +263,12 @@ def _main(argv: list[str] | None = None) -> int:
         parser.error(problem)
     if getattr(args, "obstacles", 1) > 1:
         args.symmetry = False  # the reflection moves one obstacle into the eighth, not all
-    system, obstacle, index, x_box, o_box, where = build_claim(args)
+    try:
+        system, obstacle, index, x_box, o_box, where = build_claim(args)
+    except RelativeDegreeError as exc:
+        parser.error(_relative_degree(args, exc))
+    except (ArithmeticError, ValueError) as exc:
+        parser.error(f"the options give no claim that double precision can hold: {exc}")
     v_max = args.v_max if args.v_max > 0 else None
     vr, vo = args.robot_speed, args.obstacle_speed
     print(
@@ -325,6 +341,8 @@ def _main(argv: list[str] | None = None) -> int:
         parser.error(f"--resume {args.resume}: {exc}")
     except UndefinedIndexError as exc:
         parser.error(str(exc))
+    except RelativeDegreeError as exc:
+        parser.error(_relative_degree(args, exc))
     code = {"proved": PROVED, "refuted": REFUTED}.get(cert.status, UNKNOWN)
     example: dict[str, Any] | None = None
     if cert.counterexample is not None:
@@ -376,6 +394,15 @@ def _main(argv: list[str] | None = None) -> int:
             "the volume decided); raise --max-boxes, or save them with --json and --resume"
         )
     return code
+
+
+def _relative_degree(args: argparse.Namespace, exc: Exception) -> str:
+    """A usage error for an index whose phi_dot has no control in it, in the options' terms."""
+    return (
+        f"with --k {args.k} and --robot-model {args.robot_model} the control does not appear "
+        f"in phi_dot (phi has relative degree two), so no filter could act on it; give "
+        f"--k > 0 (the index's d_dot term brings the control in). ({exc})"
+    )
 
 
 def _synthesize(args, system, obstacle, x_box, o_box) -> int:  # type: ignore[no-untyped-def]

@@ -195,7 +195,7 @@ class NumpyStep:
                 smear = np.full((len(lo), n), np.nan)
                 part = np.where(splittable(lo[u], hi[u]), part, 0.0)
                 smear[u] = np.where(np.isnan(s0) | np.isnan(s1), np.nan, part)
-        volume = float(np.sum(np.prod(np.where(free, hi - lo, 1.0), axis=1)[done]))
+        volume = float(np.sum(np.prod(np.where(free, (hi - lo) / scale, 1.0), axis=1)[done]))
         index = np.flatnonzero(~done)
         r_lo, r_hi = lo[index], hi[index]
         dim = np.argmax(np.where(splittable(r_lo, r_hi), (r_hi - r_lo) / scale, 0.0), axis=1)

@@ -49,7 +49,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from safefilter import CBF, SSA, SafetyIndex, StateIndex
-from safefilter.errors import CodegenError, CompilerNotFoundError, UndefinedIndexError
+from safefilter.errors import (
+    CodegenError,
+    CompilerNotFoundError,
+    SolverError,
+    UndefinedIndexError,
+)
 from safefilter.index import is_real_number
 from safefilter.qp import min_violation
 
@@ -57,7 +62,7 @@ from .bounds import NumpyStep, gradient_function, obstacle_state, splittable
 from .frontier import Frontier
 from .interval_c import CompiledIntervalFunction
 from .resume import check as check_resume
-from .resume import claim_digest, token
+from .resume import claim_digest, issue
 
 log = logging.getLogger("verify.certify")
 
@@ -315,7 +320,7 @@ def certify(
     claim = claim_digest(fn, lo, hi)
     scale = np.where(hi > lo, hi - lo, 1.0)
     free = hi > lo
-    total = float(np.prod(scale[free])) if free.any() else 1.0
+    total = 1.0  # volumes are in units of the region's sides (no overflow for wide regions)
     # the confirming LP is the filter's own; SSA and CBF need eta > 0, and 1e-12 phi is far
     # below the LP's 1e-12 decision threshold for the bounded phi of a region
     filt = (CBF if everywhere else SSA)(index, max(eta, 1e-12))
@@ -401,7 +406,7 @@ def certify(
         return Certificate("proved", None, -np.inf, [], boxes, 1.0, seconds, claim)
     left = frontier.boxes() + stuck
     return Certificate(
-        "unknown", None, np.nan, left, boxes, decided, seconds, claim, token(claim, left, decided)
+        "unknown", None, np.nan, left, boxes, decided, seconds, claim, issue(claim, left, decided)
     )
 
 
@@ -528,7 +533,11 @@ def interval_evaluator(
     except (CodegenError, CompilerNotFoundError) as exc:
         if compiled:
             raise
-        log.info("certify evaluates boxes in NumPy (%s)", exc)
+        log.log(
+            logging.INFO if isinstance(exc, CompilerNotFoundError) else logging.WARNING,
+            "certify evaluates boxes in NumPy (%s)",
+            exc,
+        )
         return NumpyStep(fn, grad_fn)
 
 
@@ -542,6 +551,8 @@ def _confirm(filt: SSA | CBF, x: NDArray[np.float64], o: NDArray[np.float64]) ->
         return False
     try:
         t_star, _ = min_violation(c)
+    except SolverError:  # the LP gave no answer (extreme numbers): not confirmed, go on
+        return False
     except ValueError:  # an empty control set: no control at all
         return True
     return t_star > 1e-12

@@ -20,7 +20,7 @@ from .interval_ops import (
     TRANSCENDENTAL_ULPS,
     Array,
     _abs_range,
-    _anything,
+    _add,
     _atan2,
     _copysign,
     _cosh,
@@ -34,9 +34,11 @@ from .interval_ops import (
     _nan_in,
     _pow,
     _sq,
+    _sub,
     _tan,
     _trig,
     _truth,
+    _undefined,
     _unknown,
     _up,
 )
@@ -185,14 +187,14 @@ class IntervalFunction:
                     )
                     numbers = np.all(np.isfinite(np.stack(stash[guard])), axis=0)
                     lo_, hi_ = np.where(numbers, lo_, sums[0]), np.where(numbers, hi_, sums[1])
-                w_lo[outs[0]], w_hi[outs[0]] = lo_, hi_
+                w_lo[outs[0]], w_hi[outs[0]] = _settled(lo_, hi_)
                 continue
             x = (w_lo[ins[0]], w_hi[ins[0]])
             y = (w_lo[ins[1]], w_hi[ins[1]]) if len(ins) > 1 and ins[1] >= 0 else None
             if pos in self._stashed:
                 assert y is not None
                 stash[pos] = (*x, *y)
-            w_lo[outs[0]], w_hi[outs[0]] = _apply(name, x, y, const)
+            w_lo[outs[0]], w_hi[outs[0]] = _settled(*_apply(name, x, y, const))
         return out_lo, out_hi
 
     def point(self, x: Array) -> Array:
@@ -202,6 +204,12 @@ class IntervalFunction:
         res = self.fn.map(len(x))(*cols)
         outs = res if isinstance(res, (list, tuple)) else [res]
         return np.asarray(ca.vertcat(*outs)).T.reshape(len(x), -1)
+
+
+def _settled(lo: Array, hi: Array) -> tuple[Array, Array]:
+    """Both bounds NaN where either is: a result is an interval or unknown, never half of
+    one (the rule of :mod:`verify.interval_ops`, kept for every operation in one place)."""
+    return _unknown(_nan_in(lo, hi), lo, hi)
 
 
 def _apply(
@@ -219,20 +227,21 @@ def _apply(
     if name == "OP_SQRT":  # undefined below 0
         with np.errstate(invalid="ignore"):
             lo = np.maximum(_down(np.sqrt(np.maximum(a, 0.0)), 2), 0.0)
-            lo, hi = _anything(a < 0, lo, _up(np.sqrt(np.maximum(b, 0.0)), 2))
-            return _unknown(_nan_in(a, b), lo, hi)
+            hi = _up(np.sqrt(np.maximum(b, 0.0)), 2)
+            return _undefined((a < 0) | _nan_in(a, b), lo, hi)
     if name == "OP_FABS":
         lo = np.where(a >= 0, a, np.where(b <= 0, -b, 0.0))
         return _unknown(_nan_in(a, b), lo, np.maximum(np.abs(a), np.abs(b)))
     if name == "OP_SIGN":
         return np.sign(a), np.sign(b)
-    if name == "OP_EXP":
-        return _down(np.exp(a), TRANSCENDENTAL_ULPS), _up(np.exp(b), TRANSCENDENTAL_ULPS)
+    if name == "OP_EXP":  # inf beyond the doubles: a value the filter gets too
+        with np.errstate(over="ignore"):
+            return _down(np.exp(a), TRANSCENDENTAL_ULPS), _up(np.exp(b), TRANSCENDENTAL_ULPS)
     if name == "OP_LOG":  # undefined (or -inf) at and below 0
         with np.errstate(divide="ignore", invalid="ignore"):
             lo = _down(np.log(np.maximum(a, 0.0)), TRANSCENDENTAL_ULPS)
-            lo, hi = _anything(a <= 0, lo, _up(np.log(np.maximum(b, 0.0)), TRANSCENDENTAL_ULPS))
-            return _unknown(_nan_in(a, b), lo, hi)
+            hi = _up(np.log(np.maximum(b, 0.0)), TRANSCENDENTAL_ULPS)
+            return _undefined((a <= 0) | _nan_in(a, b), lo, hi)
     if name == "OP_SIN":
         return _trig(a, b, np.sin, np.pi / 2)
     if name == "OP_COS":
@@ -253,11 +262,10 @@ def _apply(
         return _indicator(never, surely, _nan_in(a, b))
     assert y is not None, name
     c, d = y
-    if name == "OP_ADD":  # a sum of nonnegatives stays >= 0 (a square's norm under sqrt)
-        lo = _down(a + c)
-        return np.where((a >= 0) & (c >= 0), np.maximum(lo, 0.0), lo), _up(b + d)
+    if name == "OP_ADD":
+        return _add(a, b, c, d)
     if name == "OP_SUB":
-        return _down(a - d), _up(b - c)
+        return _sub(a, b, c, d)
     if name == "OP_MUL":
         return _mul(a, b, c, d)
     if name == "OP_DIV":
@@ -303,7 +311,7 @@ def _apply(
         assert const is not None  # the exponent: the exact constant (see IntervalFunction)
         n = float(const)
         if not math.isfinite(n):  # x^nan is NaN; x^inf jumps between 0, 1 and inf
-            return _unknown(_nan_in(a, b), *_anything(np.ones_like(a, bool), a, b))
+            return _undefined(np.ones_like(a, bool), a, b)
         if n == 0:
             return np.ones_like(a), np.ones_like(a)
         if n < 0:  # x^n = 1 / x^|n|, sound through the division (unbounded across 0)
@@ -317,8 +325,7 @@ def _apply(
             if n == round(n):  # odd: increasing
                 return _unknown(bad, _down(a**n, 4), _up(b**n, 4))
             lo = _down(np.maximum(a, 0.0) ** n, 4)  # defined for x >= 0 only
-            lo, hi = _anything(a < 0, lo, _up(np.maximum(b, 0.0) ** n, 4))
-            return _unknown(bad, lo, hi)
+            return _undefined((a < 0) | bad, lo, _up(np.maximum(b, 0.0) ** n, 4))
     raise AssertionError(name)
 
 

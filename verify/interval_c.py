@@ -84,7 +84,7 @@ def _interval_line(name: str, ins: list[int], o: int, exponent: float | None = N
     if y:
         body |= {
             "OP_ADD": f"iv_add({a}, {y}, &l, &h);",
-            "OP_SUB": f"l = dn({l0} - {d}); h = up({h0} - {c});",
+            "OP_SUB": f"iv_sub({a}, {y}, &l, &h);",
             "OP_MUL": f"iv_mul({a}, {y}, &l, &h);",
             "OP_DIV": f"iv_div({a}, {y}, &l, &h);",
             "OP_FMIN": f"l = mn({l0}, {c}); h = mn({h0}, {d});",
@@ -104,7 +104,7 @@ def _interval_line(name: str, ins: list[int], o: int, exponent: float | None = N
             "OP_EQ": f"iv_eq({a}, {y}, 1, &l, &h);",
             "OP_NE": f"iv_eq({a}, {y}, 0, &l, &h);",
         }
-    return f"{{ double l, h; {body[name]} wl[{o}] = l; wh[{o}] = h; }}"
+    return f"{{ double l, h; {body[name]} iv_settle(&l, &h); wl[{o}] = l; wh[{o}] = h; }}"
 
 
 def _point_line(name: str, ins: list[int], o: int) -> str:
@@ -294,7 +294,8 @@ class CompiledIntervalFunction:
         self, lo: Array, hi: Array, scale: Array, free: NDArray[np.bool_], phi_only: bool = False
     ) -> tuple[float, dict[str, NDArray]]:
         """One step of ``certify``'s branch and bound over (B, n_in) boxes, in C: the
-        volume of the boxes it decides, and for the undecided ones (rows, in order) their
+        volume of the boxes it decides (in units of ``scale``, the region's sides), and for
+        the undecided ones (rows, in order) their
         ``index``, ``lo``/``hi``, ``centre`` and the ``values`` there, ``margin_lo`` and
         the halves' ``left_hi``/``right_lo``. The outputs must be certify's (phi, margin, gap,
         side conditions...). ``phi_only``: split by phi's smear alone (the rule before the

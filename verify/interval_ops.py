@@ -2,8 +2,17 @@
 
 Each function takes the lower and upper bounds of its operands (arrays, one entry per box)
 and returns the bounds of the result, rounded outward by whole ulps (one for arithmetic,
-two for sqrt, ``TRANSCENDENTAL_ULPS`` for the transcendental functions), NaN where an
-operand is unknown and [-inf, inf] where the operation may leave its domain.
+two for sqrt, ``TRANSCENDENTAL_ULPS`` for the transcendental functions).
+
+One rule makes them sound where a value may be undefined: bounds are over the extended
+reals (an infinite bound means the value may be infinite, as 1 / 0 is), and wherever the
+operation may give NaN on its operands' intervals (sqrt or a fractional power below 0, log
+at or below 0, 0 / 0, 0 * inf, inf - inf, sin of inf, fmod by 0, asin beyond 1...) the
+result is *unknown*: NaN bounds, which every operation passes on as NaN bounds. A finite
+range never stands for a value that may be NaN, since the filter's own arithmetic turns
+NaN into numbers (C's fmin(NaN, 1) is 1, a comparison with NaN is false), so no bounded
+operation (tanh, sin, erf, sign, floor, a comparison, a factor 0) may make one from it. A
+box with an unknown bound is never decided.
 :mod:`verify.interval` walks a function's instructions over them; ``csrc/interval.c`` is
 their C twin.
 """
@@ -42,35 +51,63 @@ def _nan_in(*bounds: Array) -> NDArray[np.bool_]:
 
 def _unknown(bad: NDArray[np.bool_], lo: Array, hi: Array) -> tuple[Array, Array]:
     """NaN bounds where ``bad``: an unknown operand gives an unknown result, never a
-    number (a box with a NaN bound is never decided). The rule everywhere: NaN never
-    becomes a number, and an operation that can leave its domain on its operand's
-    interval (sqrt or a fractional power below 0, log at or below 0, a division through
-    0) gives [-inf, inf] (:func:`_anything`): the filter gets inf or NaN there, and fmin,
-    fmax and comparisons turn NaN into other numbers (C's fmin(NaN, 1) is 1)."""
+    number (a box with a NaN bound is never decided; see the module docstring)."""
     return np.where(bad, np.nan, lo), np.where(bad, np.nan, hi)
 
 
+def _undefined(where: NDArray[np.bool_], lo: Array, hi: Array) -> tuple[Array, Array]:
+    """NaN bounds (unknown) where the operation may give NaN on its operands' intervals:
+    the rule of the module docstring, the same for every operation."""
+    return _unknown(where, lo, hi)
+
+
+def _holds(v: float, a: Array, b: Array) -> NDArray[np.bool_]:
+    """Where [a, b] holds the value ``v`` (a bound of +-inf holds inf)."""
+    return (a <= v) & (b >= v)
+
+
+def _infinite(a: Array, b: Array) -> NDArray[np.bool_]:
+    """Where [a, b] may hold an infinite value."""
+    return np.isinf(a) | np.isinf(b)
+
+
 def _mul(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
+    """Undefined where one factor may be 0 and the other infinite (0 * inf is NaN)."""
+    nan = (_holds(0.0, a, b) & _infinite(c, d)) | (_holds(0.0, c, d) & _infinite(a, b))
     with np.errstate(invalid="ignore", over="ignore"):
         p = np.stack([a * c, a * d, b * c, b * d])
-    p = np.where(np.isnan(p), 0.0, p)  # 0 * inf of finite operands: the factor 0 is exact
-    return _unknown(_nan_in(a, b, c, d), _down(p.min(axis=0)), _up(p.max(axis=0)))
+        lo, hi = _down(p.min(axis=0)), _up(p.max(axis=0))
+    return _undefined(nan | _nan_in(a, b, c, d), lo, hi)
 
 
 def _div(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
-    through_zero = (c <= 0.0) & (d >= 0.0)  # x / 0 is +-inf or NaN for the filter: anything
+    """Through 0, x / 0 is +-inf ([-inf, inf]) where x is surely nonzero and undefined
+    where x may be 0 (0 / 0); inf / inf is undefined too."""
+    through_zero = _holds(0.0, c, d)
+    nan = (through_zero & _holds(0.0, a, b)) | (_infinite(a, b) & _infinite(c, d))
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         q = np.stack([a / c, a / d, b / c, b / d])
-    q = np.where(np.isnan(q), 0.0, q)
-    lo, hi = _down(q.min(axis=0)), _up(q.max(axis=0))
+        lo, hi = _down(q.min(axis=0)), _up(q.max(axis=0))
     lo, hi = np.where(through_zero, -_INF, lo), np.where(through_zero, _INF, hi)
-    return _unknown(_nan_in(a, b, c, d), lo, hi)
+    return _undefined(nan | _nan_in(a, b, c, d), lo, hi)
 
 
-def _anything(where: NDArray[np.bool_], lo: Array, hi: Array) -> tuple[Array, Array]:
-    """[-inf, inf] where an operation can leave its domain: the filter gets NaN there, which
-    fmin, fmax and comparisons turn into other numbers, so the result may be anything."""
-    return np.where(where, -_INF, lo), np.where(where, _INF, hi)
+def _add(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
+    """A sum of nonnegatives stays >= 0 (a square's norm under sqrt); undefined where one
+    term may be inf and the other -inf."""
+    nan = (np.isposinf(b) & np.isneginf(c)) | (np.isneginf(a) & np.isposinf(d))
+    with np.errstate(invalid="ignore"):
+        lo, hi = _down(a + c), _up(b + d)
+    lo = np.where((a >= 0) & (c >= 0), np.maximum(lo, 0.0), lo)
+    return _undefined(nan | _nan_in(a, b, c, d), lo, hi)
+
+
+def _sub(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
+    """Undefined where both may be inf, or both -inf (inf - inf is NaN)."""
+    nan = (np.isposinf(b) & np.isposinf(d)) | (np.isneginf(a) & np.isneginf(c))
+    with np.errstate(invalid="ignore"):
+        lo, hi = _down(a - d), _up(b - c)
+    return _undefined(nan | _nan_in(a, b, c, d), lo, hi)
 
 
 def _abs_range(a: Array, b: Array) -> tuple[Array, Array]:
@@ -123,7 +160,7 @@ def _trig(a: Array, b: Array, fn, phase: float) -> tuple[Array, Array]:  # type:
     wide = ((b - a) >= 2 * np.pi) | far
     hi = np.where(maxima | wide, 1.0, np.minimum(hi, 1.0))
     lo = np.where(minima | wide, -1.0, np.maximum(lo, -1.0))
-    return _unknown(_nan_in(a, b), lo, hi)
+    return _undefined(_infinite(a, b) | _nan_in(a, b), lo, hi)  # sin(inf) is NaN
 
 
 _MONOTONE: dict[str, tuple[Callable[[Array], Array], bool, float, float]] = {
@@ -158,7 +195,7 @@ def _monotone(name: str, a: Array, b: Array) -> tuple[Array, Array]:
         lo = np.maximum(_down(fn(first), TRANSCENDENTAL_ULPS), floor)
         hi = np.minimum(_up(fn(last), TRANSCENDENTAL_ULPS), ceiling)
     if name in _OUTSIDE:
-        lo, hi = _anything(_OUTSIDE[name](a, b), lo, hi)
+        lo, hi = _undefined(_OUTSIDE[name](a, b), lo, hi)
     return _unknown(_nan_in(a, b), lo, hi)
 
 
@@ -180,14 +217,16 @@ def _hypot(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
 
 def _tan(a: Array, b: Array) -> tuple[Array, Array]:
     """tan over [a, b]: increasing between its poles ``pi / 2 + k pi``; [-inf, inf] where
-    a pole may lie inside (found with a margin, as :func:`_trig` finds extrema)."""
+    a pole may lie inside (found with a margin, as :func:`_trig` finds extrema); undefined
+    where x may be infinite."""
     k_lo, k_hi = _multiples(a, b, np.pi / 2)
     far = np.maximum(np.abs(a), np.abs(b)) > TRIG_EXACT_BELOW
     with np.errstate(invalid="ignore"):
         lo = _down(np.tan(a), TRANSCENDENTAL_ULPS)
         hi = _up(np.tan(b), TRANSCENDENTAL_ULPS)
-    lo, hi = _anything((k_hi >= k_lo) | far, lo, hi)
-    return _unknown(_nan_in(a, b), lo, hi)
+    pole = (k_hi >= k_lo) | far
+    lo, hi = np.where(pole, -_INF, lo), np.where(pole, _INF, hi)
+    return _undefined(_infinite(a, b) | _nan_in(a, b), lo, hi)
 
 
 def _truth(a: Array, b: Array) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
@@ -256,7 +295,7 @@ def _fmod(a: Array, b: Array, c: Array, d: Array, nearest: bool) -> tuple[Array,
         )
         one = (c == d) & (x_hi < BRANCH_BELOW * y_lo) & (np.abs((b - a) - (r_b - r_a)) < 0.5 * y_lo)
     lo, hi = np.where(one, r_a, lo), np.where(one, r_b, hi)
-    lo, hi = _anything((y_lo == 0) | np.isinf(x_hi), lo, hi)
+    lo, hi = _undefined((y_lo == 0) | np.isinf(x_hi), lo, hi)
     return _unknown(_nan_in(a, b, c, d), lo, hi)
 
 
@@ -269,5 +308,5 @@ def _pow(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
         e_lo, e_hi = _mul(log_lo, log_hi, c, d)
         lo = np.maximum(_down(np.exp(e_lo), TRANSCENDENTAL_ULPS), 0.0)
         hi = _up(np.exp(e_hi), TRANSCENDENTAL_ULPS)
-    lo, hi = _anything(a <= 0, lo, hi)
+    lo, hi = _undefined(a <= 0, lo, hi)
     return _unknown(_nan_in(a, b, c, d), lo, hi)

@@ -53,6 +53,7 @@ from safefilter.errors import (
     CodegenError,
     CompilerNotFoundError,
     EmptyControlSetError,
+    SolverError,
     UndefinedIndexError,
 )
 from safefilter.qp import min_violation
@@ -71,7 +72,7 @@ from .interval import IntervalFunction
 from .interval_c import CompiledIntervalFunction
 from .interval_ops import _down, _mul, _up
 from .resume import check as check_resume
-from .resume import claim_digest, token
+from .resume import claim_digest, issue
 
 log = logging.getLogger("verify.joint")
 Array = NDArray[np.float64]
@@ -151,7 +152,11 @@ def _evaluator(fn: ca.Function, compiled: bool | None) -> Evaluator:
     except (CodegenError, CompilerNotFoundError) as exc:
         if compiled:
             raise
-        log.info("certify_jointly evaluates boxes in NumPy (%s)", exc)
+        log.log(
+            logging.INFO if isinstance(exc, CompilerNotFoundError) else logging.WARNING,
+            "certify_jointly evaluates boxes in NumPy (%s)",
+            exc,
+        )
         return IntervalFunction(fn)
 
 
@@ -342,6 +347,8 @@ class _Claim:
             t_star, _ = min_violation(c)
         except EmptyControlSetError:
             return math.inf
+        except SolverError:  # the LP gave no answer (extreme numbers): not confirmed
+            return None
         return t_star if t_star > 1e-12 else None
 
 
@@ -496,7 +503,7 @@ def _search(
     n, m = len(lo), claim.n_u
     scale = np.where(hi > lo, hi - lo, 1.0)
     free = hi > lo
-    total = float(np.prod(scale[free])) if free.any() else 1.0
+    total = 1.0  # volumes are in units of the region's sides (no overflow for wide regions)
     frontier = Frontier(n + m, max_open)
     slo, shi, decided = seeds
     u0 = np.full((len(slo), m), np.nan)  # no witness yet: each box finds its own
@@ -508,7 +515,7 @@ def _search(
         boxes += len(blo)
         blo, bhi, u = blo[:, :n], bhi[:, :n], blo[:, n:]
         done, u, met, smear, centre, inside = _witnesses(claim, blo, bhi, u)
-        volume = np.prod(np.where(free, bhi - blo, 1.0), axis=1)
+        volume = np.prod(np.where(free, (bhi - blo) / scale, 1.0), axis=1)
         decided += float(np.sum(volume[done])) / total
         for i in np.flatnonzero(~done & inside & ~met):
             slack = claim.refutes(centre[i])
@@ -551,7 +558,7 @@ def _search(
     left = [(b[0][:n], b[1][:n]) for b in frontier.boxes()] + stuck
     return Certificate(
         "unknown", None, np.nan, left, boxes, decided, seconds, digest,
-        token(digest, left, decided),
+        issue(digest, left, decided),
     )  # fmt: skip
 
 

@@ -10,7 +10,8 @@ edited file, or another claim's result, claims. So every unknown
   it, which holds the index, the system, the control set, eta and the side conditions;
   the region's bounds; the code of ``verify``);
 - ``token``: an HMAC-SHA256 over the claim, the exact undecided boxes and the decided
-  fraction, keyed by a secret created once per user (``<cache>/certify.key``, mode 0600).
+  fraction, keyed by a secret created once per user (``<cache>/certify.key``, mode 0600; a key
+  or folder that others could read, write or plant is refused, :class:`KeyFileError`).
 
 certify issues a token only for the remainder of a search it ran, and resumes only from
 a certificate whose claim equals the current one and whose token checks: then "proved"
@@ -23,8 +24,10 @@ from __future__ import annotations
 import functools
 import hashlib
 import hmac
+import logging
 import os
 import secrets
+import stat
 from importlib import resources
 from pathlib import Path
 
@@ -33,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 KEY_FILE = "certify.key"
+log = logging.getLogger("verify.resume")
 
 
 class ResumeError(ValueError):
@@ -65,20 +69,104 @@ def claim_digest(fn: ca.Function, lo: NDArray[np.float64], hi: NDArray[np.float6
     return h.hexdigest()
 
 
-def _key() -> bytes:
+class KeyFileError(ResumeError):
+    """The certify key, or its folder, cannot be trusted; the message says why and how to
+    fix it."""
+
+
+def _refuse(path: Path, why: str, fix: str) -> KeyFileError:
+    return KeyFileError(
+        f"the certify key {path} {why}, so someone else could forge a certificate that "
+        f"resumes to 'proved'; {fix}"
+    )
+
+
+def _check_key(path: Path, st: os.stat_result) -> None:
+    """As strict as the compile cache is with its libraries: a regular file of this user's,
+    read and written by nobody else (mode 0600)."""
+    if not stat.S_ISREG(st.st_mode):
+        raise _refuse(path, "is not a regular file", f"remove it (a new key is made): rm {path}")
+    if hasattr(os, "geteuid") and st.st_uid != os.geteuid():
+        raise _refuse(
+            path,
+            f"is owned by uid {st.st_uid}, not by you (uid {os.geteuid()})",
+            f"remove it (a new key is made, and results issued with it no longer resume): "
+            f"rm {path}",
+        )
+    if st.st_mode & 0o077:
+        raise _refuse(
+            path,
+            f"can be read or written by group or others (mode {stat.S_IMODE(st.st_mode):04o})",
+            f"remove it (a new key is made, and results issued with it no longer resume): "
+            f"rm {path}; `chmod 600` is not enough once others may have read it",
+        )
+
+
+def key_path() -> Path:
+    """Where the certify key lives: ``certify.key`` in the compile cache folder."""
     from safefilter.cache import default_cache_dir
 
-    folder = Path(default_cache_dir())
-    folder.mkdir(parents=True, exist_ok=True, mode=0o700)
-    path = folder / KEY_FILE
-    if not path.exists():
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    return Path(default_cache_dir()) / KEY_FILE
+
+
+def _key() -> bytes:
+    """The secret that vouches for resumable results, made on first use. The folder must
+    pass the compile cache's checks (this user's, no link, writable by nobody else) and
+    the key must be this user's regular file of mode 0600 and 32 bytes, read without
+    following a link; :class:`KeyFileError` otherwise."""
+    from safefilter.cache import check_private
+    from safefilter.errors import CodegenError
+
+    path = key_path()
+    folder = path.parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True, mode=0o700)
+        check_private(folder)
+    except CodegenError as exc:
+        raise KeyFileError(f"the certify key's folder is refused: {exc}") from exc
+    except OSError as exc:
+        raise KeyFileError(
+            f"cannot create the certify key's folder {folder}: {exc.strerror or exc}; set "
+            "SAFEFILTER_CACHE to a directory of your own."
+        ) from exc
+    nofollow = getattr(os, "O_NOFOLLOW", 0)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | nofollow, 0o600)
+    except FileExistsError:
+        pass
+    else:
         with os.fdopen(fd, "wb") as f:
             f.write(secrets.token_bytes(32))
-    key = path.read_bytes()
+    try:
+        fd = os.open(path, os.O_RDONLY | nofollow)
+    except OSError as exc:  # ELOOP: a symbolic link
+        if os.path.islink(path):
+            raise _refuse(path, "is a symbolic link", f"remove it: rm {path}") from exc
+        raise KeyFileError(f"cannot read the certify key {path}: {exc.strerror or exc}.") from exc
+    try:
+        _check_key(path, os.fstat(fd))
+        key = os.read(fd, 33)
+    finally:
+        os.close(fd)
     if len(key) != 32:
-        raise ResumeError(f"{path} is not a certify key (32 bytes); remove it to make a new one.")
+        raise KeyFileError(
+            f"{path} is not a certify key (32 bytes); remove it to make a new one: rm {path}"
+        )
     return key
+
+
+def issue(
+    claim: str,
+    boxes: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+    decided: float,
+) -> str:
+    """The token of an unknown result certify issues; "" (the result is still returned,
+    but cannot be resumed) where the key is refused, with a warning that says why."""
+    try:
+        return token(claim, boxes, decided)
+    except KeyFileError as exc:
+        log.warning("this unknown result cannot be resumed: %s", exc)
+        return ""
 
 
 def token(

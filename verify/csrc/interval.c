@@ -32,29 +32,44 @@ static inline double up(double x) { return -dn(-x); }
 static inline double dnk(double x, int k) { while (k-- > 0) x = dn(x); return x; }
 static inline double upk(double x, int k) { while (k-- > 0) x = up(x); return x; }
 
-static inline double nz(double x) { return x != x ? 0.0 : x; } /* 0 * inf: the 0 is exact */
-/* as verify.interval_ops._unknown: a NaN operand bound gives NaN bounds (never a number);
- * an operation that can leave its domain on its operand's interval gives [-inf, inf]. */
+/* The rule of verify.interval_ops: bounds are over the extended reals, and wherever an
+ * operation may give NaN on its operands' intervals (sqrt below 0, 0 * inf, inf - inf,
+ * sin of inf, ...) the result is unknown, NaN bounds, which every operation passes on: a
+ * finite range never stands for a value that may be NaN (the filter's fmin(NaN, 1) is 1). */
 static inline int nan4(double a, double b, double c, double d) {
     return a != a || b != b || c != c || d != d;
 }
 #define IV_UNKNOWN(lo, hi) do { *(lo) = NAN; *(hi) = NAN; return; } while (0)
-#define IV_ANYTHING(lo, hi) do { *(lo) = -INFINITY; *(hi) = INFINITY; return; } while (0)
+#define IV_UNDEFINED(lo, hi) IV_UNKNOWN(lo, hi) /* may be NaN: unknown */
+/* both bounds NaN where either is (verify.interval._settled), after every operation */
+static inline void iv_settle(double *l, double *h) {
+    if (*l != *l || *h != *h) *l = *h = NAN;
+}
+static inline int holds0(double a, double b) { return a <= 0.0 && b >= 0.0; }
+static inline int infinite(double a, double b) { return isinf(a) || isinf(b); }
 /* NumPy's minimum and maximum: NaN in, NaN out (an unknown bound stays unknown) */
 static inline double mn(double a, double b) { return (a != a || b != b) ? a + b : (a < b ? a : b); }
 static inline double mx(double a, double b) { return (a != a || b != b) ? a + b : (a > b ? a : b); }
 
 static inline void iv_mul(double a, double b, double c, double d, double *lo, double *hi) {
     if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
-    double p0 = nz(a * c), p1 = nz(a * d), p2 = nz(b * c), p3 = nz(b * d);
+    if ((holds0(a, b) && infinite(c, d)) || (holds0(c, d) && infinite(a, b)))
+        IV_UNDEFINED(lo, hi); /* 0 * inf */
+    double p0 = a * c, p1 = a * d, p2 = b * c, p3 = b * d;
     *lo = dn(mn(mn(p0, p1), mn(p2, p3)));
     *hi = up(mx(mx(p0, p1), mx(p2, p3)));
 }
 
 static inline void iv_div(double a, double b, double c, double d, double *lo, double *hi) {
     if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
-    if (c <= 0.0 && d >= 0.0) IV_ANYTHING(lo, hi); /* x / 0: +-inf or NaN for the filter */
-    double q0 = nz(a / c), q1 = nz(a / d), q2 = nz(b / c), q3 = nz(b / d);
+    if (infinite(a, b) && infinite(c, d)) IV_UNDEFINED(lo, hi); /* inf / inf */
+    if (holds0(c, d)) { /* x / 0: +-inf, or NaN where x may be 0 */
+        if (holds0(a, b)) IV_UNDEFINED(lo, hi);
+        *lo = -INFINITY;
+        *hi = INFINITY;
+        return;
+    }
+    double q0 = a / c, q1 = a / d, q2 = b / c, q3 = b / d;
     *lo = dn(mn(mn(q0, q1), mn(q2, q3)));
     *hi = up(mx(mx(q0, q1), mx(q2, q3)));
 }
@@ -89,7 +104,7 @@ static inline void iv_indicator(int sure, int never, double *lo, double *hi) {
 }
 
 static inline void iv_trig(double a, double b, int is_sin, double *lo, double *hi) {
-    if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
+    if (nan4(a, b, 0.0, 0.0) || infinite(a, b)) IV_UNKNOWN(lo, hi); /* sin(inf) is NaN */
     double fa = is_sin ? sin(a) : cos(a), fb = is_sin ? sin(b) : cos(b);
     double phase = is_sin ? IV_PI / 2 : 0.0;
     double l = dnk(mn(fa, fb), IV_TULPS), h = upk(mx(fa, fb), IV_TULPS);
@@ -105,7 +120,7 @@ static inline void iv_trig(double a, double b, int is_sin, double *lo, double *h
 
 static inline void iv_pow(double a, double b, double n, double *lo, double *hi) {
     if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
-    if (!isfinite(n)) IV_ANYTHING(lo, hi); /* x^nan is NaN; x^inf jumps between 0, 1, inf */
+    if (!isfinite(n)) IV_UNDEFINED(lo, hi); /* x^nan is NaN; x^inf jumps between 0, 1, inf */
     if (n == 0) { *lo = 1.0; *hi = 1.0; return; }
     if (n < 0) {
         double pl, ph;
@@ -119,7 +134,7 @@ static inline void iv_pow(double a, double b, double n, double *lo, double *hi) 
         return;
     }
     if (n == round(n)) { *lo = dnk(pow(a, n), IV_TULPS); *hi = upk(pow(b, n), IV_TULPS); return; }
-    if (a < 0) IV_ANYTHING(lo, hi); /* a fractional power: defined for x >= 0 only */
+    if (a < 0) IV_UNDEFINED(lo, hi); /* a fractional power: defined for x >= 0 only */
     *lo = dnk(pow(a, n), IV_TULPS);
     *hi = upk(pow(mx(b, 0.0), n), IV_TULPS);
 }
@@ -141,14 +156,14 @@ static inline void iv_if_else_zero(double a, double b, double c, double d, doubl
 
 static inline void iv_sqrt(double a, double b, double *lo, double *hi) {
     if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
-    if (a < 0) IV_ANYTHING(lo, hi); /* NaN below 0 */
+    if (a < 0) IV_UNDEFINED(lo, hi); /* NaN below 0 */
     *lo = mx(dnk(sqrt(a), 2), 0.0);
     *hi = upk(sqrt(mx(b, 0.0)), 2);
 }
 
 static inline void iv_log(double a, double b, double *lo, double *hi) {
     if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
-    if (a <= 0) IV_ANYTHING(lo, hi); /* -inf at 0, NaN below */
+    if (a <= 0) IV_UNDEFINED(lo, hi); /* -inf at 0, NaN below */
     *lo = dnk(log(a), IV_TULPS);
     *hi = upk(log(mx(b, 0.0)), IV_TULPS);
 }
@@ -160,9 +175,20 @@ static inline void iv_fabs(double a, double b, double *lo, double *hi) {
 }
 
 static inline void iv_add(double a, double b, double c, double d, double *lo, double *hi) {
+    if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
+    if ((b == INFINITY && c == -INFINITY) || (a == -INFINITY && d == INFINITY))
+        IV_UNDEFINED(lo, hi); /* inf - inf */
     double l = dn(a + c); /* a sum of nonnegatives stays >= 0 */
     *lo = (a >= 0 && c >= 0) ? mx(l, 0.0) : l;
     *hi = up(b + d);
+}
+
+static inline void iv_sub(double a, double b, double c, double d, double *lo, double *hi) {
+    if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
+    if ((b == INFINITY && d == INFINITY) || (a == -INFINITY && c == -INFINITY))
+        IV_UNDEFINED(lo, hi); /* inf - inf */
+    *lo = dn(a - d);
+    *hi = up(b - c);
 }
 
 static inline double sgn(double x) { return x > 0 ? 1.0 : (x < 0 ? -1.0 : x); }
@@ -170,13 +196,13 @@ static inline double sgn(double x) { return x > 0 ? 1.0 : (x < 0 ? -1.0 : x); }
 /* tanh, atan, asin, sinh, expm1, log1p, asinh, acosh, atanh, erf (increasing) and acos
  * (decreasing), as verify.interval_ops._monotone, with its domains (_OUTSIDE): asin and acos
  * are NaN outside [-1, 1], log1p at and below -1 is -inf or NaN, acosh is NaN below 1,
- * atanh is +-inf at +-1 and NaN beyond, so [-inf, inf] there. */
+ * atanh is +-inf at +-1 and NaN beyond: unknown there. */
 static inline void iv_monotone(double a, double b, int op, double *lo, double *hi) {
     if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
-    if ((op == 2 || op == 3) && (a < -1.0 || b > 1.0)) IV_ANYTHING(lo, hi);
-    if (op == 6 && a <= -1.0) IV_ANYTHING(lo, hi);
-    if (op == 8 && a < 1.0) IV_ANYTHING(lo, hi);
-    if (op == 9 && (a <= -1.0 || b >= 1.0)) IV_ANYTHING(lo, hi);
+    if ((op == 2 || op == 3) && (a < -1.0 || b > 1.0)) IV_UNDEFINED(lo, hi);
+    if (op == 6 && a <= -1.0) IV_UNDEFINED(lo, hi);
+    if (op == 8 && a < 1.0) IV_UNDEFINED(lo, hi);
+    if (op == 9 && (a <= -1.0 || b >= 1.0)) IV_UNDEFINED(lo, hi);
     switch (op) {
     case 0: *lo = mx(dnk(tanh(a), IV_TULPS), -1.0); *hi = mn(upk(tanh(b), IV_TULPS), 1.0); break;
     case 1: *lo = dnk(atan(a), IV_TULPS); *hi = upk(atan(b), IV_TULPS); break;
@@ -210,13 +236,13 @@ static inline void iv_copysign(double a, double b, double c, double d, double *l
 
 /* fmod(x, y) or, nearest, remainder(x, y), as verify.interval_ops._fmod: exact, at most |x|,
  * below |y| (fmod, x's sign) or |y| / 2 (remainder); x itself where |x| is below that for
- * every y; exactly [r(a), r(b)] for a constant y and a box on one branch; [-inf, inf]
+ * every y; exactly [r(a), r(b)] for a constant y and a box on one branch; unknown
  * where y may be 0 or x infinite (NaN). */
 static inline void iv_fmod(double a, double b, double c, double d, int nearest, double *lo,
                            double *hi) {
     if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
     double x_hi = iv_abs_hi(a, b), y_lo = iv_abs_lo(c, d), y_hi = iv_abs_hi(c, d);
-    if (y_lo == 0 || isinf(x_hi)) IV_ANYTHING(lo, hi);
+    if (y_lo == 0 || isinf(x_hi)) IV_UNDEFINED(lo, hi);
     if (nearest ? 2.0 * x_hi <= y_lo : x_hi < y_lo) { *lo = a; *hi = b; return; }
     if (c == d && x_hi < IV_BRANCH_BELOW * y_lo) { /* a constant period: one branch? */
         double ra = nearest ? remainder(a, c) : fmod(a, c), rb = nearest ? remainder(b, c) : fmod(b, c);
@@ -235,7 +261,7 @@ static inline void iv_fmod(double a, double b, double c, double d, int nearest, 
 /* pow(x, y) with y a variable, as verify.interval_ops._pow: exp(y log x) for x > 0 */
 static inline void iv_vpow(double a, double b, double c, double d, double *lo, double *hi) {
     if (nan4(a, b, c, d)) IV_UNKNOWN(lo, hi);
-    if (a <= 0) IV_ANYTHING(lo, hi); /* NaN for a fractional y below 0, inf at 0 for y < 0 */
+    if (a <= 0) IV_UNDEFINED(lo, hi); /* NaN for a fractional y below 0, inf at 0 for y < 0 */
     double l, h;
     iv_mul(dnk(log(a), IV_TULPS), upk(log(b), IV_TULPS), c, d, &l, &h);
     *lo = mx(dnk(exp(l), IV_TULPS), 0.0);
@@ -255,10 +281,14 @@ static inline void iv_hypot(double a, double b, double c, double d, double *lo, 
 }
 
 static inline void iv_tan(double a, double b, double *lo, double *hi) {
-    if (nan4(a, b, 0.0, 0.0)) IV_UNKNOWN(lo, hi);
+    if (nan4(a, b, 0.0, 0.0) || infinite(a, b)) IV_UNKNOWN(lo, hi); /* tan(inf) is NaN */
     double k_lo, k_hi;
     iv_multiples(a, b, IV_PI / 2, &k_lo, &k_hi);
-    if (k_hi >= k_lo || mx(fabs(a), fabs(b)) > IV_TRIG_EXACT_BELOW) IV_ANYTHING(lo, hi); /* a pole */
+    if (k_hi >= k_lo || mx(fabs(a), fabs(b)) > IV_TRIG_EXACT_BELOW) { /* a pole */
+        *lo = -INFINITY;
+        *hi = INFINITY;
+        return;
+    }
     *lo = dnk(tan(a), IV_TULPS);
     *hi = upk(tan(b), IV_TULPS);
 }

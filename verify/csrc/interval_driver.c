@@ -60,7 +60,8 @@ static int iv_decided(const double *ohi) {
 
 /* One step over nb boxes. A box is done when it lies outside a side condition (an
  * output 3.. surely < 0), surely has phi < 0, or surely has margin <= 0 and a nonempty
- * control set; the done boxes' volume (over the free dimensions) is added to *volume.
+ * control set; the done boxes' volume (over the free dimensions, in units of scale, the
+ * region's sides) is added to *volume.
  * Each of the m undecided boxes j (returned) gets: its index, bounds, centre and the
  * values there, the lower bound of its margin, and the halves: left = [lo, left_hi],
  * right = [right_lo, hi], split at the middle of its widest side relative to scale (or,
@@ -112,7 +113,7 @@ int64_t iv_step(int64_t nb, const double *lo, const double *hi, const double *sc
 #endif
         if (done) {
             double v = 1.0;
-            for (int i = 0; i < IV_NIN; ++i) v *= free_dims[i] != 0 ? h[i] - l[i] : 1.0;
+            for (int i = 0; i < IV_NIN; ++i) v *= free_dims[i] != 0 ? (h[i] - l[i]) / scale[i] : 1.0;
             *volume += v;
             continue;
         }
