@@ -98,6 +98,13 @@ class ControlAuthority:
         bound = self.cfg.filter_u_max if self._filtering else self.cfg.policy_u_max
         return np.clip(u, -bound, bound)
 
+    def learner_action(self, action: Any, shape: tuple[int, ...], what: str = "action") -> NDArray:
+        """``action`` as ``step`` takes it outside the filter's block: checked (numbers,
+        not booleans; finite; this shape) and clipped to the learner's range. The wrappers
+        give a policy's action this authority before the filter adds what safety needs."""
+        bound = self.cfg.policy_u_max
+        return np.clip(check_action(action, shape, what), -bound, bound)
+
 
 class _Authority:
     """The ``with`` block of :meth:`ControlAuthority.filter_authority` (a plain object, not

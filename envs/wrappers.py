@@ -20,13 +20,36 @@ def _authority(env: Any) -> contextlib.AbstractContextManager[None]:
     return grant() if grant is not None else contextlib.nullcontext()
 
 
+def _learner_action(env: Any, action: Any, shape: tuple[int, ...], what: str) -> NDArray:
+    """``action`` with exactly the authority the bare environment gives it: checked and
+    clipped as its ``step`` does (:meth:`envs.clustered.ControlAuthority.learner_action`);
+    for another environment, checked and clipped to its Box action space."""
+    if action is None:  # the filter's own words for it (a ValueError and a TypeError)
+        from safefilter.errors import InputTypeError
+
+        raise InputTypeError(f"u_ref is None; pass the policy's {what}, shape {shape}.")
+    take = getattr(env.unwrapped, "learner_action", None)
+    if take is not None:
+        return take(action, shape, what)  # type: ignore[no-any-return]
+    from .clustered import check_action
+
+    space = env.single_action_space if isinstance(env, VectorEnv) else env.action_space
+    a = check_action(action, shape, what)
+    if isinstance(space, gym.spaces.Box):
+        a = np.clip(a, space.low.astype(float), space.high.astype(float))
+    return a
+
+
 class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Filters every action through ``filt(robot_state, sensed_obstacles, action)``.
 
-    The wrapper's action space is the environment's (the learner's range); the
-    environment receives the filter's control inside its ``filter_authority()`` block,
-    so the filter may use its full range (``filter_action_space``).
-    ``info`` gains ``u_ref`` (the policy's action), ``u_applied``, ``filter_status``,
+    The wrapper's action space is the environment's (the learner's range), and an action
+    has exactly the authority the bare environment gives it: checked as its ``step``
+    checks one (numbers, not booleans; finite; the shape) and clipped to that range before
+    the filter sees it. The environment receives the filter's control inside its
+    ``filter_authority()`` block, so the filter may use its full range
+    (``filter_action_space``) for what safety needs, and only for that.
+    ``info`` gains ``u_ref`` (the policy's action, as clipped), ``u_applied``, ``filter_status``,
     ``slack``, ``safety_intervened`` (this step), and the per-episode counts
     ``interventions`` (steps the filter changed the action while some obstacle was
     constrained: :attr:`safefilter.FilterResult.safety_intervened`; a u_ref that only
@@ -49,6 +72,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.Wrapper.__init__(self, env)
         self.filter = filt
         self._slots = getattr(filt, "max_obstacles", None)
+        self.filter_shape = tuple(env.action_space.shape or (2,))
         self._state: dict[str, Any] = {}
         self.interventions = 0
         self.projections = 0
@@ -69,6 +93,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self._slots is not None and len(obstacles) > self._slots:
             dropped = len(obstacles) - self._slots
             obstacles = obstacles[: self._slots]  # nearest first
+        action = _learner_action(self.env, action, self.filter_shape, "action")
         result = self.filter(self._state["robot_state"], obstacles, action)
         with _authority(self.env):
             obs, reward, terminated, truncated, info = self.env.step(result.u)
@@ -78,7 +103,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.infeasible_steps += result.status == "infeasible"
         self._state = info
         info.update(
-            u_ref=np.asarray(action, dtype=float),
+            u_ref=action,
             u_applied=result.u,
             filter_status=result.status,
             slack=result.slack,
@@ -162,7 +187,8 @@ class SafetyFilterVectorWrapper(VectorWrapper):
     def step(self, actions: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray, dict[str, Any]]:
         if not self._info:
             raise RuntimeError("call reset() before step().")
-        actions = np.asarray(actions, dtype=float)
+        shape = (self.num_envs, *(self.single_action_space.shape or (2,)))
+        actions = _learner_action(self.env, actions, shape, "actions")
         u, codes, slack, safety = self._filter(actions)
         codes[self._ended] = 0  # these sub-environments reset now; their action is ignored
         safety[self._ended] = False

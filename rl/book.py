@@ -17,10 +17,12 @@ CPU: a run recomputes bit for bit only on the kind of CPU it was computed on.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
 import logging
+import shlex
 import subprocess
 import time
 from importlib import resources
@@ -31,15 +33,21 @@ from .config import RunConfig, StopRule
 from .records import (
     RecordsError,
     episode_line,
+    hold_file,
     load_checkpoint,
     move_aside,
     open_append,
     read_lines,
     reclaim,
+    refuse_read_only,
+    release_file,
+    restore_lines,
     same_episode,
     save_checkpoint,
     still_writing,
+    sweep_temporaries,
     truncate_torn,
+    why_not,
     write_atomic,
 )
 
@@ -100,9 +108,45 @@ def machine() -> dict[str, str]:
         "cpu": model or platform.processor() or platform.machine(),
         "kind": _cpu(),
         "isa": torch.backends.cpu.get_cpu_capability(),
+        "features": " ".join(cpu_features()),
         "bf16_matmul": "onednn" if native_bf16() else "float32",
         "torch": torch.__version__,
     }
+
+
+VECTOR_FEATURES = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl",
+                   "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16")  # fmt: skip
+"""The CPU flags that decide which vector code the kernels and torch run."""
+
+
+def cpu_features() -> list[str]:
+    """Which of :data:`VECTOR_FEATURES` this CPU has (Linux's /proc/cpuinfo; none elsewhere)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = set(
+                next((ln.split(":", 1)[1].split() for ln in f if ln.startswith("flags")), [])
+            )
+    except OSError:
+        return []
+    return [name for name in VECTOR_FEATURES if name in flags]
+
+
+def toolchain() -> dict[str, str]:
+    """The C compiler that builds the run's compiled code (the filter, the environment's
+    and the population's kernels): its command (``$CC`` with its flags, or the first of
+    cc, gcc and clang), its version and the kernels' flags. Part of a run's provenance: a
+    resume by another toolchain is treated like a resume by other sources."""
+    from safefilter.cache import compiler_command, compiler_id
+    from safefilter.errors import SafeFilterError
+
+    from .fused import CFLAGS
+
+    try:
+        command = compiler_command()
+        cc, version = shlex.join(command), compiler_id(command[0])
+    except SafeFilterError as exc:  # no compiler: nothing is compiled, say why
+        cc, version = "", str(exc).split(":")[0]
+    return {"cc": cc, "version": version, "kernel_flags": " ".join(CFLAGS)}
 
 
 def machine_note(header: dict[str, Any]) -> str:
@@ -148,6 +192,16 @@ class RunBook:
     ) -> None:
         self.cfg, self.stop, self.paths, self.allow_mixed = cfg, stop, paths, allow_mixed
         self.checkpoint_seconds = checkpoint_seconds
+        self._out: Any = None
+        self._held = hold_file(paths.records)  # a second writer is refused before reading
+        try:
+            self._open()
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self) -> None:
+        cfg, paths = self.cfg, self.paths
         self.header, self.records, self.lines, self._torn = self._read_or_move_aside()
         want = cfg.config_hash()
         if self.header is not None and self.header.get("config_hash") != want:
@@ -157,7 +211,6 @@ class RunBook:
                 f"{cfg.seed}); use another --out directory (with its own --checkpoints) or "
                 "remove it."
             )
-        self._out: Any = None
 
     @property
     def finished(self) -> bool:
@@ -181,14 +234,32 @@ class RunBook:
         """Restore ``trainer`` from the checkpoint (if any), write a new run's header,
         and open the records for appending."""
         cfg, paths, want = self.cfg, self.paths, self.cfg.config_hash()
+        for gone in sweep_temporaries(paths.checkpoint) + sweep_temporaries(paths.records):
+            log.info("removed %s, left by a write that was killed", gone)
+        refuse_read_only(paths.records)
         if paths.checkpoint.exists() or paths.checkpoint.is_symlink():
-            state = load_checkpoint(paths.checkpoint, paths.records, self.lines)
+            head = self._file_head()
+            state = load_checkpoint(paths.checkpoint, paths.records, self.lines, head)
             if state["config_hash"] != want:
                 raise RecordsError(
                     f"{paths.checkpoint} is a checkpoint of config {state['config_hash']}, "
                     f"not {want}; remove it to start this run afresh."
                 )
-            trainer.load(state)
+            if state["records_episodes"] > len(self.lines):  # rolled back after it
+                found = restore_lines(paths.records, state)
+                log.warning("%s was behind its checkpoint: %s", paths.records, found)
+                self.header, self.records, self.lines, self._torn = self._read_or_move_aside()
+                self._held = hold_file(paths.records, self._held)
+            try:
+                trainer.load(state)
+            except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as exc:
+                raise RecordsError(
+                    f"checkpoint {paths.checkpoint} does not fit this run's trainer "
+                    f"({type(exc).__name__}: {exc}): it holds another layout of the training "
+                    "state (another trainer, variant or version of the code). Remove it to "
+                    "restart the run from episode 0 (each recomputed episode is checked "
+                    "against its record), or resume with the code that wrote it."
+                ) from None
         if self.header is not None:
             self._check_source(trainer.episode)
         if self.records and not (paths.checkpoint.exists() or paths.checkpoint.is_symlink()):
@@ -205,6 +276,7 @@ class RunBook:
                 "commit": git_commit(),
                 "source_digest": source_digest(),
                 "machine": machine(),
+                "toolchain": toolchain(),
             }
             write_atomic(paths.records, (json.dumps({"header": self.header}) + "\n").encode())
         elif self._torn:
@@ -212,9 +284,18 @@ class RunBook:
         self.recorded, self.records = self.records, self.records[: trainer.episode]
         self._last_save = time.monotonic()
         self._out = open_append(paths.records)
+        self._held = hold_file(paths.records, self._held)
         with open(paths.records, "rb") as f:
             self._head = f.readline()  # the header line as the file has it
         self._size = len(self._written())
+
+    def _file_head(self) -> bytes | None:
+        """The records file's header line as it stands, or None where it has none."""
+        try:
+            with open(self.paths.records, "rb") as f:
+                return f.readline() or None
+        except FileNotFoundError:
+            return None
 
     def _check_source(self, episode: int) -> None:
         """A run is resumed by the sources that started it (older headers have no digest),
@@ -225,14 +306,19 @@ class RunBook:
         once."""
         assert self.header is not None
         theirs = self.header.get("source_digest")
+        tools = toolchain()
         note = {
             "episode": episode,
             "commit": git_commit(),
             "source_digest": source_digest(),
             "machine": machine(),
+            "toolchain": tools,
         }
-        mixed = theirs is not None and theirs != source_digest()
-        if mixed and not self.allow_mixed:
+        other_sources = theirs is not None and theirs != source_digest()
+        their_tools = self.header.get("toolchain")  # older headers do not say
+        other_tools = their_tools is not None and their_tools != tools
+        mixed = other_sources or other_tools
+        if other_sources and not self.allow_mixed:
             raise RecordsError(
                 f"{self.paths.records} was started by sources with digest {theirs} (commit "
                 f"{self.header.get('commit')}); this code's digest is {source_digest()}. "
@@ -240,10 +326,25 @@ class RunBook:
                 "--pin COMMIT), or move the file aside to restart the run, or pass "
                 "--allow-mixed to go on with this code (the run is then marked mixed)."
             )
+        if other_tools and not self.allow_mixed:
+            assert their_tools is not None
+            raise RecordsError(
+                f"{self.paths.records} was started with the C compiler "
+                f"{their_tools.get('cc')!r} ({their_tools.get('version')}, kernel flags "
+                f"{their_tools.get('kernel_flags')!r}); this process has "
+                f"{tools['cc']!r} ({tools['version']}, {tools['kernel_flags']!r}), whose "
+                "numbers may differ. Resume it "
+                "with that compiler (set CC as it was), or move the file aside to restart "
+                "the run, or pass --allow-mixed to go on (the run is then marked mixed)."
+            )
         markers = [resume_log(self.paths.records)]
         if mixed:
             markers.append(mixed_marker(self.paths.records))
-            log.warning("%s: resumed by other sources; marked mixed", self.paths.records)
+            log.warning(
+                "%s: resumed by other %s; marked mixed",
+                self.paths.records,
+                "sources" if other_sources else "compiler",
+            )
         for marker in markers:
             with open(marker, "a") as f:
                 f.write(json.dumps(note) + "\n")
@@ -263,8 +364,16 @@ class RunBook:
         else:
             self._keep_file()
             line = episode_line(rec)
-            self._out.write(line + "\n")
-            self._out.flush()
+            try:
+                self._out.write(line + "\n")
+                self._out.flush()
+            except OSError as exc:
+                self._drop_torn()
+                raise RecordsError(
+                    f"could not append episode {i} to {self.paths.records}: {why_not(exc)}. "
+                    "Nothing was lost: the run resumes from its last checkpoint once that is "
+                    "fixed."
+                ) from None
             self.lines.append(line)
             self._size += len(line.encode()) + 1
             self._keep_file()
@@ -287,7 +396,21 @@ class RunBook:
         found = reclaim(path, self._written())
         self._out.close()
         self._out = open_append(path)
+        self._held = hold_file(path, self._held)
         log.warning("%s was replaced or cut while its run wrote it: %s", path, found)
+
+    def _drop_torn(self) -> None:
+        """After a failed append: whatever part of the line reached the file goes (the
+        file holds exactly the lines this run counts)."""
+        try:
+            self._out.close()
+        except OSError:
+            pass
+        self._out = None
+        with contextlib.suppress(OSError, RecordsError):
+            reclaim(self.paths.records, self._written())
+        with contextlib.suppress(OSError):
+            self._out = open_append(self.paths.records)
 
     def checkpoint_due(self) -> bool:
         """Whether to checkpoint now (the run finished, or the interval has passed)."""
@@ -296,11 +419,26 @@ class RunBook:
     def save(self, state: dict[str, Any]) -> None:
         self._keep_file()  # the checkpoint binds to lines the file must hold
         save_checkpoint(
-            self.paths.checkpoint, state, self.paths.records, self.lines[: len(self.records)]
+            self.paths.checkpoint,
+            state,
+            self.paths.records,
+            self.lines[: len(self.records)],
+            self._head,
         )
         self._last_save = time.monotonic()
 
     def close(self) -> None:
+        """Stop writing, however the run stops (its end, an error, Ctrl-C or SIGTERM): the
+        records path is made to hold every line this run wrote first (put back if the file
+        was replaced, cut or deleted since the last episode)."""
         if self._out is not None:
-            self._out.close()
-            self._out = None
+            try:
+                self._keep_file()
+            except (RecordsError, OSError) as exc:
+                log.warning("%s: %s", self.paths.records, exc)
+            finally:
+                with contextlib.suppress(OSError):
+                    self._out.close()
+                self._out = None
+        release_file(self._held)
+        self._held = None

@@ -26,7 +26,7 @@ import torch
 
 from .book import RunBook
 from .config import RunConfig, StopRule
-from .processes import keep_freed_memory
+from .processes import keep_freed_memory, stop_cleanly
 from .records import RecordsError, run_lock
 from .runner import RunPaths, Trainer
 from .stacked import StackedTD3
@@ -50,6 +50,15 @@ def owned(obj: Any) -> Any:
     if isinstance(obj, list | tuple):
         return type(obj)(owned(v) for v in obj)
     return obj
+
+
+def _failure(paths: RunPaths, exc: Exception) -> str:
+    """One line on a member that failed: the error, and its files where the message does
+    not name them."""
+    text = f"{type(exc).__name__}: {exc}".replace("\n", " ")
+    if not isinstance(exc, RecordsError) and str(paths.records) not in text:
+        text += f" (run {paths.records}, checkpoint {paths.checkpoint})"
+    return text
 
 
 def check_members(configs: Sequence[RunConfig]) -> None:
@@ -156,6 +165,7 @@ def run_population(
             try:
                 lock.enter_context(run_lock(paths[i].records))
                 book = RunBook(configs[i], stop, paths[i], checkpoint_seconds, allow_mixed)
+                lock.callback(book.close)
                 if book.finished:
                     done[i] = book.records
                     lock.close()
@@ -163,46 +173,48 @@ def run_population(
                 trainer = Trainer(configs[i])
                 trainer.own_torch_stream()
                 book.start(trainer)
-            except (ValueError, OSError, RecordsError) as exc:  # it alone fails
+            except Exception as exc:  # noqa: BLE001 - whatever it is, it alone fails
                 lock.close()
-                failed[i] = f"{type(exc).__name__}: {exc}".replace("\n", " ")
+                failed[i] = _failure(paths[i], exc)
                 continue
             trainer.begin_episode()
             active.append(_Member(i, trainer, book, lock))
             joining.append(trainer)
         return joining
 
-    pop = Population(admit(), configs[0].dtype if configs else "float32")
-    try:
-        while active:
-            leaving = []
-            for slot in pop.step():
-                m = active[slot]
-                try:
-                    rec = m.book.add(m.trainer.end_episode())
-                    if on_episode is not None:
-                        on_episode(m.index, rec)
-                    if m.book.checkpoint_due():
-                        m.book.save(pop.state(slot))
-                except RecordsError as exc:  # a recomputed episode differs, its file was
-                    # replaced by another, its checkpoint could not be written: it alone stops
-                    failed[m.index] = f"RecordsError: {exc}".replace("\n", " ")
-                    leaving.append(slot)
-                    continue
-                if m.book.finished:
-                    leaving.append(slot)
-                else:
-                    m.trainer.begin_episode()
-            if leaving:
-                for slot in reversed(leaving):
-                    m = active.pop(slot)
-                    m.book.close()
-                    m.lock.close()
-                    if m.index not in failed:
-                        done[m.index] = m.book.records
-                pop.replace(leaving, admit())
-    finally:
-        for m in active:  # interrupted: every file closed, every lock released
-            m.book.close()
-            m.lock.close()
+    with stop_cleanly():  # SIGTERM stops it as Ctrl-C does: every file closed
+        pop = Population(admit(), configs[0].dtype if configs else "float32")
+        try:
+            while active:
+                leaving = []
+                for slot in pop.step():
+                    m = active[slot]
+                    try:
+                        rec = m.book.add(m.trainer.end_episode())
+                        if on_episode is not None:
+                            on_episode(m.index, rec)
+                        if m.book.checkpoint_due():
+                            m.book.save(pop.state(slot))
+                    except Exception as exc:  # noqa: BLE001 - a recomputed episode differs,
+                        # its file was replaced by another or cannot be written, its checkpoint
+                        # could not be written: whatever it is, it alone stops
+                        failed[m.index] = _failure(paths[m.index], exc)
+                        leaving.append(slot)
+                        continue
+                    if m.book.finished:
+                        leaving.append(slot)
+                    else:
+                        m.trainer.begin_episode()
+                if leaving:
+                    for slot in reversed(leaving):
+                        m = active.pop(slot)
+                        m.book.close()
+                        m.lock.close()
+                        if m.index not in failed:
+                            done[m.index] = m.book.records
+                    pop.replace(leaving, admit())
+        finally:
+            for m in active:  # interrupted: every file closed, every lock released
+                m.book.close()
+                m.lock.close()
     return done, failed

@@ -9,6 +9,7 @@ the others go on, and the sweep reports every failure in one line each at the en
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import multiprocessing
 import os
@@ -16,7 +17,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,6 +52,27 @@ def die_with_parent(parent: int) -> None:
                 os._exit(1)
 
     threading.Thread(target=watch, daemon=True, name="parent-watchdog").start()
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"stopped by signal {signum}")
+
+
+@contextlib.contextmanager
+def stop_cleanly() -> Iterator[None]:
+    """For the block, SIGTERM stops the process as Ctrl-C does (KeyboardInterrupt), so
+    that every run closes its files on the way out (:meth:`rl.book.RunBook.close` puts
+    back lines a replaced records file lost). Only in the main thread, and only where
+    SIGTERM has its default action (a caller's own handler is kept)."""
+    main = threading.current_thread() is threading.main_thread()
+    if not main or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        yield
+        return
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def keep_freed_memory() -> bool:

@@ -3,24 +3,35 @@
 *A records file holds episodes 0..n-1 exactly once, each written by one process of one
 run, or the runner refuses with a message that names the file and what to do.*
 
-How it is kept:
+It holds however a run stops: at its end, on an error, by Ctrl-C or SIGTERM (both close
+the run's files, :meth:`rl.book.RunBook.close`, which puts back what a replaced file
+lost), or by SIGKILL (the checkpoint carries the lines it is bound to, and the resume
+writes back those a rolled-back file lacks). How it is kept:
 
 - **One writer.** A run holds an exclusive lock (``flock``) on ``<records>.lock`` for its
-  whole life; a second writer, in this process or another, is refused at once with the
-  holder's pid. The kernel drops the lock when its holder dies, SIGKILL included.
+  whole life, and one on the records file itself (:func:`hold_file`), so a lock file
+  deleted under it (``git clean -X``) lets no second writer in; a second writer, in this
+  process or another, is refused at once with the holder's pid. The kernel drops the
+  locks when their holder dies, SIGKILL included.
 - **Strict reading.** Line 1 is the header, line i + 2 is episode i; a line that is not
   a JSON object, lacks a field or is out of order is an error naming the file and the
   line. Only a torn last line (no newline: a kill mid-write) is tolerated, and it is cut
   off before the run appends again.
 - **Checkpoints belong to their records.** A checkpoint file starts with a line giving its
-  format and the SHA-256 of the rest, and carries the records file it belongs to and the
-  digest of that file's first k episode lines. On resume all of it is checked: a
-  checkpoint of other records, of other episodes, or with a flipped byte is refused.
+  format and the SHA-256 of the rest, and carries the records file it belongs to (its
+  absolute path and its path relative to the checkpoint's folder, so that a results
+  folder moved with its checkpoints, or mounted elsewhere, resumes), the digest of that
+  file's first k episode lines and the lines themselves, with the header line. On resume
+  all of it is checked: a checkpoint of other records, of other episodes, or with a
+  flipped byte is refused; records that are the start of the checkpoint's (rolled back,
+  cut or deleted after it) get the rest back from it.
 - **Resume never renumbers.** Episodes recorded after the checkpoint are recomputed and
   each must equal, field for field but ``wall_time``, the line already there (the run is
   deterministic); the file is appended to, never rewritten.
 - **Temporary files** are created exclusively with unique names in the target folder
-  (``mkstemp``) and renamed over the target; nothing is written through a symbolic link.
+  (``mkstemp``) and renamed over the target, keeping its mode; those a kill left are
+  removed when the run starts again; nothing is written through a symbolic link, and a
+  records file made read-only is refused, not rewritten.
 - **The file stays the run's while it writes.** Before and after each append the run
   checks that the path still names the file it appends to, at the size it wrote (a
   ``git stash``, ``git checkout``, an editor or a copy can put another file there, and a
@@ -159,28 +170,71 @@ def move_aside(*paths: Path) -> list[Path]:
 
 def write_atomic(path: Path, data: bytes) -> None:
     """Write ``data`` to a fresh, exclusively created temporary file in ``path``'s folder
-    and rename it over ``path`` (a link at ``path`` is replaced, never followed).
+    and rename it over ``path`` (a link at ``path`` is replaced, never followed), keeping
+    the mode of the file it replaces.
 
     Raises:
-        RecordsError: the disk is full or the folder is not writable (the temporary file
-            is removed; ``path`` is untouched).
+        RecordsError: the folder cannot be made or written, the disk is full or the file
+            too large (the temporary file is removed; ``path`` is untouched).
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    tmp = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TMP_SUFFIX)
         with os.fdopen(fd, "wb") as f:
+            with contextlib.suppress(FileNotFoundError):
+                old = os.stat(path, follow_symlinks=False)
+                if stat.S_ISREG(old.st_mode):
+                    os.fchmod(f.fileno(), stat.S_IMODE(old.st_mode))
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except OSError as exc:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        why = "the disk is full" if exc.errno == errno.ENOSPC else str(exc)
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
         raise RecordsError(
-            f"could not write {path}: {why}. Nothing was lost: the run resumes from its last "
-            "checkpoint once there is room."
+            f"could not write {path}: {why_not(exc)}. Nothing was lost: the run resumes from "
+            "its last checkpoint once that is fixed."
         ) from None
+
+
+TMP_SUFFIX = ".tmp"
+"""The suffix of :func:`write_atomic`'s temporary files (``.<name>.<random>.tmp``)."""
+
+
+def why_not(exc: OSError) -> str:
+    """An OSError of a write, in words, with the fix."""
+    if exc.errno == errno.ENOSPC:
+        return "the disk is full (free some space)"
+    if exc.errno == errno.EFBIG:
+        return "the file would pass the file-size limit (raise it: ulimit -f)"
+    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return f"{exc.strerror} (make the folder writable for this user)"
+    if exc.errno in (errno.ENOTDIR, errno.EEXIST):
+        return f"{exc.strerror}: a file stands where a folder should ({exc.filename})"
+    return str(exc)
+
+
+def sweep_temporaries(path: Path) -> list[Path]:
+    """Remove the temporary files :func:`write_atomic` left beside ``path`` when its
+    process was killed mid-write (the caller holds the run's lock, so no writer of this
+    run is alive); returns them."""
+    gone = []
+    with contextlib.suppress(OSError):
+        for tmp in path.parent.glob(f".{glob_escape(path.name)}.*{TMP_SUFFIX}"):
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+                gone.append(tmp)
+    return gone
+
+
+def glob_escape(name: str) -> str:
+    """``name`` with glob's special characters taken literally."""
+    import glob
+
+    return glob.escape(name)
 
 
 def open_append(path: Path) -> io.TextIOWrapper:
@@ -241,6 +295,57 @@ def truncate_torn(path: Path) -> None:
     write_atomic(path, keep)
 
 
+def hold_file(path: Path, held: int | None = None) -> int | None:
+    """Lock the records file itself (``flock`` on its inode) for as long as the run writes
+    it, beside its lock file: a lock file deleted under a running run (``git clean -X``)
+    then lets no second writer in. Returns the descriptor that holds the lock (``held``
+    where it already holds this file; it is released where the path now names another).
+
+    Raises:
+        RunLockedError: another process holds the file.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    except OSError:  # no file yet (or a link, refused elsewhere): nothing to hold
+        return held
+    if held is not None and os.fstat(held)[1:3] == os.fstat(fd)[1:3]:
+        os.close(fd)
+        return held
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise RunLockedError(
+            f"{path} is being written by another process, although its lock file "
+            f"{path.name}.lock is free (deleted while that run wrote, by git clean -X, say): "
+            "wait for that run to finish or stop it before starting this one."
+        ) from None
+    release_file(held)
+    return fd
+
+
+def release_file(held: int | None) -> None:
+    """Let go of :func:`hold_file`'s lock."""
+    if held is not None:
+        with contextlib.suppress(OSError):
+            os.close(held)
+
+
+def refuse_read_only(path: Path) -> None:
+    """A records file its owner made read-only is not written (appended to, or cut where a
+    kill tore its last line): the run refuses instead of replacing it."""
+    try:
+        st = os.stat(path, follow_symlinks=False)
+    except FileNotFoundError:
+        return
+    if stat.S_ISREG(st.st_mode) and not st.st_mode & stat.S_IWUSR:
+        raise RecordsError(
+            f"{path} is read-only (mode {stat.S_IMODE(st.st_mode):04o}), so its run cannot go "
+            f"on writing it: make it writable (chmod u+w {path}) to resume the run, or move "
+            "it aside to restart it."
+        )
+
+
 _held: dict[str, int] = {}  # records paths this process holds locks on
 
 
@@ -276,15 +381,29 @@ def run_lock(records: Path) -> Iterator[None]:
         os.close(fd)  # releases the lock
 
 
-def save_checkpoint(path: Path, state: dict[str, Any], records: Path, lines: list[str]) -> None:
-    """Write ``state`` bound to the first ``len(lines)`` episodes of ``records``."""
+def _relative(records: Path, checkpoint: Path) -> str:
+    """Where ``records`` lies seen from ``checkpoint``'s folder: what stays the same when
+    the results folder (with its checkpoints) is moved or mounted elsewhere."""
+    return os.path.relpath(records.resolve(), checkpoint.parent.resolve())
+
+
+def save_checkpoint(
+    path: Path, state: dict[str, Any], records: Path, lines: list[str], head: bytes = b""
+) -> None:
+    """Write ``state`` bound to the first ``len(lines)`` episodes of ``records``: their
+    digest, the records' path (absolute, and relative to the checkpoint's folder) and the
+    lines themselves with the header line ``head``, so that a records file rolled back
+    after the checkpoint gets them back at the resume (:func:`restore_lines`)."""
     import torch
 
     state = dict(
         state,
         records_file=str(records.resolve()),
+        records_relative=_relative(records, path),
         records_episodes=len(lines),
         records_digest=digest(lines),
+        records_head=head.decode(),
+        records_lines=list(lines),
     )
     buf = io.BytesIO()
     torch.save(state, buf)
@@ -292,9 +411,15 @@ def save_checkpoint(path: Path, state: dict[str, Any], records: Path, lines: lis
     write_atomic(path, MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
 
 
-def load_checkpoint(path: Path, records: Path, lines: list[str]) -> dict[str, Any]:
+def load_checkpoint(
+    path: Path, records: Path, lines: list[str], head: bytes | None = None
+) -> dict[str, Any]:
     """The checkpoint's state, after checking its checksum and that it belongs to these
-    records (the same file, an episode count they hold, the same lines).
+    records (the same file, here or at the same place relative to the checkpoint; an
+    episode count they hold, the same lines). A checkpoint ahead of its records whose
+    lines it carries, and of which the records (their header line ``head``, None where the
+    file has none) are the start, is returned too: the caller writes them back
+    (:func:`restore_lines`).
 
     Raises:
         RecordsError: naming the file and what to do.
@@ -306,14 +431,14 @@ def load_checkpoint(path: Path, records: Path, lines: list[str]) -> dict[str, An
         raw = path.read_bytes()
     except OSError as exc:
         raise RecordsError(f"cannot read checkpoint {path}: {exc}.") from None
-    head, _, payload = raw.partition(b"\n")
+    magic, _, payload = raw.partition(b"\n")
     fix = f"remove {path} to restart the run from episode 0 (its records say what it did)"
-    if not head.startswith(MAGIC):
+    if not magic.startswith(MAGIC):
         raise RecordsError(
             f"checkpoint {path} is not a checkpoint of this runner (empty, truncated, another "
             f"format or another program's file); {fix}."
         )
-    if hashlib.sha256(payload).hexdigest().encode() != head[len(MAGIC) :]:
+    if hashlib.sha256(payload).hexdigest().encode() != magic[len(MAGIC) :]:
         raise RecordsError(f"checkpoint {path} fails its checksum (a damaged file); {fix}.")
     try:
         state = torch.load(io.BytesIO(payload), weights_only=True)
@@ -321,15 +446,20 @@ def load_checkpoint(path: Path, records: Path, lines: list[str]) -> dict[str, An
         raise RecordsError(f"checkpoint {path} does not load ({exc}); {fix}.") from None
     if not isinstance(state, dict) or "records_digest" not in state:
         raise RecordsError(f"checkpoint {path} carries no records binding; {fix}.")
-    owner = state["records_file"]
-    if owner != str(records.resolve()):
+    owner, relative = state["records_file"], state.get("records_relative")
+    if owner != str(records.resolve()) and relative != _relative(records, path):
         raise RecordsError(
-            f"checkpoint {path} belongs to the records {owner}, not {records}: two --out "
-            "folders share one --checkpoints folder. Give this --out its own --checkpoints."
+            f"checkpoint {path} belongs to the records {owner} ({relative or 'no relative path'} "
+            f"from its folder), not {records}: two --out folders share one --checkpoints "
+            "folder (give this --out its own --checkpoints), or the results folder was moved "
+            "without its checkpoints (move them with it, keeping where they lie relative to "
+            "each other)."
         )
     k = state["records_episodes"]
     if not isinstance(k, int) or k < 0 or state.get("episode") != k:
         raise RecordsError(f"checkpoint {path} has an invalid episode count {k!r}; {fix}.")
+    if k > len(lines) and restorable(state, lines, head):
+        return state  # the caller puts the lines back (restore_lines)
     if k > len(lines):
         raise RecordsError(
             f"checkpoint {path} is at episode {k}, but {records} holds {len(lines)} episodes: "
@@ -344,6 +474,29 @@ def load_checkpoint(path: Path, records: Path, lines: list[str]) -> dict[str, An
             f"{records}: the records were edited or replaced."
         )
     return state  # type: ignore[no-any-return]
+
+
+def restorable(state: dict[str, Any], lines: list[str], head: bytes | None = None) -> bool:
+    """Whether ``state`` (a checked checkpoint) carries every episode line it is bound to,
+    of which ``lines`` (and the header line ``head``, where the file has one) are the
+    start: records rolled back, cut or deleted after the checkpoint, not other records."""
+    kept = state.get("records_lines")
+    if not isinstance(kept, list) or len(kept) != state["records_episodes"]:
+        return False  # a checkpoint of an older format: it holds the digest only
+    if digest(kept) != state["records_digest"] or kept[: len(lines)] != lines:
+        return False
+    return head is None or head == state.get("records_head", "").encode()
+
+
+def restore_lines(path: Path, state: dict[str, Any]) -> str:
+    """Write back the records a checkpoint carries (its header line and episode lines,
+    checked by :func:`restorable`); returns what it did, for the log."""
+    data = (
+        state["records_head"].encode()
+        + "".join(ln + "\n" for ln in state["records_lines"]).encode()
+    )
+    write_atomic(path, data)
+    return f"{state['records_episodes']} episode line(s) written back from its checkpoint"
 
 
 def same_episode(a: dict[str, Any], b: dict[str, Any]) -> bool:

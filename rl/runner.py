@@ -32,6 +32,7 @@ from .buffers import ReplayBuffer, concat
 from .config import CPOSettings, RunConfig, StopRule
 from .cpo_runner import CPOTrainer
 from .exploration import RND, perturbed_copy
+from .processes import stop_cleanly
 from .records import (
     read_records,  # noqa: F401  (re-exported: the runner's readers import it from here)
     run_lock,
@@ -270,7 +271,7 @@ def run(
         torch.set_num_threads(threads)  # one core per run; also keeps resume bit-exact
     if flush_denormal:
         torch.set_flush_denormal(True)
-    with run_lock(paths.records):
+    with stop_cleanly(), run_lock(paths.records):
         return _run_locked(cfg, stop, paths, checkpoint_seconds, on_episode, allow_mixed)
 
 
@@ -283,11 +284,11 @@ def _run_locked(
     allow_mixed: bool = False,
 ) -> list[dict[str, Any]]:
     book = RunBook(cfg, stop, paths, checkpoint_seconds, allow_mixed)
-    if book.finished:
-        return book.records
-    trainer = make_trainer(cfg)
-    book.start(trainer)
     try:
+        if book.finished:
+            return book.records
+        trainer = make_trainer(cfg)
+        book.start(trainer)
         while not book.finished:
             rec = book.add(trainer.run_episode())
             if on_episode is not None:

@@ -19,6 +19,7 @@ import hashlib
 import json
 import logging
 import os
+import shlex
 import shutil
 import stat
 import subprocess
@@ -53,16 +54,41 @@ def default_cache_dir() -> Path:
         ) from exc
 
 
-def find_compiler() -> str:
-    """The C compiler: ``$CC``, else the first of cc, gcc, clang on PATH."""
-    for cand in (os.environ.get("CC"), "cc", "gcc", "clang"):
-        if cand and shutil.which(cand):
-            return cand
+def compiler_command() -> list[str]:
+    """The C compiler as a command: ``$CC`` split as a shell would (``CC='gcc
+    -ffp-contract=off'`` is a compiler and a flag), else the first of cc, gcc, clang on
+    PATH. A ``$CC`` whose compiler is not found is an error, never replaced by another."""
+    env = os.environ.get("CC", "").strip()
+    if env:
+        try:
+            words = shlex.split(env)
+        except ValueError as exc:
+            raise CompilerNotFoundError(f"CC={env!r} is not a command ({exc}).") from exc
+        if not shutil.which(words[0]):
+            raise CompilerNotFoundError(
+                f"CC={env!r} names the compiler {words[0]!r}, which is not on PATH: set CC to "
+                "an installed compiler (with flags if you like, CC='gcc -O2'), or unset it "
+                "to use the first of cc, gcc and clang."
+            )
+        return words
+    for cand in ("cc", "gcc", "clang"):
+        if shutil.which(cand):
+            return [cand]
     raise CompilerNotFoundError(
         "no C compiler found (looked for $CC, cc, gcc and clang on PATH). Install one "
         "(e.g. `apt-get install gcc`) or set CC, or keep using the uncompiled filter: "
         "call the filter itself instead of filter.compile()."
     )
+
+
+def find_compiler() -> str:
+    """The C compiler command (:func:`compiler_command`) as one string."""
+    return shlex.join(compiler_command())
+
+
+def compiler_id(cc: str) -> str:
+    """The first line of ``cc --version`` (``cc`` a compiler's name or path)."""
+    return _compiler_id(cc)
 
 
 def _compiler_id(cc: str) -> str:
@@ -164,9 +190,10 @@ def build_library(
 
     Returns ``(path, cache_hit)``.
     """
-    cc = find_compiler()
+    command = compiler_command()
+    cc = shlex.join(command)
     key = hashlib.sha256(
-        "\n".join([source, cc, _compiler_id(cc), " ".join(flags)]).encode()
+        "\n".join([source, cc, _compiler_id(command[0]), " ".join(flags)]).encode()
     ).hexdigest()[:32]
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     _prepare(cache)
@@ -185,7 +212,9 @@ def build_library(
             src, out, side = tmp / "sf.c", tmp / "sf.so", tmp / "sf.json"
             src.write_text(source)
             proc = subprocess.run(
-                [cc, *flags, "-o", str(out), str(src), "-lm"], capture_output=True, text=True
+                [*command, *flags, "-o", str(out), str(src), "-lm"],
+                capture_output=True,
+                text=True,
             )
             if proc.returncode != 0:
                 raise CompileFailedError(

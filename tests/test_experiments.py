@@ -115,7 +115,9 @@ def test_sweep_skips_finished_runs_and_resumes(tmp_path, trainer):
     sweep(cfgs, stop, tmp_path, tmp_path / "ck", workers=2, progress=False)
     assert [p.records.stat().st_mtime_ns for p in paths] == mtimes  # finished: skipped
     longer = StopRule(min_episodes=3)
-    sweep(cfgs, longer, tmp_path, tmp_path / "ck", workers=2, progress=False, members=1)
+    assert (
+        sweep(cfgs, longer, tmp_path, tmp_path / "ck", workers=2, progress=False, members=1) == []
+    )
     for p in paths:
         header, records = read_records(p.records)
         assert [r["episode"] for r in records] == [0, 1, 2] and header["trainer"] == trainer

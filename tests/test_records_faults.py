@@ -48,7 +48,8 @@ def copy_run(reference, tmp_path, checkpoint="end"):
     # the checkpoint names its records file: rebind the copy to this one (as a run would)
     state = rl.records.load_checkpoint(mine.checkpoint, paths.records, lines_of(paths.records))
     k = state["records_episodes"]
-    save_checkpoint(mine.checkpoint, state, mine.records, lines_of(mine.records)[:k])
+    head = mine.records.read_bytes().split(b"\n")[0] + b"\n"
+    save_checkpoint(mine.checkpoint, state, mine.records, lines_of(mine.records)[:k], head)
     return cfg, mine
 
 
@@ -90,14 +91,47 @@ def test_a_second_out_folder_sharing_the_checkpoints_is_refused(reference, tmp_p
     assert not other.records.exists() or read_records(other.records)[1] == []
 
 
-@pytest.mark.parametrize("cut", ["all", "rollback"])
-def test_records_deleted_or_rolled_back_under_a_checkpoint_are_refused(reference, tmp_path, cut):
-    cfg, mine = copy_run(reference, tmp_path)
-    lines = mine.records.read_text().splitlines()
+def cut_records(path, cut):
+    lines = path.read_text().splitlines()
     if cut == "all":
-        mine.records.unlink()
+        path.unlink()
     else:
-        mine.records.write_text("\n".join(lines[:3]) + "\n")  # episodes 0, 1 of 4
+        path.write_text("\n".join(lines[:3]) + "\n")  # episodes 0, 1 of 4
+
+
+@pytest.mark.parametrize("cut", ["all", "rollback"])
+def test_records_deleted_or_rolled_back_under_a_checkpoint_get_their_lines_back(
+    reference, tmp_path, cut, caplog
+):
+    """The checkpoint carries the lines it is bound to: they are written back."""
+    cfg, mine = copy_run(reference, tmp_path)
+    whole = mine.records.read_bytes()
+    cut_records(mine.records, cut)
+    with caplog.at_level("WARNING", logger="rl.runner"):
+        assert strip(run(cfg, StopRule(min_episodes=4), mine)) == reference[3]
+    assert mine.records.read_bytes() == whole
+    assert any("written back from its checkpoint" in m for m in caplog.messages)
+    assert strip(run(cfg, StopRule(min_episodes=5), mine))[:4] == reference[3]
+
+
+@pytest.mark.parametrize("cut", ["all", "rollback"])
+def test_an_older_checkpoint_without_its_lines_still_refuses(reference, tmp_path, cut):
+    """A checkpoint written before checkpoints carried their lines (the digest only)."""
+    import hashlib
+    import io
+
+    import torch
+
+    cfg, mine = copy_run(reference, tmp_path)
+    state = rl.records.load_checkpoint(mine.checkpoint, mine.records, lines_of(mine.records))
+    for key in ("records_lines", "records_head", "records_relative"):
+        del state[key]
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    payload = buf.getvalue()
+    magic = rl.records.MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n"
+    mine.checkpoint.write_bytes(magic + payload)
+    cut_records(mine.records, cut)
     with pytest.raises(RecordsError, match="deleted, truncated or rolled back") as err:
         run(cfg, StopRule(min_episodes=6), mine)
     assert f"else remove {mine.checkpoint} and run again" in str(err.value)  # what to do
@@ -152,12 +186,12 @@ def test_a_torn_last_line_is_cut_off_and_recomputed(reference, tmp_path):
     assert [r["episode"] for r in read_records(mine.records)[1]] == [0, 1, 2, 3]
 
 
-def test_a_torn_last_line_under_a_newer_checkpoint_is_refused(reference, tmp_path):
+def test_a_torn_last_line_under_a_newer_checkpoint_gets_its_line_back(reference, tmp_path):
     cfg, mine = copy_run(reference, tmp_path)  # checkpoint after episode 3
     raw = mine.records.read_bytes()
     mine.records.write_bytes(raw[: raw.rstrip(b"\n").rfind(b"\n") + 30])
-    with pytest.raises(RecordsError, match="holds 3 episodes"):
-        run(cfg, StopRule(min_episodes=6), mine)
+    assert strip(run(cfg, StopRule(min_episodes=4), mine)) == reference[3]
+    assert mine.records.read_bytes() == raw
 
 
 @pytest.mark.parametrize("damage", ["flip", "truncate", "empty", "garbage", "forged"])

@@ -144,3 +144,32 @@ def test_leaving_the_control_set_is_not_a_safety_intervention(ssa):
     env.step(np.zeros(2))
     _, _, _, _, info = env.step(np.array([0.0, 0.005]))
     assert info["safety_intervened"] and info["interventions"] == 1
+
+
+@pytest.mark.parametrize("vector", [False, True])
+def test_the_wrapper_gives_an_action_the_authority_the_environment_gives_it(ssa, vector):
+    """Out of range, an action is clipped as the bare environment clips it (the filter
+    sees the clipped one, and only safety moves it further); booleans, NaN and wrong
+    shapes are refused as the bare environment refuses them."""
+    if vector:
+        bare, wrapped = (
+            ClusteredDynamicVectorEnv(2),
+            SafetyFilterWrapper(ClusteredDynamicVectorEnv(2), ssa),
+        )
+    else:
+        bare, wrapped = ClusteredDynamicEnv(), SafetyFilterWrapper(ClusteredDynamicEnv(), ssa)
+    n = (2,) if vector else ()
+    for env in (bare, wrapped):
+        env.reset(seed=5)
+    for action in (0.006, 1.0, -3.0):  # the robot far from every obstacle: nothing binds
+        a = np.full((*n, 2), action)
+        obs_bare = bare.step(a)[0]
+        obs, _, _, _, info = wrapped.step(a)
+        np.testing.assert_array_equal(obs, obs_bare)  # the same authority, to the bit
+        np.testing.assert_array_equal(info["u_ref"], np.clip(a, -0.005, 0.005))
+        assert not np.any(info["safety_intervened"])
+    shape = (*n, 2)
+    for bad in (np.ones(shape, bool), np.full(shape, np.nan), np.zeros((3,))):
+        for env in (bare, wrapped):
+            with pytest.raises(ValueError):
+                env.step(bad)
