@@ -88,3 +88,38 @@ def test_demo_runs(capsys, seed):
     out = capsys.readouterr().out
     for name in ("SSA", "AdaptedSSA", "CBF", "LinearCBF", "Shield"):
         assert name in out
+
+
+QUICK_CLAIM = 500_000
+"""Box counts up to which the README's verify lines are run here (a few seconds each)."""
+
+
+def _verify_lines():
+    """(arguments, verdict, boxes) of each ``python -m verify certify`` line the README
+    gives a box count for: the line after it (``# refuted after N boxes``) or its comment
+    (``# proved, N boxes``)."""
+    after = re.findall(
+        r"^python -m verify (certify[^#\n]*?)\s+#[^\n]*\n# (proved|refuted|unknown) after "
+        r"([\d,]+) boxes",
+        README,
+        flags=re.M,
+    )
+    inline = re.findall(
+        r"^python -m verify (certify[^#\n]*?)\s+# (proved|refuted)[^,\n]*, ([\d,]+) boxes",
+        README,
+        flags=re.M,
+    )
+    return [(a.split(), v, int(n.replace(",", ""))) for a, v, n in after + inline]
+
+
+def test_the_readmes_verify_numbers_come_from_the_commands(capsys):
+    from verify.__main__ import main
+
+    lines = _verify_lines()
+    assert len(lines) >= 10, "the README lost its verify lines"
+    quick = [line for line in lines if line[2] <= QUICK_CLAIM]
+    assert len(quick) >= 4
+    for args, verdict, boxes in quick:
+        main(args)
+        out = capsys.readouterr().out
+        assert f"{verdict} after {boxes:,} boxes" in out, (args, out)
