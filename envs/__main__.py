@@ -7,6 +7,8 @@ the trajectory is saved as a PNG drawn like the paper's Fig. 3.
 from __future__ import annotations
 
 import argparse
+import tempfile
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -18,8 +20,12 @@ from . import SafetyFilterWrapper, plot_trajectory, record_episode
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="trajectory.png")
+    parser.add_argument("--seed", type=int, default=0, help="the episode's seed (default 0)")
+    parser.add_argument(
+        "--out",
+        default=str(Path(tempfile.gettempdir()) / "trajectory.png"),
+        help="where to save the picture (default: trajectory.png in the temporary folder)",
+    )
     args = parser.parse_args()
     system = ControlAffineSystem.double_integrator(2, u_max=0.04, v_max=0.02)
     index = SafetyIndex.distance(system, ObstacleModel.constant_velocity(2), 0.12, 1.0)

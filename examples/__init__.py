@@ -9,6 +9,8 @@
 
 Each module has ``build()`` (the filter), ``nominal`` (the unsafe reference controller),
 ``run()`` (the closed loop, a :class:`verify.Simulation`), ``safety(sim)`` (the
-constraints as written, per step, >= 0 where they hold) and ``plot(sim, path)``; run one
-as ``python -m examples.joint_limits`` to draw it into ``docs/``.
+constraints as written, per step, >= 0 where they hold) and ``plot(sim, path)``. Run one
+from any folder as a script, ``python examples/joint_limits.py [--out FILE]`` (or ``python
+-m examples.joint_limits`` from the repository's root): it prints the smallest margin and
+saves the figure to ``--out``, by default in the system's temporary folder.
 """

@@ -22,7 +22,11 @@ from numpy.typing import NDArray
 from safefilter import CBF, ControlAffineSystem, StateIndex
 from verify import Simulation, simulate
 
-from ._figure import finish
+if not __package__:  # run as a script from any folder: python examples/cruise_control.py
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from examples._figure import finish, main  # noqa: E402
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -107,10 +111,11 @@ def plot(sim: Simulation, path: str | Path | None = None) -> Figure:
     )
 
 
-if __name__ == "__main__":
-    import matplotlib
-
-    matplotlib.use("Agg")
+def _draw(out: Path) -> str:
     sim = run(build().compile())
-    print(f"smallest margin {safety(sim).min():.4f} m; saved", "docs/cruise_control.png")
-    plot(sim, "docs/cruise_control.png")
+    plot(sim, out)
+    return f"smallest margin {safety(sim).min():.4f} m (>= 0: every constraint held)"
+
+
+if __name__ == "__main__":
+    main("cruise_control", __doc__, _draw)

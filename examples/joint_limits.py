@@ -17,7 +17,11 @@ from numpy.typing import NDArray
 from safefilter import CBF, ControlAffineSystem, StateIndex
 from verify import Simulation, simulate
 
-from ._figure import finish
+if not __package__:  # run as a script from any folder: python examples/joint_limits.py
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from examples._figure import finish, main  # noqa: E402
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -93,10 +97,11 @@ def plot(sim: Simulation, path: str | Path | None = None) -> Figure:
     return finish(fig, "joint limits (red) padded by 0.3 (blue): CBF, no obstacle", path)
 
 
-if __name__ == "__main__":
-    import matplotlib
-
-    matplotlib.use("Agg")
+def _draw(out: Path) -> str:
     sim = run(build().compile())
-    print(f"smallest margin {safety(sim).min():.4f} rad; saved", "docs/joint_limits.png")
-    plot(sim, "docs/joint_limits.png")
+    plot(sim, out)
+    return f"smallest margin {safety(sim).min():.4f} rad (>= 0: every constraint held)"
+
+
+if __name__ == "__main__":
+    main("joint_limits", __doc__, _draw)

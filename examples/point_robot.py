@@ -23,7 +23,11 @@ from numpy.typing import NDArray
 from safefilter import CBF, ControlAffineSystem, ObstacleModel, SafetyIndex, StateIndex
 from verify import Simulation, simulate
 
-from ._figure import finish
+if not __package__:  # run as a script from any folder: python examples/point_robot.py
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from examples._figure import finish, main  # noqa: E402
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -115,10 +119,11 @@ def plot(sim: Simulation, path: str | Path | None = None) -> Figure:
     return finish(fig, "3-D point robot: a moving obstacle and a box in one CBF (gain 3)", path)
 
 
-if __name__ == "__main__":
-    import matplotlib
-
-    matplotlib.use("Agg")
+def _draw(out: Path) -> str:
     sim = run(build().compile(max_obstacles=1))
-    print(f"smallest margin {safety(sim).min():.4f}; saved", "docs/point_robot.png")
-    plot(sim, "docs/point_robot.png")
+    plot(sim, out)
+    return f"smallest margin {safety(sim).min():.4f} (>= 0: every constraint held)"
+
+
+if __name__ == "__main__":
+    main("point_robot", __doc__, _draw)

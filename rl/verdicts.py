@@ -424,7 +424,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("out", type=Path, help="results directory (records under OUT/records)")
     parser.add_argument("--episodes", type=int, default=50, help="Table I's episodes (50)")
     parser.add_argument("--cap", type=int, default=300, help="Table II's cap (300)")
-    parser.add_argument("--efficiency-seeds", type=parse_seeds, default=None, metavar="SEEDS")
+    parser.add_argument(
+        "--efficiency-seeds", type=parse_seeds, default=None, metavar="SEEDS",
+        help="the seeds of Table II's runs, e.g. 0-9 (default: every seed recorded)",
+    )  # fmt: skip
     parser.add_argument(
         "--efficiency-out", type=Path, default=None, metavar="DIR",
         help="Table II's runs are under DIR/records, a sweep of their own (default: OUT's)",

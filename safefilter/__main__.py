@@ -9,6 +9,7 @@ interventions, infeasible steps, closest approach and the median time per call.
 from __future__ import annotations
 
 import argparse
+import textwrap
 from collections.abc import Callable
 
 import numpy as np
@@ -75,13 +76,39 @@ def run(seed: int = 0, steps: int = 150, n_obstacles: int = 5, sensing: float = 
             min_d = min(min_d, float(np.linalg.norm(obs[:, :2] - x[:2], axis=1).min()))
         us = f"{1e6 * np.median(times):9.0f}" if times else f"{'-':>9}"
         print(f"{name:<12}{acted:>7}{infeasible:>12}{min_d:>10.3f}{x[1]:>9.2f}{us}")
+    print(LEGEND)
+
+
+LEGEND = """
+acted       steps where the filter changed the reference control
+infeasible  steps where no control met every constraint (the least-violating one was applied)
+min dist    the closest the robot came to an obstacle's centre; 'none' shows the collision
+            course. The index keeps d >= d_min = 0.12 for obstacles it senses (within 0.18):
+            a filter slightly below it entered the margin, one step of this discrete-time
+            robot at a time or at a step without a safe control (LinearCBF's linear barrier,
+            its one infeasible step), without touching an obstacle
+final y     where the robot ended (start -0.3, goal 1): filters trade progress for safety;
+            AdaptedSSA's sharper index backs away from obstacles closing in and ends behind
+            its start
+us/call     median time of one call; SSA (C) is the same SSA compiled to C
+A good result: every filter's min dist near 0.12 or above, far from 'none', with no or few
+infeasible steps, and the compiled call in microseconds."""
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--steps", type=int, default=150)
-    parser.add_argument("--obstacles", type=int, default=5)
+    parser = argparse.ArgumentParser(
+        prog="python -m safefilter",
+        description=textwrap.fill(" ".join(__doc__.split("\n\n")[1].split()), 88),
+        epilog=LEGEND,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--seed", type=int, default=0, help="the obstacles' draw (default 0)")
+    parser.add_argument(
+        "--steps", type=int, default=150, help="time steps of the closed loop (default 150)"
+    )
+    parser.add_argument(
+        "--obstacles", type=int, default=5, help="moving obstacles in the scene (default 5)"
+    )
     args = parser.parse_args()
     run(args.seed, args.steps, args.obstacles)
 

@@ -354,9 +354,10 @@ class CompiledFilter:
             x: (N, n) states. obstacles: (N, M, n_o) with M = max_obstacles.
             mask: (N, M), nonzero where a slot holds an obstacle (others are ignored).
             u_ref: (N, m) reference controls.
-        obstacles and mask may be None for no obstacles (the only value a filter without
-        per-obstacle indices takes). ``phi`` and ``active`` of the result have one column
-        per row of the C buffers: index p's slot j at ``p * M + j``, then the state rows.
+        obstacles and mask are None for a filter without per-obstacle indices (the only
+        value it takes; a filter with them refuses None: a mask of zeros means none).
+        ``phi`` and ``active`` of the result have one column per row of the C buffers:
+        index p's slot j at ``p * M + j``, then the state rows.
         """
         start = time.perf_counter()
         m, k = self._m, self.max_obstacles
@@ -365,6 +366,12 @@ class CompiledFilter:
         if (obstacles is None) != (mask is None):
             raise InputShapeError(
                 "batch: pass obstacles and mask both, or both as None (no obstacles)."
+            )
+        if obstacles is None and self._p > 0:
+            raise InputShapeError(
+                "batch: obstacles is None, but this filter has a per-obstacle index: None "
+                "would drop its rows without a word. Pass obstacles (N, max_obstacles, n_o) "
+                "with a mask, all zero for none."
             )
         if obstacles is None:
             obstacles, mask = (
@@ -401,8 +408,9 @@ class CompiledFilter:
             code = int(status[first])
             if code == -1:
                 raise NonFiniteInputError(
-                    f"batch problem {first} holds NaN or inf in x, u_ref or an unmasked "
-                    "obstacle; pass finite numbers."
+                    f"batch problem {first}: "
+                    f"{_non_finite(xa[first], oa[first], ma[first], ua[first])}; pass finite "
+                    "numbers."
                 )
             try:
                 self._raise(code, int(bad[first]), xa[first], oa[first], ua[first])
@@ -415,6 +423,21 @@ class CompiledFilter:
                 raise type(exc)(f"batch problem {i}: {exc}") from None
             u[i], slack[i], status[i] = one.u, one.slack, STATUSES.index(one.status)
         return BatchResult(u, status, slack, phi, active, time.perf_counter() - start, steps)
+
+
+def _non_finite(x: NDArray, obstacles: NDArray, mask: NDArray, u_ref: NDArray) -> str:
+    """Which array of one batch problem holds a NaN or an inf, and where."""
+    for name, arr in (("x", x), ("u_ref", u_ref)):
+        bad = np.argwhere(~np.isfinite(arr))
+        if len(bad):
+            return f"{name}[{int(bad[0][0])}] is {arr[tuple(bad[0])]}"
+    live = np.flatnonzero(mask != 0)
+    for j in live:
+        bad = np.argwhere(~np.isfinite(obstacles[j]))
+        if len(bad):
+            value = obstacles[j][tuple(bad[0])]
+            return f"obstacles[{j}, {int(bad[0][0])}] (slot {j}, unmasked) is {value}"
+    return "NaN or inf in x, u_ref or an unmasked obstacle"
 
 
 _F64 = np.dtype(np.float64)

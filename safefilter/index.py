@@ -17,7 +17,7 @@ the same row times k). :class:`SafetyIndex` is one row per sensed obstacle;
 from __future__ import annotations
 
 import re
-from typing import TypeGuard
+from typing import Any, TypeGuard
 
 import casadi as ca
 import numpy as np
@@ -33,6 +33,21 @@ def function_name(name: str, suffix: str) -> str:
     if not stem or not stem[0].isalpha():
         stem = "index_" + stem
     return re.sub(r"_+", "_", f"{stem}_{suffix}")
+
+
+def phi_or_h(phi: Any, h: Any, what: str) -> Any:
+    """The index as this toolkit writes it (phi <= 0 safe) from ``phi`` or from ``h`` (h >= 0
+    safe, as cbfpy and most barrier texts write it: phi = -h); exactly one of them."""
+    if (phi is None) == (h is None):
+        raise IndexDefinitionError(
+            f"{what}: give phi (phi <= 0 is safe) or h (h >= 0 is safe, the barrier "
+            "convention: phi = -h), exactly one of them."
+        )
+    if h is None:
+        return phi
+    if isinstance(h, (list, tuple)):
+        return [-ca.SX(r) for r in h]
+    return -ca.SX(h)
 
 
 def is_real_number(value: object) -> TypeGuard[float | np.integer | np.floating]:
@@ -106,6 +121,14 @@ def lie_rows(
         row = phi[i]
         lg = ca.jacobian(row, x) @ system.g
         where = f"{what} row {i}" if len(lifts) > 1 else what
+        if zero(lg) and k is None and zero(ca.jacobian(lf_of(row), x) @ system.g):
+            raise RelativeDegreeError(
+                f"L_g phi of {where} is identically zero, and so is the control's term in "
+                "phi_ddot (relative degree above two): the filter could never act, and "
+                "lift=k (phi + k phi_dot) cannot help either. Write the index in terms of a "
+                "higher derivative of the state (e.g. include the velocity in phi) so that "
+                f"phi_dot or phi_ddot reaches the control{hint}."
+            )
         if zero(lg) and k is None:
             raise RelativeDegreeError(
                 f"L_g phi of {where} is identically zero: the control does not appear in "
@@ -162,8 +185,9 @@ class SafetyIndex:
         self,
         system: ControlAffineSystem,
         obstacle: ObstacleModel,
-        phi: ca.SX,
+        phi: ca.SX | None = None,
         *,
+        h: ca.SX | None = None,
         robot_only: bool = False,
         name: str = "phi",
         lift: float | None = None,
@@ -173,7 +197,7 @@ class SafetyIndex:
         self.robot_only = robot_only
         self.name = name
         (self.lift,) = check_lifts(lift, 1, f"index {name!r}")
-        phi = ca.SX(phi)
+        phi = ca.SX(phi_or_h(phi, h, f"index {name!r}"))
         if phi.shape != (1, 1):
             raise IndexDefinitionError(f"phi must be a scalar expression; got shape {phi.shape}.")
         x, o = system.state, obstacle.state

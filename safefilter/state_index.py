@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import IndexDefinitionError
-from .index import check_lifts, function_name, lie_rows
+from .index import check_lifts, function_name, lie_rows, phi_or_h
 from .systems import ControlAffineSystem
 
 
@@ -50,14 +50,15 @@ class StateIndex:
     def __init__(
         self,
         system: ControlAffineSystem,
-        rows: ca.SX | Sequence[ca.SX],
+        rows: ca.SX | Sequence[ca.SX] | None = None,
         *,
+        h: ca.SX | Sequence[ca.SX] | None = None,
         lift: float | Sequence[float | None] | None = None,
         name: str = "state",
     ) -> None:
         self.system = system
         self.name = name
-        base = _rows(rows, name)
+        base = _rows(phi_or_h(rows, h, f"state index {name!r}"), name)
         x = system.state
         allowed = {s.name() for s in ca.symvar(x)}
         for i in range(base.size1()):

@@ -54,3 +54,25 @@ def test_examples_draw(module, tmp_path):
     fig = module.plot(sim, tmp_path / "example.png")
     plt.close(fig)
     assert (tmp_path / "example.png").stat().st_size > 10_000
+
+
+def test_an_example_runs_as_a_script_from_any_folder(tmp_path):
+    """``python examples/joint_limits.py`` from another folder: it runs, says where it
+    wrote, and writes there (never over the figures in docs/)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    docs = (root / "docs" / "joint_limits.png").stat().st_mtime_ns
+    out = tmp_path / "figs" / "arm.png"
+    proc = subprocess.run(
+        [sys.executable, str(root / "examples" / "joint_limits.py"), "--out", str(out)],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert f"figure saved to {out}" in proc.stdout and out.stat().st_size > 10_000
+    assert (root / "docs" / "joint_limits.png").stat().st_mtime_ns == docs

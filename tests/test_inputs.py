@@ -218,3 +218,69 @@ def test_batch_solves_far_u_ref_exactly(paper_index, tmp_path):
     res = fast.batch(x, o, mask, u_ref)
     np.testing.assert_allclose(res.u, [[0.02, -0.03], [0.0, 0.005], [0.02, 0.003]], atol=1e-16)
     assert res.status.tolist() == ["projected", "passthrough", "projected"]
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_a_per_obstacle_filter_refuses_obstacles_none(paper_index, tmp_path, compiled):
+    """None used to mean "no obstacles" and dropped the obstacle's row without a word
+    (u = u_ref with an obstacle dead ahead); an empty (0, 4) array means none."""
+    if compiled and shutil.which("cc") is None:
+        pytest.skip("needs a C compiler")
+    filt = SSA(paper_index)
+    filt = filt.compile(4, cache_dir=tmp_path) if compiled else filt
+    with pytest.raises(InputShapeError, match=r"obstacles is None.*np.zeros\(\(0, 4\)\)"):
+        filt(X, None, [0.0, 0.005])
+    assert filt(X, NO_OBSTACLES, [0.0, 0.005]).status == "passthrough"
+    if compiled:
+        with pytest.raises(InputShapeError, match="batch: obstacles is None"):
+            filt.batch(X[None], None, None, np.zeros((1, 2)))
+
+
+@needs_cc
+def test_a_batch_nan_names_its_array_and_entry(paper_index, tmp_path):
+    fast = SSA(paper_index).compile(4, cache_dir=tmp_path)
+    x, u = np.zeros((3, 4)), np.zeros((3, 2))
+    obs, mask = np.full((3, 4, 4), 0.1), np.zeros((3, 4))
+    cases = [("x", (2, 1), r"batch problem 2: x\[1\] is nan"),
+             ("u_ref", (1, 0), r"batch problem 1: u_ref\[0\] is inf"),
+             ("obstacles", (0, 2, 3), r"batch problem 0: obstacles\[2, 3\] \(slot 2")]  # fmt: skip
+    for name, where, message in cases:
+        arrays = {"x": x.copy(), "u_ref": u.copy(), "obstacles": obs.copy()}
+        arrays[name][where] = np.inf if name == "u_ref" else np.nan
+        m = mask.copy()
+        m[0, 2] = 1
+        with pytest.raises(ValueError, match=message):
+            fast.batch(arrays["x"], arrays["obstacles"], m, arrays["u_ref"])
+
+
+def test_h_is_the_barrier_convention_beside_phi(paper_system, obstacle, paper_index):
+    """cbfpy and most barrier texts write h >= 0 safe: h= is phi = -h, the same filter."""
+    from safefilter import IndexDefinitionError, SafetyIndex, StateIndex
+
+    by_h = SafetyIndex(paper_system, obstacle, h=-paper_index.base_phi)
+    o = np.array([[0.04, 0.10, -0.01, 0.0]])
+    a, b = SSA(paper_index)(X, o, [0.0, 0.005]), SSA(by_h)(X, o, [0.0, 0.005])
+    assert a.status == b.status == "projected" and np.array_equal(a.u, b.u)
+    v = paper_system.state
+    wall = StateIndex(paper_system, h=[0.01 - v[3]])  # speed limit, as h >= 0
+    assert SSA(wall)(X, None, [0.0, 0.005]).status == "projected"
+    with pytest.raises(IndexDefinitionError, match="exactly one of them"):
+        SafetyIndex(paper_system, obstacle, paper_index.base_phi, h=paper_index.base_phi)
+    with pytest.raises(IndexDefinitionError, match="exactly one of them"):
+        StateIndex(paper_system)
+
+
+def test_relative_degree_three_is_named_on_the_first_error():
+    import casadi as ca
+
+    from safefilter import ControlAffineSystem, RelativeDegreeError, StateIndex
+
+    x, u = ca.SX.sym("x", 3), ca.SX.sym("u", 1)
+    jerk = ControlAffineSystem.from_dynamics(
+        x, u, x_dot=ca.vertcat(x[1], x[2], u), u_min=-1, u_max=1
+    )
+    with pytest.raises(RelativeDegreeError, match="relative degree above two") as err:
+        StateIndex(jerk, [x[0] - 1])
+    assert "cannot help" in str(err.value) and "Pass lift" not in str(err.value)
+    with pytest.raises(RelativeDegreeError, match="Pass lift=k"):  # degree two: lift helps
+        StateIndex(jerk, [x[1] - 1])

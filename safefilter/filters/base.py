@@ -205,6 +205,13 @@ class SafetyFilter:
         xa = as_real("x", x)
         if xa.shape != (n,):
             raise InputShapeError(f"x must have shape ({n},); got {xa.shape}.")
+        if obstacles is None and self.obstacle_indices:
+            raise InputShapeError(
+                f"obstacles is None, but this filter has a per-obstacle index "
+                f"({self.obstacle_indices[0].name!r}): None would drop its rows without a "
+                f"word. Pass the sensed obstacles, shape (K, {n_o}), or np.zeros((0, {n_o})) "
+                "for none."
+            )
         oa = np.zeros((0, n_o)) if obstacles is None else as_real("obstacles", obstacles)
         if oa.shape == (0,):  # an empty list: no obstacles
             oa = oa.reshape(0, n_o)
@@ -331,8 +338,9 @@ class SafetyFilter:
 
         Args:
             x: robot state, shape (n,).
-            obstacles: obstacle states, shape (K, n_o); K may be 0 and None means none
-                (the only value a filter without per-obstacle indices takes).
+            obstacles: obstacle states, shape (K, n_o), K may be 0 (``np.zeros((0, n_o))``:
+                none); None for a filter without per-obstacle indices (the only value it
+                takes, and one a filter with them refuses).
             u_ref: reference control, shape (m,).
         """
         start = time.perf_counter()
