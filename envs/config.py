@@ -1,6 +1,6 @@
 """Every constant of the paper's clustered dynamic environment, with its default.
 
-Values are those of ``../shared/reference-setup.md`` (units: arena units and steps,
+Values are those of ``docs/reference-setup.md`` (units: arena units and steps,
 dt = 1).
 """
 

@@ -1,6 +1,6 @@
 """The learner's and the run's constants, as frozen dataclasses with the paper's defaults.
 
-Every default is a number from ``../shared/reference-setup.md`` (the authors'
+Every default is a number from ``docs/reference-setup.md`` (the authors'
 implementation); where that file is silent, the field's docstring says what we chose.
 """
 

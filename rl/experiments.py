@@ -1,6 +1,6 @@
 """The paper's experiments from the command line: sweeps, tables and plots.
 
-Protocols (``../shared/reference-setup.md``):
+Protocols (``docs/reference-setup.md``):
 
 - ``safety`` (Table I): every run trains 50 episodes; success, failure (time limit) and
   collision rates and the mean episode reward over those 50.

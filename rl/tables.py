@@ -1,6 +1,6 @@
 """Tables I and II and the training curves, rebuilt from the per-episode records alone.
 
-Measurements (``../shared/reference-setup.md``):
+Measurements (``docs/reference-setup.md``):
 
 - Table I (safety): for each run, the shares of its first 50 training episodes that ended
   in success (goal), failure (time limit) and collision, and its mean episode reward

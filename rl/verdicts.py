@@ -8,8 +8,9 @@ Holm's correction over every comparison of every hypothesis together (and beside
 rliable's interquartile means and probabilities of improvement, :func:`rl.stats.aggregate`).
 A comparison *supports* its claim when its Holm-adjusted p is below 0.05 and its
 difference has the claimed sign, *contradicts* it when significant the other way, and
-*shows nothing* otherwise; a hypothesis is supported when all its comparisons are,
-contradicted when one is, "partly" when some are, and "not shown" when none are. Beside
+*shows nothing* otherwise; a hypothesis (the conjunction of its comparisons) is supported
+when all of them are, contradicted when one is, and "not shown" otherwise, saying how many
+support it where some do. Beside
 each comparison, the test's power to find the paper's difference (:func:`power_table`):
 "shows nothing" with high power says the paper's effect is not there, with low power
 that the seeds cannot tell.
@@ -151,8 +152,13 @@ def verdict(name: str, judged: list[Judged]) -> str:
         text = "contradicted"
     elif all(o == "supports" for o in mine):
         text = "supported"
-    else:
-        text = "partly supported" if "supports" in mine else "not shown"
+    else:  # a hypothesis is the conjunction of its comparisons: some is not shown
+        k = mine.count("supports")
+        text = (
+            f"not shown ({k} of its {len(mine)} comparisons support it, the others show nothing)"
+            if k
+            else "not shown"
+        )
     total = len(next(h for h in HYPOTHESES if h.name == name).comparisons)
     return (
         text if len(mine) == total else f"{text} ({len(mine)} of its {total} comparisons have runs)"

@@ -1,4 +1,4 @@
-"""The paper's claims decided (issue 19): on the paper's bounds (the command line's
+"""The paper's claims decided: on the paper's bounds (the command line's
 defaults) k = 4 is proved, and so is the boundary claim of the paper's k = 1 with eta 0;
 with obstacles as fast as the robot no index of the family holds (the state by hand).
 And the search rules that made them decidable, each with a test that failed before."""

@@ -178,3 +178,21 @@ def test_power_of_finding_the_papers_differences():
     now, later = powers(h3)
     assert now[0] < later[0] < 0.9 and now[1] <= now[0]  # more seeds, more power; Holm less
     assert "What the seeds can show" in report(DATA, episodes=3, cap=5)
+
+
+def test_a_hypothesis_some_of_whose_comparisons_show_nothing_is_not_shown():
+    """H5 says SSA+RL is the safest: a conjunction. Beating two baselines but not the
+    third is not "partly supported"; it is not shown, with the count."""
+    from types import SimpleNamespace
+
+    from rl.verdicts import Judged
+
+    def one(b, p, diff):
+        return Judged("H5", "x", b, -1, SimpleNamespace(diff=diff), p)
+
+    judged = [one("CPO", 1e-4, -40.0), one("CBF+RL", 0.03, -1.3), one("Shield", 0.7, 0.2)]
+    assert verdict("H5", judged) == (
+        "not shown (2 of its 3 comparisons support it, the others show nothing) "
+        "(3 of its 5 comparisons have runs)"
+    )
+    assert verdict("H5", [one("Shield", 0.7, 0.2)]).startswith("not shown (1 of its 5")

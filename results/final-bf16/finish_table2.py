@@ -1,4 +1,4 @@
-"""How session 17 ran Table II's last 13 runs: two queues, longest runs first.
+"""How Table II's last 13 runs were run: two queues, longest runs first.
 
 `sweep.sh`'s last step deals the runs round two populations in seed-major order, which at
 the tail leaves one core idle while the other trains a 300,000-step run. This calls the

@@ -45,7 +45,7 @@ PAPER_CANDIDATES = (
 
 
 class ProbabilisticShield(SafetyFilter):
-    """Sampling shield (``../shared/reference-setup.md``, Table III baseline).
+    """Sampling shield (``docs/reference-setup.md``, Table III baseline).
 
     Args:
         index: decides when the shield acts (any phi >= 0): one per-obstacle index or a

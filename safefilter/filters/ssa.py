@@ -49,7 +49,7 @@ class AdaptedSSA(SSA):
 
         Q = [x1 x2] diag(J(theta_min), J(theta_max)) [x1 x2]^T
 
-    so a correction along x1 is the cheap one (``../shared/reference-setup.md``; the paper's
+    so a correction along x1 is the cheap one (``docs/reference-setup.md``; the paper's
     printed formula swaps the eigenvalues). This Q equals the scatter matrix
     ``sum_j p_j p_j^T``, which is how it is computed here, in any dimension. It is divided
     by its largest eigenvalue and its eigenvalues are floored at ``min_eigenvalue`` so it
