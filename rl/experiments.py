@@ -33,6 +33,9 @@ from .runner import RunPaths, run
 from .variants import BASELINES, VARIANTS, variant
 
 QUICK_VARIANTS = ("RL", "SSA+RL", "LfD+SSA+RL")
+QUICK_EPISODES, QUICK_STEPS = 3, 300
+"""--quick's episodes per run and time limit: every part runs (environment, filter, the
+runner's records and checkpoints, the tables), in about a minute on 2 cores."""
 
 
 MAX_SEED = 2**32 - 1
@@ -242,15 +245,20 @@ def sweep(
 
     # episodes recorded before this start are the bar's initial value, not progress: the
     # rate and the ETA count this start's episodes only (averaged over the whole start)
-    bar = tqdm(
-        total=len(jobs) * target,
-        initial=count(),
-        desc=f"{len(jobs) - len(todo)}/{len(jobs)} runs done",
-        unit="ep",
-        disable=not progress,
-        dynamic_ncols=True,
-        smoothing=0,
-    )
+    desc = f"{len(jobs) - len(todo)}/{len(jobs)} runs done"
+    bar: Any
+    if progress and not sys.stderr.isatty():  # a log file or a pipe: lines, not redraws
+        bar = _LineProgress(len(jobs) * target, count(), desc)
+    else:
+        bar = tqdm(
+            total=len(jobs) * target,
+            initial=count(),
+            desc=desc,
+            unit="ep",
+            disable=not progress,
+            dynamic_ncols=True,
+            smoothing=0,
+        )
     if not todo:
         bar.close()
         return []
@@ -289,6 +297,35 @@ def _failures(job: tuple[Any, tuple, list[str]], error: str | None, value: Any) 
     if error is not None:
         return [f"{label}: {error}" for label in labels]
     return list(value) if fn is _population else []
+
+
+class _LineProgress:
+    """Progress as an occasional line on stderr (where it is not a terminal, a redrawn bar
+    fills a log with control characters): at the start, every ``every`` seconds, when a
+    run finishes, and at the end."""
+
+    def __init__(self, total: int, n: int, desc: str, every: float = 30.0) -> None:
+        self.total, self.n, self.desc, self.every = total, n, desc, every
+        self._start = self._last = time.monotonic()
+        self._said = ""
+        self.refresh(force=True)
+
+    def set_description(self, desc: str) -> None:
+        self.desc = desc
+
+    def refresh(self, force: bool = False) -> None:
+        now = time.monotonic()
+        line = f"{self.desc}, {self.n}/{self.total} episodes"
+        if (
+            force
+            or line.split(",")[0] != self._said.split(",")[0]
+            or now - self._last >= self.every
+        ):
+            print(f"{line}, {now - self._start:.0f} s", file=sys.stderr, flush=True)
+            self._said, self._last = line, now
+
+    def close(self) -> None:
+        self.refresh(force=True)
 
 
 def _progress(bar, episodes: int, done_runs: int, total: int) -> None:  # type: ignore[no-untyped-def]
@@ -336,6 +373,17 @@ def _ray_failures(futures, work) -> list[str]:  # type: ignore[no-untyped-def]
     return failures
 
 
+def _started_dtype(cfg: RunConfig, args: argparse.Namespace) -> str | None:
+    """The precision a run already recorded under ``--out`` started with: without
+    ``--dtype`` a run resumes in its own precision, whatever this CPU would choose."""
+    try:
+        header, _ = read_records(RunPaths.of(cfg, args.out, args.out / "checkpoints").records)
+    except (RecordsError, OSError):
+        return None
+    dtype = ((header or {}).get("config") or {}).get("dtype")
+    return dtype if dtype in RunConfig.DTYPES else None
+
+
 def _configs(args: argparse.Namespace) -> list[RunConfig]:
     names = _variants(args.variants)
     seeds = args.seeds
@@ -344,7 +392,7 @@ def _configs(args: argparse.Namespace) -> list[RunConfig]:
         absolute_target_noise=args.absolute_target_noise,
     )
     base = RunConfig(
-        robot_model=args.robot_model, max_episode_steps=args.max_episode_steps,
+        robot_model=args.robot_model, max_episode_steps=args.max_episode_steps or 1000,
         index_k=args.index_k, td3=td3,
         cpo=CPOSettings(
             preset=args.cpo_preset, obs_normalize=args.cpo_obs_normalize,
@@ -356,7 +404,10 @@ def _configs(args: argparse.Namespace) -> list[RunConfig]:
     def one(name: str, seed: int) -> RunConfig:
         if args.trainer == "single" or variant(name).algo == "cpo":  # CPO: one per process
             return replace(base, variant=name, seed=seed)
-        return replace(base, variant=name, seed=seed, trainer="population", dtype=args.dtype)
+        cfg = replace(base, variant=name, seed=seed, trainer="population")
+        return replace(cfg, dtype=args.dtype or _started_dtype(cfg, args) or default_dtype())
+
+    from .fused import default_dtype
 
     # seed-major order: a partial sweep already holds every variant on its first seeds
     return [one(n, s) for s in seeds for n in names]
@@ -370,7 +421,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=(
             "examples:\n"
-            "  python -m rl.experiments safety --quick          # a few minutes\n"
+            "  python -m rl.experiments safety --quick          # about a minute\n"
             "  python -m rl.experiments safety --seeds 0-9      # Table I's runs\n"
             "  python -m rl.experiments efficiency --seeds 0-2 --cap 100\n"
             "  python -m rl.experiments table --cap 100 --efficiency-seeds 0-2\n"
@@ -443,14 +494,16 @@ def build_parser() -> argparse.ArgumentParser:
     runs.add_argument(
         "--max-episode-steps",
         type=_positive_int,
-        default=1000,
-        help="the environment's time limit (default: the paper's 1000)",
+        default=None,
+        help=f"the environment's time limit (default: the paper's 1000; {QUICK_STEPS} with "
+        "--quick)",
     )
     runs.add_argument(
         "--quick",
         action="store_true",
-        help=f"a smoke test: variants {', '.join(QUICK_VARIANTS)}, seeds 0-1, 3 episodes, "
-        "into OUT/quick; a few minutes on 2 cores",
+        help=f"a smoke test: variants {', '.join(QUICK_VARIANTS)}, seeds 0-1, "
+        f"{QUICK_EPISODES} episodes of at most {QUICK_STEPS} steps, into OUT/quick; about "
+        "a minute on 2 cores",
     )
     runs.add_argument(
         "--bootstrap-terminal",
@@ -483,11 +536,12 @@ def build_parser() -> argparse.ArgumentParser:
     runs.add_argument(
         "--dtype",
         choices=("float32", "bfloat16"),
-        default="bfloat16",
-        help="the population's matmul precision (default: bfloat16, the hidden layers' "
-        "matmuls in bfloat16, see rl.stacked: 3x float32's speed on CPUs with AVX-512 or "
-        "AMX, but 0.7x on CPUs with AVX2 only (a warning says so), and no difference from "
-        "float32 in a paired 10-seed comparison, results/README.md)",
+        default=None,
+        help="the population's matmul precision (default: the faster for this CPU, "
+        "rl.fused.default_dtype: bfloat16, the hidden layers' matmuls in bfloat16 (see "
+        "rl.stacked), where the CPU multiplies bfloat16 natively (AVX-512 or AMX: 3x "
+        "float32's speed), float32 elsewhere (AVX2 only, where bfloat16 runs at 0.7x); the "
+        "two do not differ in a paired 10-seed comparison, results/README.md)",
     )
     runs.add_argument(
         "--pin",
@@ -716,6 +770,7 @@ def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         if args.quick:
             args.variants = args.variants or list(QUICK_VARIANTS)
             args.seeds = [0, 1]
+            args.max_episode_steps = args.max_episode_steps or QUICK_STEPS
             args.out = args.out / "quick"
             if args.checkpoints is not None:
                 args.checkpoints = args.checkpoints / "quick"
@@ -726,10 +781,10 @@ def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
             if problem:
                 parser.error(problem)
         if args.command in ("safety", "compare"):
-            stop = StopRule(min_episodes=3 if args.quick else args.episodes)
+            stop = StopRule(min_episodes=QUICK_EPISODES if args.quick else args.episodes)
         else:
             stop = StopRule(
-                min_episodes=3 if args.quick else 50,
+                min_episodes=QUICK_EPISODES if args.quick else 50,
                 until_threshold=True,
                 threshold=args.threshold,
                 max_episodes=5 if args.quick else args.cap,
@@ -756,6 +811,7 @@ def _main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
                 args.out,
                 cap=stop.max_episodes if args.command == "efficiency" else 1000,
                 safety_episodes=stop.min_episodes,
+                efficiency=args.command == "efficiency",
             )
         )
         if failures:

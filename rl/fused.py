@@ -97,6 +97,14 @@ def native_bf16() -> bool:
         return bool({"avx512bw", "avx512_bf16", "amx_bf16"} & set(flags))
 
 
+def default_dtype() -> str:
+    """The population's precision for this CPU: bfloat16 where torch multiplies bfloat16
+    matrices natively (:func:`native_bf16`: about 3x float32's speed there), float32
+    elsewhere (where bfloat16 is emulated, 0.7x). Read from the CPU's features, so a
+    machine always makes the same choice; every record's header says which was taken."""
+    return "bfloat16" if native_bf16() else "float32"
+
+
 def bmm16(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``torch.bmm`` of two bfloat16 stacks, bfloat16 out. oneDNN multiplies in float32
     (a product of two bfloat16 numbers is exact in float32), sums in float32 and rounds the

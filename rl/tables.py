@@ -332,32 +332,54 @@ def write_tables(
     efficiency_seeds: Collection[int] | None = None,
     include_mixed: bool = False,
     efficiency_out: Path | None = None,
+    efficiency: bool | None = None,
 ) -> str:
-    """Write table1/table2 as Markdown and CSV into ``out``; returns the Markdown.
-    Table II counts only the runs of ``efficiency_seeds`` (default: all), read from
-    ``efficiency_out`` where its runs are a sweep of their own (default: ``out``'s, the
-    Table I runs continued); mixed runs are left out unless ``include_mixed``."""
+    """Write the tables as Markdown and CSV into ``out``; returns the Markdown and where
+    each went. Table II counts only the runs of ``efficiency_seeds`` (default: all), read
+    from ``efficiency_out`` where its runs are a sweep of their own (default: ``out``'s,
+    the Table I runs continued); it is left out where it has no data (``efficiency``
+    False, or None and no run trained past ``safety_episodes``). Table III is written
+    where a baseline has runs. Mixed runs are left out unless ``include_mixed``."""
     runs = load_runs(out, include_mixed)
     if not runs:
         return f"no records under {out / 'records'}; run `python -m rl.experiments safety` first."
     eff = runs if efficiency_out is None else load_runs(efficiency_out, include_mixed)
+    if efficiency is None:
+        efficiency = any(len(r) > safety_episodes for rows in eff.values() for _, r in rows)
+    parts = []
     md1, csv1 = table1(_only(runs, VARIANTS), safety_episodes)
-    md2, csv2 = table2(_only(eff, VARIANTS), cap, efficiency_seeds)
-    text = ""
+    parts.append((
+        "table1",
+        f"Table I (first {safety_episodes} training episodes per run; mean over seeds "
+        "[95% bootstrap CI])",
+        md1,
+        csv1,
+    ))  # fmt: skip
+    if efficiency:
+        md2, csv2 = table2(_only(eff, VARIANTS), cap, efficiency_seeds)
+        parts.append((
+            "table2",
+            f"Table II (episodes and environment steps until the last-20 mean reward "
+            f"reaches 1900; cap {cap})",
+            md2,
+            csv2,
+        ))  # fmt: skip
     if any(name.split(" (")[0] in BASELINES for name in runs):
         md3, csv3 = table1(table3_runs(runs), safety_episodes, PAPER_TABLE3)
-        (out / "table3.md").write_text(md3 + "\n")
-        (out / "table3.csv").write_text(csv3)
-        text = f"\nTable III (the same protocol as Table I)\n\n{md3}\n"
-    (out / "table1.md").write_text(md1 + "\n")
-    (out / "table1.csv").write_text(csv1)
-    (out / "table2.md").write_text(md2 + "\n")
-    (out / "table2.csv").write_text(csv2)
-    return (
-        f"Table I (first {safety_episodes} training episodes per run; mean over seeds "
-        f"[95% bootstrap CI])\n\n{md1}\n\nTable II (episodes and environment steps until "
-        f"the last-20 mean reward reaches 1900; cap {cap})\n\n{md2}\n{text}"
-    )
+        parts.append(("table3", "Table III (the same protocol as Table I)", md3, csv3))
+    text = []
+    for name, title, md, csv_text in parts:
+        (out / f"{name}.md").write_text(md + "\n")
+        (out / f"{name}.csv").write_text(csv_text)
+        text.append(f"{title}\n\n{md}\n")
+    if not efficiency:
+        text.append(
+            f"(no Table II: no run under {out} trained past {safety_episodes} episodes; "
+            "`python -m rl.experiments efficiency` trains them to the threshold)\n"
+        )
+    written = ", ".join(str(out / f"{name}.md") for name, *_ in parts)
+    text.append(f"records in {out / 'records'}; tables written to {written} (and .csv)")
+    return "\n".join(text)
 
 
 PANELS = (

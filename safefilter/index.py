@@ -45,8 +45,8 @@ def phi_or_h(phi: Any, h: Any, what: str) -> Any:
         )
     if h is None:
         return phi
-    if isinstance(h, (list, tuple)):
-        return [-ca.SX(r) for r in h]
+    if isinstance(h, (list, tuple)):  # a state index's rows: one column, each negated
+        return -ca.vertcat(*(ca.SX(r) for r in h))
     return -ca.SX(h)
 
 

@@ -58,12 +58,14 @@ class ControlAffineSystem:
         state: the state symbols, an ``SX`` column of size n.
         f: drift, an ``SX`` expression of shape (n, 1) in ``state``.
         g: input matrix, an ``SX`` expression of shape (n, m) in ``state``.
-        u_min, u_max: the control box, m numbers each (a scalar is broadcast).
+        u_min: the control box's lower bounds, m numbers (a scalar is broadcast).
+        u_max: its upper bounds, likewise.
         input_constraints: blocks ``(lower(x), A(x), upper(x))``; ``lower`` or ``upper``
             entries may be ``-inf`` / ``inf`` for one-sided rows.
-        position, velocity: the robot's position and velocity as expressions of the
-            state, used by distance-based indices; default: the first ``dim`` entries of
-            the state and their rate of change under ``f``.
+        position: the robot's position as an expression of the state, used by
+            distance-based indices; default: the first ``dim`` entries of the state.
+        velocity: its velocity, likewise; default: the position's rate of change under
+            ``f``.
         control: the control symbols (created when omitted).
     """
 
@@ -294,8 +296,9 @@ class ObstacleModel:
     Args:
         state: an ``SX`` column of symbols (one row of the ``obstacles`` array).
         state_dot: the time derivative of ``state`` assumed by the filter.
-        position, velocity: expressions of ``state``; default: its first ``dim``
-            entries and their rate under ``state_dot``.
+        position: an expression of ``state``; default: its first ``dim`` entries.
+        velocity: an expression of ``state``; default: the position's rate under
+            ``state_dot``.
     """
 
     def __init__(

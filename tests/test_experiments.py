@@ -257,3 +257,43 @@ def test_index_gain_is_a_run_option_that_keeps_the_papers_hashes(tmp_path):
     assert args.index_k == 4.0
     with pytest.raises(SystemExit):
         build_parser().parse_args(["safety", "--index-k", "-1"])
+
+
+def test_tables_without_efficiency_data_leave_table_two_out(tmp_path):
+    """A safety sweep (or --quick) has no Table II to show: it is left out, and the text
+    says where the tables went."""
+    shutil.copytree(DATA, tmp_path / "results")
+    out = tmp_path / "results"
+    (out / "table2.md").unlink(missing_ok=True)
+    text = write_tables(out, cap=60, safety_episodes=50, efficiency=False)
+    assert "Table II" not in text.split("(no Table II")[0] and "(no Table II" in text
+    assert not (out / "table2.md").exists() and (out / "table1.md").exists()
+    assert f"tables written to {out / 'table1.md'}" in text
+    auto = write_tables(out, cap=60, safety_episodes=1000)  # no run past 1000 episodes
+    assert "(no Table II" in auto and not (out / "table2.md").exists()
+
+
+def test_the_default_precision_is_the_cpus_and_a_run_keeps_its_own(tmp_path, monkeypatch):
+    """Without --dtype a new population run takes the faster precision for this CPU
+    (bfloat16 only where it is native), and a recorded run resumes in the one it started
+    with."""
+    import rl.fused
+    from rl.experiments import _configs, build_parser
+
+    def configs(*extra):
+        args = build_parser().parse_args(
+            ["safety", "--variants", "SSA+RL", "--seeds", "0-1", "--out", str(tmp_path), *extra]
+        )
+        return _configs(args)
+
+    for native, want in ((True, "bfloat16"), (False, "float32")):
+        monkeypatch.setattr(rl.fused, "native_bf16", lambda native=native: native)
+        assert {c.dtype for c in configs()} == {want}
+        assert {c.dtype for c in configs("--dtype", "bfloat16")} == {"bfloat16"}
+    started = replace(configs("--dtype", "bfloat16")[1], trainer="population")
+    paths = RunPaths.of(started, tmp_path, tmp_path / "checkpoints")
+    paths.records.parent.mkdir(parents=True)
+    header = {"header": {"config": started.to_dict(), "config_hash": started.config_hash()}}
+    paths.records.write_text(json.dumps(header) + "\n")
+    monkeypatch.setattr(rl.fused, "native_bf16", lambda: False)
+    assert [c.dtype for c in configs()] == ["float32", "bfloat16"]  # seed 1 started so

@@ -23,29 +23,38 @@ README = (ROOT / "README.md").read_text()
 
 
 SB3 = "from stable_baselines3"  # the block that needs the optional extra runs on its own
+DOCS = ROOT / "docs"
 
 
-def test_snippets_run_as_written(capsys):
-    blocks = re.findall(r"```python\n(.*?)```", README, flags=re.S)
-    assert len(blocks) >= 3, "README lost a python snippet"
-    blocks = [b for b in blocks if SB3 not in b]
-    namespace: dict = {}
-    for block in blocks:  # in order, sharing names, as a reader would type them
-        exec(compile(block, "README.md", "exec"), namespace)
-    assert namespace["result"].status == "projected"
-    assert "projected" in capsys.readouterr().out
-    assert (namespace["batch"].status == "projected").all()
-    assert namespace["info"]["interventions"] >= 0
+def python_blocks(text: str) -> list[str]:
+    return re.findall(r"```python\n(.*?)```", text, flags=re.S)
+
+
+def test_readme_snippets_each_run_alone_and_print_what_they_say(capsys):
+    """Each README snippet runs as written in a fresh namespace (a newcomer pastes one),
+    and every ``print(...)  # text`` line prints that text."""
+    blocks = python_blocks(README)
+    assert len(blocks) >= 4, "README lost a python snippet"
+    for block in blocks:
+        exec(compile(block, "README.md", "exec"), {})
+        said = [
+            ln.split("  # ", 1)[1]
+            for ln in block.splitlines()
+            if ln.startswith("print(") and "  # " in ln
+        ]
+        printed = capsys.readouterr().out.splitlines()
+        assert printed[: len(said)] == said or said == [], (block[:60], printed, said)
+        assert len(printed) == len([ln for ln in block.splitlines() if ln.startswith("print(")])
 
 
 def test_stable_baselines3_example_learns_behind_the_filter(capsys):
-    (block,) = [b for b in re.findall(r"```python\n(.*?)```", README, flags=re.S) if SB3 in b]
+    (block,) = [b for b in python_blocks((DOCS / "environment.md").read_text()) if SB3 in b]
     try:
         import stable_baselines3  # noqa: F401
     except ImportError:
         pytest.skip("stable-baselines3 is not installed (pip install -e '.[sb3]')")
     namespace: dict = {}
-    exec(compile(block, "README.md", "exec"), namespace)
+    exec(compile(block, "docs/environment.md", "exec"), namespace)
     log, model = namespace["log"], namespace["model"]
     assert model.num_timesteps == 3000 and log.episodes >= 1
     assert log.interventions > 0  # the filter acted while TD3 learned
@@ -71,7 +80,8 @@ def test_filter_table_matches_the_code():
         "ProbabilisticShield": ProbabilisticShield(index),
     }
     x, obs, u_ref = np.array([0, 0, 0, 0.01]), np.array([[0.04, 0.1, -0.01, 0.0]]), [0, 0.005]
-    rows = re.findall(r"^\| `(\w+)\(.*?\| \((-?[\d.]+), (-?[\d.]+)\) \| (\w+)", README, flags=re.M)
+    page = (DOCS / "filters.md").read_text()
+    rows = re.findall(r"^\| `(\w+)\(.*?\| \((-?[\d.]+), (-?[\d.]+)\) \| (\w+)", page, flags=re.M)
     assert {r[0] for r in rows} == set(filters)
     for name, u0, u1, status in rows:
         r = filters[name](x, obs, u_ref)
@@ -91,32 +101,33 @@ def test_demo_runs(capsys, seed):
 
 
 QUICK_CLAIM = 500_000
-"""Box counts up to which the README's verify lines are run here (a few seconds each)."""
+"""Box counts up to which the verify page's lines are run here (a few seconds each)."""
+VERIFY_PAGE = (ROOT / "docs" / "verify.md").read_text()
 
 
 def _verify_lines():
-    """(arguments, verdict, boxes) of each ``python -m verify certify`` line the README
-    gives a box count for: the line after it (``# refuted after N boxes``) or its comment
+    """(arguments, verdict, boxes) of each ``python -m verify certify`` line the verify
+    page gives a box count for: the line after it (``# refuted after N boxes``) or its comment
     (``# proved, N boxes``)."""
     after = re.findall(
         r"^python -m verify (certify[^#\n]*?)\s+#[^\n]*\n# (proved|refuted|unknown) after "
         r"([\d,]+) boxes",
-        README,
+        VERIFY_PAGE,
         flags=re.M,
     )
     inline = re.findall(
         r"^python -m verify (certify[^#\n]*?)\s+# (proved|refuted)[^,\n]*, ([\d,]+) boxes",
-        README,
+        VERIFY_PAGE,
         flags=re.M,
     )
     return [(a.split(), v, int(n.replace(",", ""))) for a, v, n in after + inline]
 
 
-def test_the_readmes_verify_numbers_come_from_the_commands(capsys):
+def test_the_verify_pages_numbers_come_from_the_commands(capsys):
     from verify.__main__ import main
 
     lines = _verify_lines()
-    assert len(lines) >= 10, "the README lost its verify lines"
+    assert len(lines) >= 10, "docs/verify.md lost its verify lines"
     quick = [line for line in lines if line[2] <= QUICK_CLAIM]
     assert len(quick) >= 4
     for args, verdict, boxes in quick:

@@ -372,8 +372,9 @@ def certify_jointly(
     Args:
         filt: an :class:`~safefilter.SSA`, :class:`~safefilter.AdaptedSSA`,
             :class:`~safefilter.CBF` or :class:`~safefilter.LinearCBF`.
-        x_box, o_box: (lo, hi) of the robot state and of each obstacle (None when the
-            filter has no per-obstacle index).
+        x_box: (lo, hi) of the robot state.
+        o_box: (lo, hi) of each obstacle's state (None when the filter has no
+            per-obstacle index).
         where: expressions in the robot state (and the first per-obstacle index's obstacle
             state, then for each obstacle); only states where all are >= 0 count.
         obstacles: how many obstacles at once, each anywhere in ``o_box`` (the claim is
@@ -382,7 +383,9 @@ def certify_jointly(
         max_boxes: budget of evaluated boxes; then the result is ``"unknown"``.
         batch: boxes bounded per vectorised step (each undecided one solves one or two
             small LPs).
-        compiled, progress, max_open: as for :func:`~verify.certify.certify`.
+        compiled: as for :func:`~verify.certify.certify`.
+        progress: as for :func:`~verify.certify.certify`.
+        max_open: as for :func:`~verify.certify.certify`.
         witnesses: ``"auto"`` (the parent's, then the best corner, then the LP's where a
             corner may not be best) or ``"lp"`` (the LP's at every box the parent's does
             not decide: the simple way, kept to measure against).

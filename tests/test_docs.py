@@ -1,0 +1,123 @@
+"""The documentation site builds without a warning, every code block of it runs as
+written, and every command the README and the site give is one its command line accepts.
+
+Python blocks run in the order of their page, sharing its names (a page is read top to
+bottom); the README's run one by one in ``tests/test_readme.py``. A command is checked by
+parsing it with the parser its ``main`` builds (options, choices and values), not by
+running it: most train for hours. The quick ones run in ``tests/test_readme.py``.
+"""
+
+import argparse
+import importlib
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+PAGES = sorted(DOCS.glob("*.md"))
+SB3 = "from stable_baselines3"  # trains for a while: tests/test_readme.py runs it
+
+
+def test_the_site_builds_without_a_warning(tmp_path):
+    if importlib.util.find_spec("mkdocs") is None:
+        pytest.skip("mkdocs is not installed (pip install -e '.[dev]')")
+    proc = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={"NO_MKDOCS_2_WARNING": "1", "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)},
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "WARNING" not in proc.stderr, proc.stderr[-3000:]
+    assert (tmp_path / "api" / "index.html").stat().st_size > 100_000  # the docstrings
+
+
+def _blocks(page: Path) -> list[str]:
+    blocks = re.findall(r"```python\n(.*?)```", page.read_text(), flags=re.S)
+    return [b for b in blocks if SB3 not in b]
+
+
+@pytest.mark.parametrize("page", [p.name for p in PAGES if _blocks(p)])
+def test_every_code_block_of_a_page_runs(page, capsys, monkeypatch, tmp_path):
+    blocks = _blocks(DOCS / page)
+    monkeypatch.chdir(tmp_path)  # whatever a block writes goes here
+    namespace: dict = {}
+    for block in blocks:
+        exec(compile(block, f"docs/{page}", "exec"), namespace)
+
+
+PARSERS = {
+    "safefilter": "safefilter.__main__",
+    "envs": "envs.__main__",
+    "verify": "verify.__main__",
+    "rl.experiments": "rl.experiments",
+    "rl.verdicts": "rl.verdicts",
+    "rl.stats": "rl.stats",
+}
+
+
+class _Parsed(BaseException):
+    pass
+
+
+def _parser(module_name, monkeypatch):
+    """The parser ``main`` builds, caught as it is about to parse."""
+    module = importlib.import_module(module_name)
+    caught = {}
+
+    def catch(self, *args, **kwargs):
+        caught["parser"] = self
+        raise _Parsed
+
+    with monkeypatch.context() as m:
+        m.setattr(argparse.ArgumentParser, "parse_args", catch)
+        try:
+            module.main([]) if "argv" in module.main.__code__.co_varnames else module.main()
+        except _Parsed:
+            pass
+    return caught["parser"]
+
+
+def _commands():
+    texts = [("README.md", (ROOT / "README.md").read_text())]
+    texts += [(f"docs/{p.name}", p.read_text()) for p in PAGES]
+    found = []
+    for where, text in texts:
+        for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
+            for line in block.splitlines():
+                command = line.split("  #")[0].strip()
+                for part in command.split("&&"):
+                    words = shlex.split(part)
+                    if len(words) > 2 and words[0] == "python" and words[1] == "-m":
+                        found.append((where, words[2], words[3:]))
+    return found
+
+
+COMMANDS = _commands()
+
+
+def test_the_commands_are_found():
+    assert len(COMMANDS) > 30 and {m for _, m, _ in COMMANDS} >= {"verify", "rl.experiments"}
+
+
+@pytest.mark.parametrize(
+    "where, module, args", COMMANDS, ids=[f"{w}: {m} {' '.join(a)}"[:90] for w, m, a in COMMANDS]
+)
+def test_every_command_is_one_its_command_line_accepts(where, module, args, monkeypatch):
+    if module not in PARSERS:
+        assert module in ("pytest", "venv", "pip"), f"{where}: no parser known for {module}"
+        return
+    parser = _parser(PARSERS[module], monkeypatch)
+    if module == "rl.experiments" and args and args[0] == "reproduce":
+        args = [a if not a.endswith(".jsonl") else str(ROOT / a) for a in args]
+    try:
+        parser.parse_args(args)
+    except SystemExit as exc:  # argparse's error exit (a --help exits 0)
+        assert exc.code == 0, f"{where}: python -m {module} {' '.join(args)} is refused"
