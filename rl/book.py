@@ -22,6 +22,7 @@ import functools
 import hashlib
 import json
 import logging
+import os
 import shlex
 import subprocess
 import time
@@ -401,14 +402,14 @@ class RunBook:
 
     def _drop_torn(self) -> None:
         """After a failed append: whatever part of the line reached the file goes (the
-        file holds exactly the lines this run counts)."""
-        try:
+        file holds exactly the lines this run counts; :meth:`_keep_file` checked just
+        before that the path names this run's file)."""
+        with contextlib.suppress(OSError):
             self._out.close()
-        except OSError:
-            pass
         self._out = None
-        with contextlib.suppress(OSError, RecordsError):
-            reclaim(self.paths.records, self._written())
+        with contextlib.suppress(OSError):
+            if os.stat(self.paths.records).st_size > self._size:
+                os.truncate(self.paths.records, self._size)
         with contextlib.suppress(OSError):
             self._out = open_append(self.paths.records)
 

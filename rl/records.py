@@ -50,6 +50,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import glob
 import hashlib
 import io
 import json
@@ -223,18 +224,11 @@ def sweep_temporaries(path: Path) -> list[Path]:
     run is alive); returns them."""
     gone = []
     with contextlib.suppress(OSError):
-        for tmp in path.parent.glob(f".{glob_escape(path.name)}.*{TMP_SUFFIX}"):
+        for tmp in path.parent.glob(f".{glob.escape(path.name)}.*{TMP_SUFFIX}"):
             with contextlib.suppress(OSError):
                 tmp.unlink()
                 gone.append(tmp)
     return gone
-
-
-def glob_escape(name: str) -> str:
-    """``name`` with glob's special characters taken literally."""
-    import glob
-
-    return glob.escape(name)
 
 
 def open_append(path: Path) -> io.TextIOWrapper:

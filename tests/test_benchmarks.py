@@ -29,6 +29,7 @@ def test_env_speed_runs(capsys):
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+@pytest.mark.slow
 def test_train_speed_runs(capsys):
     import train_speed
 
@@ -96,6 +97,7 @@ def test_population_memory_runs(capsys):
 
 
 @pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
+@pytest.mark.slow
 def test_stacked_mlp_runs(capsys):  # (inductor itself triggers torch's jit deprecation)
     import stacked_mlp
 
@@ -141,6 +143,7 @@ def test_libm_accuracy_is_within_the_widening(capsys):
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+@pytest.mark.slow
 def test_joint_witness_runs(capsys):
     import joint_witness
 

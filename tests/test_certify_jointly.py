@@ -192,6 +192,7 @@ def test_bad_input_is_named():
 
 
 @pytest.mark.parametrize("kind", [SSA, CBF])
+@pytest.mark.slow
 def test_random_rows_of_every_operation_are_never_falsely_proved(kind):
     """Two random rows built of every operation the interval bounds read (jumps, kinks,
     transcendental functions) on a random box: a proof holds at sampled states and at the

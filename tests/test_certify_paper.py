@@ -29,6 +29,7 @@ def cli_claim(*argv):
 
 
 @needs_cc
+@pytest.mark.slow
 def test_k4_is_proved_on_the_papers_bounds_and_sampling_agrees(capsys):
     assert main(["certify", "--k", "4"]) == PROVED
     out = capsys.readouterr().out

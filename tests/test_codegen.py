@@ -52,6 +52,7 @@ def scenes(n, seed):
         yield x, obs, rng.uniform(-0.005, 0.005, 2)
 
 
+@pytest.mark.slow
 def test_compiled_agrees_with_uncompiled(pair):
     filt, fast = pair
     counts = {"passthrough": 0, "projected": 0, "infeasible": 0}

@@ -47,6 +47,7 @@ def train(limit, updates=40, seed=0):
     return costs, cases, agent
 
 
+@pytest.mark.slow
 def test_cpo_keeps_the_cost_below_the_limit_where_the_unconstrained_optimum_does_not():
     constrained, cases, _ = train(limit=2.0)
     unconstrained, _, _ = train(limit=1e9)

@@ -168,6 +168,7 @@ except ImportError as exc:
 
 @pytest.mark.skipif(not (ROOT / ".git").exists(), reason="needs a git checkout")
 @pytest.mark.parametrize("variant, name", [("RL", "rl"), ("SSA+RL", "ssa-rl")])
+@pytest.mark.slow
 def test_runner_records_are_what_they_were_before_the_api_change(variant, name):
     """The runner's records now and with the code before the learner's action space and
     float32 observations (commit 2a858de, run from a snapshot of it on this machine: the

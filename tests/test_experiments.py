@@ -106,6 +106,7 @@ def test_table_three_holds_the_baselines_and_ssa_under_their_conditions(tmp_path
 
 
 @pytest.mark.parametrize("trainer", ["single", "population"])
+@pytest.mark.slow
 def test_sweep_skips_finished_runs_and_resumes(tmp_path, trainer):
     cfgs = [replace(tiny("SSA+RL", seed=s, steps=40), trainer=trainer) for s in (0, 1, 2)]
     stop = StopRule(min_episodes=2)
@@ -123,6 +124,7 @@ def test_sweep_skips_finished_runs_and_resumes(tmp_path, trainer):
         assert [r["episode"] for r in records] == [0, 1, 2] and header["trainer"] == trainer
 
 
+@pytest.mark.slow
 def test_sweep_through_a_local_ray_instance(tmp_path):
     ray = pytest.importorskip("ray")
     cfgs = [tiny("RL", seed=s, steps=30) for s in (0, 1)]

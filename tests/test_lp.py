@@ -78,6 +78,7 @@ def enumerated_min_violation(c):
     return best
 
 
+@pytest.mark.slow
 def test_agrees_with_vertex_enumeration_where_that_is_cheap():
     rng = np.random.default_rng(7)
     for trial in range(300):

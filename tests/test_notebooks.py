@@ -29,6 +29,7 @@ def test_notebook_is_stored_without_outputs(path):
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="the notebooks compile filters")
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+@pytest.mark.slow
 def test_notebook_runs(path, tmp_path, monkeypatch):
     root = str(Path(__file__).resolve().parents[1])  # the kernel imports examples/ from here
     monkeypatch.setenv(

@@ -100,6 +100,7 @@ def test_stacking_changes_no_weight_and_export_restores_the_optimisers():
                 assert torch.equal(got["state"][k][name], st[name])
 
 
+@pytest.mark.slow
 def test_a_members_records_do_not_depend_on_its_companions(tmp_path):
     cfgs = [member(v, seed) for seed, v in enumerate(MIX)]
     together = train(tmp_path / "all", cfgs)
@@ -195,6 +196,7 @@ run_population(cfgs, StopRule(min_episodes={n}), paths, members=2, checkpoint_se
 """
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_gives_the_uninterrupted_records(tmp_path):
     mix = [(0, "SSA+RL"), (1, "RND+RL"), (2, "PSN+RL")]
     cfgs = [member(v, s) for s, v in mix]

@@ -34,6 +34,7 @@ def _pop(cfg, paths, n):
 
 
 @pytest.mark.parametrize("trainer", ["single", "population"])
+@pytest.mark.slow
 def test_a_recorded_run_reproduces_and_a_changed_number_is_found(tmp_path, trainer, capsys):
     _, paths = _recorded(tmp_path, trainer)
     header, _ = read_records(paths.records)

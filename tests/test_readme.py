@@ -47,6 +47,7 @@ def test_readme_snippets_each_run_alone_and_print_what_they_say(capsys):
         assert len(printed) == len([ln for ln in block.splitlines() if ln.startswith("print(")])
 
 
+@pytest.mark.slow
 def test_stable_baselines3_example_learns_behind_the_filter(capsys):
     (block,) = [b for b in python_blocks((DOCS / "environment.md").read_text()) if SB3 in b]
     try:

@@ -293,6 +293,7 @@ run(cfg, StopRule(min_episodes=6), RunPaths.of(cfg, Path({res!r}), Path({ck!r}))
 """
 
 
+@pytest.mark.slow
 def test_kills_at_random_moments_never_break_the_invariant(reference, tmp_path):
     """SIGKILL at random moments (mid-episode, mid-line, mid-checkpoint), then resume:
     the records are always episodes 0..n-1 once each, and the finished run's are the

@@ -14,6 +14,7 @@ from rl.td3 import TD3, Batch
 from rl.variants import ALL_VARIANTS, slug, variant
 
 
+@pytest.mark.slow
 def test_td3_learns_a_one_dimensional_reach():
     """x' = clip(x + 0.1 a), reward -|x' - 0.5|, 40 steps from x = -0.5: the optimum is
     about -3.6, a policy that does not move gets -40."""

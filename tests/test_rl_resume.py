@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import torch
 from rl_helpers import tiny
 
@@ -67,6 +68,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_records(tmp_path):
     _kill_and_resume(tmp_path, "LfD+SSA+RL")
 
 
+@pytest.mark.slow
 def test_resume_with_sparse_checkpoints_recomputes_the_lost_episodes(tmp_path):
     # a checkpoint only at the start: everything after it is dropped and recomputed
     _kill_and_resume(tmp_path, "RND+SSA+RL", n=6, kill_after=4, every=3600.0)

@@ -95,7 +95,9 @@ def test_a_member_past_the_file_size_limit_fails_alone_and_resumes(
     assert list(failed) == [0]
     assert str(paths[0].records) in failed[0] and "ulimit -f" in failed[0]
     assert strip(done[1]) == undisturbed[1]
-    assert len(read_records(paths[0].records)[1]) == 2  # no part of the third line
+    assert len(read_records(paths[0].records)[1]) == 2
+    assert paths[0].records.read_bytes().endswith(b"}\n")  # no part of the third line
+    assert not list(paths[0].records.parent.glob("*.reclaimed-*"))
     monkeypatch.setattr(rl.book, "open_append", real)  # room again: it resumes
     done, failed = run_population(members(), StopRule(min_episodes=EPISODES), paths)
     assert failed == {} and strip(done[0]) == undisturbed[0]

@@ -87,6 +87,7 @@ def undisturbed(tmp_path_factory):
 
 @pytest.mark.parametrize("trainer", ["single", "population"])
 @pytest.mark.parametrize("how", ["SIGINT", "SIGTERM", "SIGKILL"])
+@pytest.mark.slow
 def test_records_put_back_then_stopped_lose_nothing(undisturbed, tmp_path, how, trainer):
     res = tmp_path / "out"
     code = SCRIPT.format(

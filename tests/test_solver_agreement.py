@@ -76,6 +76,7 @@ def agree(c: Constraints, u_ref, res) -> None:
 
 @pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("m", CONTROLS)
+@pytest.mark.slow
 def test_agrees_with_highs_and_qpoases_on_random_and_degenerate_scenes(filters, m, compiled):
     if compiled and not HAS_CC:
         pytest.skip("needs a C compiler")
@@ -151,6 +152,7 @@ def test_rows_through_a_vertex_and_an_exact_zero_phase_one(m, kind):
 @pytest.mark.parametrize("m", CONTROLS)
 @settings(max_examples=15)
 @given(data=st.data())
+@pytest.mark.slow
 def test_laws_at_every_size(filters, m, compiled, data):
     if compiled and not HAS_CC:
         pytest.skip("needs a C compiler")

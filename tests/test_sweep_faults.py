@@ -19,6 +19,7 @@ from rl.processes import run_all
 HERE = Path(__file__).parent
 
 
+@pytest.mark.slow
 def test_a_failed_or_killed_run_fails_itself_only():
     jobs = [(1,), ("boom",), (None,), (4,)]
     funcs = [job_ok, job_raises, job_killed, job_ok]
@@ -31,6 +32,7 @@ def test_a_failed_or_killed_run_fails_itself_only():
     assert [o.value for o in mixed] == [0, 2, 4, 6, 8]
 
 
+@pytest.mark.slow
 def test_no_run_outlives_a_killed_sweep(tmp_path):
     pid_file = tmp_path / "child.pid"
     code = (
