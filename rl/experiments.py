@@ -33,9 +33,10 @@ from .runner import RunPaths, run
 from .variants import BASELINES, VARIANTS, variant
 
 QUICK_VARIANTS = ("RL", "SSA+RL", "LfD+SSA+RL")
-QUICK_EPISODES, QUICK_STEPS = 3, 300
-"""--quick's episodes per run and time limit: every part runs (environment, filter, the
-runner's records and checkpoints, the tables), in about a minute on 2 cores."""
+QUICK_EPISODES, QUICK_STEPS = 3, 600
+"""--quick's episodes per run and time limit: every part runs (environment, filter, TD3's
+updates, which start after 1,024 of a run's 1,800 steps, the runner's records and
+checkpoints, the tables), in 40 s on a 2-core AMD EPYC with AVX2."""
 
 
 MAX_SEED = 2**32 - 1

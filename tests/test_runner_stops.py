@@ -38,6 +38,8 @@ from rl.population import run_population
 from rl.runner import RunPaths, run
 
 how, trainer, res = {how!r}, {trainer!r}, Path({res!r})
+signal.signal(signal.SIGINT, signal.default_int_handler)  # as a shell gives it (a test
+# runner's worker may ignore SIGINT, and its children inherit that)
 
 def stop(records):
     lines = records.read_bytes().splitlines(keepends=True)
@@ -100,7 +102,7 @@ def test_records_put_back_then_stopped_lose_nothing(undisturbed, tmp_path, how, 
         text=True,
         timeout=300,
     )
-    assert proc.returncode == -getattr(signal, how) or proc.returncode != 0, proc.stderr
+    assert proc.returncode != 0, proc.stderr  # stopped, not finished
     configs = [_single()] if trainer == "single" else _members()
     paths = [RunPaths.of(c, res, res / "checkpoints") for c in configs]
     disturbed = paths[0].records
