@@ -10,7 +10,6 @@ with the records of a run that was never disturbed, single trainer and populatio
 """
 
 import os
-import signal
 import subprocess
 import sys
 from dataclasses import replace
