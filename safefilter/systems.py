@@ -42,9 +42,15 @@ def _bounds(values: ArrayLike, m: int, what: str) -> NDArray[np.float64]:
     arr = np.asarray(values, dtype=float).reshape(-1)
     if arr.size == 1 and m > 1:
         arr = np.full(m, float(arr[0]))
-    if arr.shape != (m,) or not np.all(np.isfinite(arr)):
+    if arr.shape != (m,):
+        raise ConfigurationError(f"{what} must be {m} numbers (one per control); got {values!r}.")
+    if not np.all(np.isfinite(arr)):
         raise ConfigurationError(
-            f"{what} must be {m} finite numbers (one per control); got {values!r}."
+            f"{what} must be {m} finite numbers (one per control); got {values!r}. The "
+            "filters' exact QP and phase-one LP work inside a bounded control box (their "
+            "starting point, tolerances and exact path for a far u_ref are relative to it), "
+            "so an unbounded control (cbfpy allows one) needs a box here: give one wider "
+            "than any control the robot can apply, e.g. its actuator limits."
         )
     return arr
 

@@ -284,3 +284,15 @@ def test_relative_degree_three_is_named_on_the_first_error():
     assert "cannot help" in str(err.value) and "Pass lift" not in str(err.value)
     with pytest.raises(RelativeDegreeError, match="Pass lift=k"):  # degree two: lift helps
         StateIndex(jerk, [x[1] - 1])
+
+
+def test_an_unbounded_control_is_refused_with_the_reason():
+    import casadi as ca
+
+    from safefilter import ConfigurationError, ControlAffineSystem
+
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    with pytest.raises(ConfigurationError, match="bounded control box.*actuator limits"):
+        ControlAffineSystem.from_dynamics(
+            x, u, x_dot=ca.vertcat(x[1], u), u_min=-np.inf, u_max=np.inf
+        )
