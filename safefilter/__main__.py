@@ -88,8 +88,8 @@ min dist    the closest the robot came to an obstacle's centre; 'none' shows the
             robot at a time or at a step without a safe control (LinearCBF's linear barrier,
             its one infeasible step), without touching an obstacle
 final y     where the robot ended (start -0.3, goal 1): filters trade progress for safety;
-            AdaptedSSA's sharper index backs away from obstacles closing in and ends behind
-            its start
+            AdaptedSSA's metric makes the direction clear of the obstacles the cheap one,
+            here away from those closing in, so it ends behind its start
 us/call     median time of one call; SSA (C) is the same SSA compiled to C
 A good result: every filter's min dist near 0.12 or above, far from 'none', with no or few
 infeasible steps, and the compiled call in microseconds."""
