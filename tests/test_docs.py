@@ -90,13 +90,18 @@ def _commands():
     texts += [(f"docs/{p.name}", p.read_text()) for p in PAGES]
     found = []
     for where, text in texts:
-        for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
-            for line in block.splitlines():
-                command = line.split("  #")[0].strip()
-                for part in command.split("&&"):
-                    words = shlex.split(part)
-                    if len(words) > 2 and words[0] == "python" and words[1] == "-m":
-                        found.append((where, words[2], words[3:]))
+        lines = [
+            line.split("  #")[0].strip()
+            for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S)
+            for line in block.splitlines()
+        ]
+        lines += [c for c in re.findall(r"(?m)^\| `(python -m [^`]+)` \|", text) if "\\|" not in c]
+        for command in lines:
+            for part in command.split("&&"):
+                words = shlex.split(part)
+                python = bool(words) and words[0].rsplit("/", 1)[-1] in ("python", "python3")
+                if len(words) > 2 and python and words[1] == "-m":
+                    found.append((where, words[2], words[3:]))
     return found
 
 
@@ -121,3 +126,28 @@ def test_every_command_is_one_its_command_line_accepts(where, module, args, monk
         parser.parse_args(args)
     except SystemExit as exc:  # argparse's error exit (a --help exits 0)
         assert exc.code == 0, f"{where}: python -m {module} {' '.join(args)} is refused"
+
+
+QUICK = [  # the commands the README gives that take seconds, run exactly as written
+    ("safefilter", []),
+    ("envs", ["--seed", "2", "--out", "traj.png"]),
+    ("rl.experiments", ["safety", "--quick"]),
+    ("verify", ["certify", "--help"]),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("module, args", QUICK, ids=[" ".join([m, *a]) for m, a in QUICK])
+def test_the_quick_commands_run_as_written(module, args, tmp_path):
+    """In a folder of their own (what they write goes there), as a newcomer types them."""
+    assert ("README.md", module, args) in COMMANDS  # still the README's
+    proc = subprocess.run(
+        [sys.executable, "-m", module, *args],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**__import__("os").environ, "PYTHONPATH": str(ROOT)},
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.strip()
