@@ -41,6 +41,7 @@ def test_train_speed_runs(capsys):
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+@pytest.mark.slow
 def test_certify_speed_runs(capsys):
     import certify_speed
 

@@ -94,6 +94,7 @@ def test_an_obstacle_row_and_a_wall_row():
     assert clear.status == "proved"
 
 
+@pytest.mark.slow
 def test_two_obstacles_at_once():
     """One obstacle within 0.6 of the robot always leaves it a way out; two, one on each
     side, can close it: ``obstacles=2`` searches both obstacles' states at once."""
@@ -232,6 +233,7 @@ def test_random_rows_of_every_operation_are_never_falsely_proved(kind):
     assert verdicts.count("proved") >= 3 and verdicts.count("refuted") >= 3, verdicts
 
 
+@pytest.mark.slow
 def test_an_unknown_result_resumes_and_a_forged_one_is_refused():
     import dataclasses
 

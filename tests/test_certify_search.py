@@ -103,6 +103,7 @@ def test_centred_form_and_smear_split_need_fewer_boxes_for_the_same_proof():
     assert fast.boxes * 10 < plain.boxes  # 95,103 vs 3,131,751 boxes when written
 
 
+@pytest.mark.slow
 def test_d_low_001_is_proved_where_the_natural_form_stays_unknown():
     index, where, (bx, bo) = relative(d_low=0.01, d_high=0.18)
     assert certify(index, bx, bo, 0.5, where=where, max_boxes=3_000_000).status == "proved"

@@ -85,6 +85,7 @@ def _filter_in_worker(fast, problems):
 
 
 @needs_cc
+@pytest.mark.slow
 def test_compiled_filter_travels_to_a_spawned_process(paper_index, tmp_path):
     fast = SSA(paper_index).compile(4, cache_dir=tmp_path)
     problems = list(scenes(50, seed=3))

@@ -69,6 +69,7 @@ def test_recovery_step_from_an_infeasible_start():
     assert info["step"] > 0 and info["surr_cost_change"] < 0  # the cost surrogate went down
 
 
+@pytest.mark.slow
 def test_the_dual_step_solves_cpos_subproblem():
     """Where the linearised constraint binds or may bind (the cases a trust-region step
     has to get right), (v - nu w) / lam with CPO._dual's (lam, nu) is the subproblem's

@@ -240,6 +240,7 @@ def test_a_member_whose_recomputed_episode_differs_fails_alone(tmp_path):
 
 
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+@pytest.mark.slow
 def test_a_resumed_member_gives_the_uninterrupted_records(tmp_path, dtype):
     # every variant whose episode starts with a draw (PSN's perturbed actor is drawn when
     # a member joins: on resume, before its weights are views of the stack)

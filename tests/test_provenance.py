@@ -119,6 +119,7 @@ def test_every_resume_is_logged_with_its_commit_and_digest(tmp_path):
     assert all(n["machine"] == machine() for n in notes)
 
 
+@pytest.mark.slow
 def test_the_header_names_the_machine_and_a_mismatch_elsewhere_says_so(tmp_path):
     import torch
 

@@ -64,6 +64,7 @@ def _kill_and_resume(tmp_path, variant, n=8, kill_after=3, every=0.0):
     return killed_at
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_gives_the_uninterrupted_records(tmp_path):
     _kill_and_resume(tmp_path, "LfD+SSA+RL")
 

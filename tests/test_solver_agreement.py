@@ -99,6 +99,7 @@ def test_agrees_with_highs_and_qpoases_on_random_and_degenerate_scenes(filters, 
     assert {"projected", "infeasible"} <= statuses
 
 
+@pytest.mark.slow
 def test_compiled_and_uncompiled_give_the_same_answers(filters):
     if not HAS_CC:
         pytest.skip("needs a C compiler")
@@ -167,6 +168,7 @@ MAX_STEPS = 60
 controls and 64 obstacles; 32 is the most seen here over 2,000 random scenes."""
 
 
+@pytest.mark.slow
 def test_six_controls_and_64_obstacles_take_a_bounded_number_of_steps(filters):
     """Counted steps, not seconds, compiled (batch reports them) and uncompiled."""
     filt, fast = filters[6]

@@ -63,6 +63,7 @@ def test_no_run_outlives_a_killed_sweep(tmp_path):
 
 
 @pytest.mark.parametrize("trainer", ["single", "population"])
+@pytest.mark.slow
 def test_a_sweep_reports_failed_runs_and_keeps_the_others(tmp_path, trainer):
     good, bad = (replace(tiny(v, seed=0), trainer=trainer) for v in ("SSA+RL", "RL"))
     stop = StopRule(min_episodes=1)
