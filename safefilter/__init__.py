@@ -33,7 +33,7 @@ from .filters import (
 )
 from .index import SafetyIndex
 from .qp import Constraints
-from .result import FilterResult, RowLabel, RowLayout
+from .result import BoundLabel, Conflict, FilterResult, RowLabel, RowLayout
 from .state_index import StateIndex
 from .systems import ControlAffineSystem, ObstacleModel
 
@@ -41,7 +41,9 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CBF",
+    "BoundLabel",
     "CodegenError",
+    "Conflict",
     "CompileFailedError",
     "CompilerNotFoundError",
     "CompiledFilter",

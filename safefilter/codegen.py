@@ -45,7 +45,7 @@ from .errors import (
     SolverError,
     UndefinedIndexError,
 )
-from .result import FilterResult, Status
+from .result import Conflict, FilterResult, Status
 
 if TYPE_CHECKING:
     from .filters.base import SafetyFilter
@@ -298,6 +298,12 @@ class CompiledFilter:
             if res is not None:
                 return res  # type: ignore[no-any-return]
         return self._call_ctypes(x, obstacles, u_ref)
+
+    def conflict(self, x: ArrayLike, obstacles: ArrayLike | None) -> Conflict | None:
+        """Why no safe control exists at ``x``: the filter's own
+        :meth:`~safefilter.filters.base.SafetyFilter.conflict` (computed in Python, for
+        the rows this compiled filter imposes: the same rows)."""
+        return self.filter.conflict(x, obstacles)
 
     def _call_ctypes(
         self, x: ArrayLike, obstacles: ArrayLike | None, u_ref: ArrayLike

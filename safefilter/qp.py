@@ -187,6 +187,15 @@ def min_violation_steps(c: Constraints) -> tuple[float, NDArray[np.float64], boo
     """:func:`min_violation`, whether ``u*`` is the only control attaining ``t*``
     (:attr:`safefilter.lp.LPResult.unique`), and the solver steps taken (Goldfarb-Idnani's
     and the LP's)."""
+    res, steps, _ = _phase_one(c)
+    m = c.hard_A.shape[1]
+    return float(res.z[-1]), res.z[:m], res.unique, steps + res.steps
+
+
+def _phase_one(c: Constraints):  # type: ignore[no-untyped-def]
+    """The phase-one LP's certified optimum (:class:`safefilter.lp.LPResult`, over the
+    rows normalised, safety rows first, then the hard rows), the steps of its start, and
+    the rows' norms."""
     from .lp import active_set_lp
 
     m = c.hard_A.shape[1]
@@ -202,7 +211,8 @@ def min_violation_steps(c: Constraints) -> tuple[float, NDArray[np.float64], boo
     rhs = np.concatenate([c.safety_b, c.hard_b])
     norms = np.linalg.norm(rows, axis=1)
     keep = norms > 1e-300
-    rows_n, rhs_n = rows / np.where(keep, norms, 1.0)[:, None], rhs / np.where(keep, norms, 1.0)
+    norms = np.where(keep, norms, 1.0)
+    rows_n, rhs_n = rows / norms[:, None], rhs / norms
     centre = 0.5 * (c.u_min + c.u_max)
     start = solve_qp_steps(np.eye(m), centre, c.hard_A, c.hard_b, _u_bound(c))
     if start.u is None:
@@ -214,7 +224,31 @@ def min_violation_steps(c: Constraints) -> tuple[float, NDArray[np.float64], boo
     t0 += 1e-12 * (1.0 + abs(t0))  # strictly inside the safety rows' slack
     objective = np.r_[np.zeros(m), 1.0]
     res = active_set_lp(rows_n, rhs_n, objective, np.r_[u0, t0])
-    return float(res.z[-1]), res.z[:m], res.unique, start.steps + res.steps
+    return res, start.steps, norms
+
+
+def conflicting_rows(c: Constraints) -> tuple[NDArray[np.int64], NDArray[np.float64]] | None:
+    """Rows that alone admit no control, where no control meets every row: their
+    positions in ``[safety rows, hard rows]`` (:attr:`Constraints.hard_A`'s order) and
+    Farkas multipliers ``y > 0`` over them, with ``y A = 0`` and ``y b = -t* < 0`` (so no
+    ``u`` meets ``A u <= b``). None where some control meets every row.
+
+    They are the rows the phase-one LP's certified optimum is tight on with a positive
+    multiplier. That optimum is a vertex, so its multipliers are a basic solution of the
+    LP's dual: a vertex of the Farkas system's polyhedron, whose support is an
+    irreducible infeasible set (Gleeson and Ryan, 1990): dropping any one row leaves rows
+    that some control meets. At most ``m + 1`` rows for ``m`` controls."""
+    if c.safety_b.size == 0:
+        return None
+    res, _, norms = _phase_one(c)
+    t_star = float(res.z[-1])
+    if t_star <= INFEASIBLE_TOL * _row_scale(c, t_star):
+        return None
+    active, lam = np.asarray(res.active, dtype=np.int64), np.asarray(res.lam, dtype=float)
+    keep = lam > 1e-12 * lam.sum()
+    rows, y = active[keep], lam[keep] / norms[active[keep]]
+    order = np.argsort(rows)
+    return rows[order], y[order]
 
 
 def is_far(

@@ -60,6 +60,49 @@ class RowLayout:
         return (n_rows - self.state_rows) // p if p else 0
 
 
+class BoundLabel(NamedTuple):
+    """A row of the control set U(x): ``kind`` "u_max" or "u_min" (the box, on control
+    ``entry``) or "input" (row ``entry`` of the state-dependent input constraints, upper
+    sides first, then lower ones)."""
+
+    kind: str
+    entry: int
+
+
+@dataclass(frozen=True)
+class Conflict:
+    """Why no safe control exists: rows that alone admit no control, and the proof.
+
+    ``members`` names each row: a :class:`RowLabel` for a safety row (which index, row and
+    obstacle), a :class:`BoundLabel` for a row of the control set. ``A u <= b`` are those
+    rows; ``multipliers`` ``y > 0`` prove that no ``u`` meets them all (Farkas: ``y A =
+    0`` while ``y b < 0``, so any ``u`` would give ``0 = y A u <= y b < 0``). The set is
+    irreducible: dropping any one member leaves rows some control meets. At most ``m +
+    1`` members for ``m`` controls.
+    """
+
+    members: tuple[RowLabel | BoundLabel, ...]
+    A: NDArray[np.float64]
+    b: NDArray[np.float64]
+    multipliers: NDArray[np.float64]
+
+    def proof(self) -> tuple[float, float]:
+        """``(|y A|, y b)``: the certificate holds where the first is round-off (relative
+        to ``|y| |A|``) and the second is below 0."""
+        y = self.multipliers
+        return float(np.abs(y @ self.A).max()), float(y @ self.b)
+
+    def __str__(self) -> str:
+        names = []
+        for member in self.members:
+            if isinstance(member, RowLabel):
+                where = f", obstacle {member.obstacle}" if member.obstacle is not None else ""
+                names.append(f"{member.name} row {member.row}{where}")
+            else:
+                names.append(f"{member.kind}[{member.entry}]")
+        return "no control meets these together: " + "; ".join(names)
+
+
 @dataclass(frozen=True)
 class FilterResult:
     """What a filter call decided. Arrays are read-only.

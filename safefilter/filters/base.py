@@ -18,8 +18,8 @@ from ..errors import (
     UndefinedIndexError,
 )
 from ..index import SafetyIndex, is_real_number
-from ..qp import Constraints, project
-from ..result import FilterResult, RowLayout
+from ..qp import Constraints, conflicting_rows, project
+from ..result import BoundLabel, Conflict, FilterResult, RowLabel, RowLayout
 from ..state_index import StateIndex
 
 if TYPE_CHECKING:
@@ -364,6 +364,30 @@ class SafetyFilter:
 
     def __call__(self, x: ArrayLike, obstacles: ArrayLike | None, u_ref: ArrayLike) -> FilterResult:
         return self.filter(x, obstacles, u_ref)
+
+    def conflict(self, x: ArrayLike, obstacles: ArrayLike | None) -> Conflict | None:
+        """Why no safe control exists at state ``x``: the rows that alone admit no control,
+        named and proved (:class:`~safefilter.result.Conflict`); None where some control
+        meets every row the filter imposes there (its result is not "infeasible")."""
+        xa, oa, _ = self.check_inputs(x, obstacles)
+        c, _, active = self._constraints(xa, oa)
+        found = conflicting_rows(c)
+        if found is None:
+            return None
+        rows, y = found
+        safety = [self.rows.labels(oa.shape[0])[i] for i in np.flatnonzero(active)]
+        k, m = c.safety_b.size, self.system.n_u
+        members: list[RowLabel | BoundLabel] = []
+        for i in rows:
+            if i < k:
+                members.append(safety[i])
+            elif i < k + 2 * m:
+                members.append(BoundLabel("u_max" if i < k + m else "u_min", int(i - k) % m))
+            else:
+                members.append(BoundLabel("input", int(i - k - 2 * m)))
+        a = np.vstack([c.safety_A, c.hard_A])[rows]
+        b = np.concatenate([c.safety_b, c.hard_b])[rows]
+        return Conflict(tuple(members), a, b, y)
 
     def compile(self, max_obstacles: int = 8, **options: Any) -> CompiledFilter:
         """Generate, compile (cached) and load this filter as C; see :mod:`safefilter.codegen`.
