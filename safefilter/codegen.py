@@ -102,7 +102,12 @@ def _decay_define(filt: SafetyFilter, slots: int) -> tuple[str, str]:
 
 
 def _c_array(values: NDArray[np.float64]) -> str:
-    return "{" + ", ".join(repr(float(v)) for v in values) + "}"
+    """A C initializer of doubles; an unbounded control's bound is INFINITY."""
+
+    def one(v: float) -> str:
+        return repr(v) if np.isfinite(v) else ("INFINITY" if v > 0 else "(-INFINITY)")
+
+    return "{" + ", ".join(one(float(v)) for v in values) + "}"
 
 
 def generate(filt: SafetyFilter, slots: int) -> tuple[str, str]:

@@ -176,6 +176,10 @@ def check_farkas(
     ``u`` does if ``y rhs > sum_j |w_j| u_bound_j``, by a margin of :data:`KKT_TOL`."""
     y = np.maximum(y, 0.0)
     w = y @ n
-    reach = float(np.abs(w) @ u_bound) if u_bound is not None else (0.0 if not w.any() else np.inf)
+    if u_bound is None:
+        reach = 0.0 if not w.any() else np.inf
+    else:  # |w_j| u_bound_j, 0 where w_j is 0 (an unbounded control it does not involve)
+        used = w != 0.0
+        reach = float(np.abs(w[used]) @ u_bound[used])
     size = float(y @ (1.0 + np.abs(rhs)))
     return bool(float(y @ rhs) - reach > KKT_TOL * size)

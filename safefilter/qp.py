@@ -68,14 +68,45 @@ class Constraints:
 
     @cached_property
     def hard_A(self) -> NDArray[np.float64]:
-        """All control-set rows: the box, then the input constraints."""
+        """All control-set rows: the box's finite sides (``u_j <= u_max_j`` for each
+        control, then ``-u_j <= -u_min_j``), then the input constraints."""
         eye = np.eye(self.u_min.size)
-        return np.vstack([eye, -eye, self.input_A])
+        return np.vstack([eye[self._upper], -eye[self._lower], self.input_A])
 
     @cached_property
     def hard_b(self) -> NDArray[np.float64]:
         """Right-hand sides of :attr:`hard_A`."""
-        return np.concatenate([self.u_max, -self.u_min, self.input_b])
+        return np.concatenate([self.u_max[self._upper], -self.u_min[self._lower], self.input_b])
+
+    @property
+    def _upper(self) -> NDArray[np.bool_]:
+        return np.isfinite(self.u_max)
+
+    @property
+    def _lower(self) -> NDArray[np.bool_]:
+        return np.isfinite(self.u_min)
+
+    @property
+    def bounded(self) -> bool:
+        """Whether every control has both bounds (the control box is a box)."""
+        return bool(self._upper.all() and self._lower.all())
+
+    def box_rows(self) -> list[tuple[str, int]]:
+        """What each of the box's rows in :attr:`hard_A` bounds: ("u_max", j) or
+        ("u_min", j)."""
+        return [("u_max", int(j)) for j in np.flatnonzero(self._upper)] + [
+            ("u_min", int(j)) for j in np.flatnonzero(self._lower)
+        ]
+
+    @property
+    def centre(self) -> NDArray[np.float64]:
+        """The box's centre; a finite bound where the other is infinite, 0 where both are."""
+        lo, hi = self.u_min, self.u_max
+        with np.errstate(invalid="ignore"):
+            mid = 0.5 * (lo + hi)
+        return np.where(
+            np.isfinite(mid), mid, np.where(np.isfinite(lo), lo, np.where(np.isfinite(hi), hi, 0.0))
+        )
 
     def safety_violation(self, u: NDArray[np.float64]) -> float:
         """The largest ``safety_A u - safety_b`` (-inf without safety rows)."""
@@ -213,8 +244,7 @@ def _phase_one(c: Constraints):  # type: ignore[no-untyped-def]
     keep = norms > 1e-300
     norms = np.where(keep, norms, 1.0)
     rows_n, rhs_n = rows / norms[:, None], rhs / norms
-    centre = 0.5 * (c.u_min + c.u_max)
-    start = solve_qp_steps(np.eye(m), centre, c.hard_A, c.hard_b, _u_bound(c))
+    start = solve_qp_steps(np.eye(m), c.centre, c.hard_A, c.hard_b, _u_bound(c))
     if start.u is None:
         if start.certified:
             raise _empty(c)
@@ -242,7 +272,7 @@ def conflicting_rows(c: Constraints) -> tuple[NDArray[np.int64], NDArray[np.floa
         return None
     res, _, norms = _phase_one(c)
     t_star = float(res.z[-1])
-    if t_star <= INFEASIBLE_TOL * _row_scale(c, t_star):
+    if t_star <= INFEASIBLE_TOL * _row_scale(c, t_star, res.z[:-1]):
         return None
     active, lam = np.asarray(res.active, dtype=np.int64), np.asarray(res.lam, dtype=float)
     keep = lam > 1e-12 * lam.sum()
@@ -254,7 +284,10 @@ def conflicting_rows(c: Constraints) -> tuple[NDArray[np.int64], NDArray[np.floa
 def is_far(
     u_ref: NDArray[np.float64], u_min: NDArray[np.float64], u_max: NDArray[np.float64]
 ) -> bool:
-    """True when u_ref lies more than :data:`FAR_FIELD` box widths from the box centre."""
+    """True when u_ref lies more than :data:`FAR_FIELD` box widths from the box centre;
+    never for an unbounded box (its projection is solved in doubles, KKT-checked)."""
+    if not (np.all(np.isfinite(u_min)) and np.all(np.isfinite(u_max))):
+        return False
     width = float(np.max(np.maximum(u_max - u_min, np.maximum(np.abs(u_max), np.abs(u_min)))))
     return bool(np.any(np.abs(u_ref - 0.5 * (u_min + u_max)) > FAR_FIELD * width))
 
@@ -288,7 +321,7 @@ def project(q: NDArray[np.float64], u_ref: NDArray[np.float64], c: Constraints) 
         raise _uncertified_empty(c)
     t_star, u_vertex, unique, lp_steps = min_violation_steps(c)
     steps += lp_steps
-    scale = _row_scale(c, t_star)
+    scale = _row_scale(c, t_star, u_vertex)
     u = None
     if unique and t_star >= 0.0:  # u* is the only control in the relaxed set: the answer
         u = u_vertex
@@ -335,9 +368,13 @@ def _uncertified_empty(c: Constraints) -> SolverError:
     )
 
 
-def _row_scale(c: Constraints, t_star: float) -> float:
-    """The size of the safety rows' numbers, for tolerances relative to them."""
-    u_big = float(np.max(np.maximum(np.abs(c.u_min), np.abs(c.u_max))))
+def _row_scale(c: Constraints, t_star: float, u: NDArray[np.float64]) -> float:
+    """The size of the safety rows' numbers at the controls in play (the box's, or for an
+    unbounded box also the phase-one vertex ``u``'s), for tolerances relative to them."""
+    bounds = np.abs(np.r_[c.u_min, c.u_max])
+    u_big = float(np.max(bounds[np.isfinite(bounds)], initial=0.0))
+    if not c.bounded:
+        u_big = max(u_big, float(np.max(np.abs(u))), 1.0)
     rows = np.abs(c.safety_b) + np.abs(c.safety_A).sum(axis=1) * u_big
     return 1.0 + abs(t_star) + float(rows.max())
 

@@ -44,13 +44,11 @@ def _bounds(values: ArrayLike, m: int, what: str) -> NDArray[np.float64]:
         arr = np.full(m, float(arr[0]))
     if arr.shape != (m,):
         raise ConfigurationError(f"{what} must be {m} numbers (one per control); got {values!r}.")
-    if not np.all(np.isfinite(arr)):
+    open_side = -np.inf if what == "u_min" else np.inf
+    if np.any(np.isnan(arr)) or np.any(np.isinf(arr) & (arr != open_side)):
         raise ConfigurationError(
-            f"{what} must be {m} finite numbers (one per control); got {values!r}. The "
-            "filters' exact QP and phase-one LP work inside a bounded control box (their "
-            "starting point, tolerances and exact path for a far u_ref are relative to it), "
-            "so an unbounded control (cbfpy allows one) needs a box here: give one wider "
-            "than any control the robot can apply, e.g. its actuator limits."
+            f"{what} must be {m} numbers, each finite or {open_side} (an unbounded "
+            f"control); got {values!r}."
         )
     return arr
 

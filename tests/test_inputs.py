@@ -286,13 +286,12 @@ def test_relative_degree_three_is_named_on_the_first_error():
         StateIndex(jerk, [x[1] - 1])
 
 
-def test_an_unbounded_control_is_refused_with_the_reason():
+def test_a_bound_that_is_nan_or_infinite_on_the_wrong_side_is_refused():
     import casadi as ca
 
     from safefilter import ConfigurationError, ControlAffineSystem
 
     x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
-    with pytest.raises(ConfigurationError, match="bounded control box.*actuator limits"):
-        ControlAffineSystem.from_dynamics(
-            x, u, x_dot=ca.vertcat(x[1], u), u_min=-np.inf, u_max=np.inf
-        )
+    for lo, hi in ((np.nan, 1.0), (np.inf, np.inf), (-1.0, -np.inf)):
+        with pytest.raises(ConfigurationError, match="each finite or"):
+            ControlAffineSystem.from_dynamics(x, u, x_dot=ca.vertcat(x[1], u), u_min=lo, u_max=hi)

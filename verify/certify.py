@@ -100,10 +100,23 @@ class UnsupportedControlSet(ValueError):
     """U(x) is not a box per control, so the closed-form best control does not apply."""
 
 
+def require_bounded(system: object) -> None:
+    """The claims are read over a bounded control box (the best control is at a corner,
+    a witness is searched in it): an unbounded control is refused, with the fix."""
+    lo, hi = np.asarray(system.u_min), np.asarray(system.u_max)  # type: ignore[attr-defined]
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ValueError(
+            f"verify reads a bounded control box, and this system's is u_min={lo.tolist()}, "
+            f"u_max={hi.tolist()}: give every control finite bounds (its actuator limits) "
+            "for the claim; the filters themselves take unbounded controls."
+        )
+
+
 def _box_control_set(index: SafetyIndex | StateIndex) -> tuple[ca.SX, ca.SX, ca.SX]:
     """``(ulo(x), uhi(x), empty(x))``: per-control bounds from every row, and conditions
     that must be <= 0 for U(x) to be nonempty (from rows that involve no control)."""
     sys = index.system
+    require_bounded(sys)
     m = sys.n_u
     ulo = [ca.SX(float(v)) for v in sys.u_min]
     uhi = [ca.SX(float(v)) for v in sys.u_max]

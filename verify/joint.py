@@ -66,6 +66,7 @@ from .certify import (
     check_where,
     read_region,
     report,
+    require_bounded,
 )
 from .frontier import Frontier
 from .interval import IntervalFunction
@@ -124,6 +125,7 @@ def joint_function(
             conditions.append(w)
         else:
             conditions += [ca.substitute(w, first, o_j) for o_j in each]
+    require_bounded(sys)
     try:  # U(x) as a box per control, as certify reads it, where it is one
         ulo, uhi, _ = _box_control_set(filt.indices[0])
     except UnsupportedControlSet:  # coupled controls: the control box (the LP does the rest)

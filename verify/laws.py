@@ -51,7 +51,8 @@ def _conic(kind: str, rows: int, cols: int, plugin: str = "highs") -> Any:
 
 
 def independent_min_violation(c: Constraints) -> float:
-    """t* = min over u in U(x) of max_i (S_i u - s_i), by HiGHS."""
+    """t* = min over u in U(x) of max_i (S_i u - s_i), by HiGHS (-inf where an unbounded
+    control box lets every row be met with any room)."""
     k, m = c.safety_b.size, c.u_min.size
     a = np.vstack(
         [
@@ -70,6 +71,8 @@ def independent_min_violation(c: Constraints) -> float:
         ubx=np.r_[c.u_max, np.inf],
     )
     status = lp.stats()["return_status"]
+    if status == "Unbounded":  # an unbounded control box: every row can be met with room
+        return -np.inf
     assert status == "Optimal", f"HiGHS phase one ended with {status}"
     return float(np.asarray(sol["x"])[-1, 0])
 

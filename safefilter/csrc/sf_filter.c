@@ -242,7 +242,8 @@ static int sf_farkas(double n[][SF_M], const double* rhs, int p, const int* act,
     yb += y * rhs[act[j]];
     size += y * (1.0 + fabs(rhs[act[j]]));
   }
-  for (int i = 0; i < SF_M; ++i) reach += fabs(w[i]) * fmax(fabs(sf_umin[i]), fabs(sf_umax[i]));
+  for (int i = 0; i < SF_M; ++i) /* 0 where w_i is 0: an unbounded control it leaves out */
+    if (w[i] != 0.0) reach += fabs(w[i]) * fmax(fabs(sf_umin[i]), fabs(sf_umax[i]));
   return yb - reach > SF_KKT_TOL * size;
 }
 
@@ -408,7 +409,9 @@ static int sf_phase_one(int k, const double* sa, const double* sb, int nh, const
   double rhs[SF_ROWS], eye[SF_M * SF_M], centre[SF_M], u0[SF_M], z[SF_L];
   int nr = k + nh, certified;
   for (int i = 0; i < SF_M * SF_M; ++i) eye[i] = (i % (SF_M + 1)) == 0;
-  for (int i = 0; i < SF_M; ++i) centre[i] = 0.5 * (sf_umin[i] + sf_umax[i]);
+  for (int i = 0; i < SF_M; ++i) /* the box centre; a finite side, or 0, if unbounded */
+    centre[i] = isfinite(sf_umin[i]) && isfinite(sf_umax[i]) ? 0.5 * (sf_umin[i] + sf_umax[i])
+                : isfinite(sf_umin[i]) ? sf_umin[i] : isfinite(sf_umax[i]) ? sf_umax[i] : 0.0;
   int rc = sf_qp(eye, eye, centre, nh, ha, hb, u0, &certified, steps);
   if (rc < 0 || (rc == 0 && !certified)) return -1;
   if (rc == 0) return 0;
@@ -496,6 +499,8 @@ static int sf_finite(int n, const double* v) {
 /* u_ref farther from the box centre than SF_FAR_FIELD box widths (in some axis). */
 static int sf_far(const double* uref) {
   double width = 0.0;
+  for (int i = 0; i < SF_M; ++i) /* an unbounded box has no far field (as qp.is_far) */
+    if (!isfinite(sf_umin[i]) || !isfinite(sf_umax[i])) return 0;
   for (int i = 0; i < SF_M; ++i)
     width = fmax(width, fmax(sf_umax[i] - sf_umin[i], fmax(fabs(sf_umax[i]), fabs(sf_umin[i]))));
   for (int i = 0; i < SF_M; ++i)
@@ -537,11 +542,13 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
   int nh = 0;
   double* ha = a + k * SF_M;
   double* hb = b + k;
-  for (int i = 0; i < SF_M; ++i) {
+  for (int i = 0; i < SF_M; ++i) { /* the box's finite sides (qp.Constraints.hard_A) */
+    if (!isfinite(sf_umax[i])) continue;
     for (int l = 0; l < SF_M; ++l) ha[nh * SF_M + l] = i == l;
     hb[nh++] = sf_umax[i];
   }
   for (int i = 0; i < SF_M; ++i) {
+    if (!isfinite(sf_umin[i])) continue;
     for (int l = 0; l < SF_M; ++l) ha[nh * SF_M + l] = -(double)(i == l);
     hb[nh++] = -sf_umin[i];
   }
@@ -584,7 +591,15 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
     if (one < 0) return SF_ERR_SOLVER;
     if (one == 0) return SF_ERR_EMPTY;
     double ubig = 0.0, scale = 0.0;
-    for (int i = 0; i < SF_M; ++i) ubig = fmax(ubig, fmax(fabs(sf_umin[i]), fabs(sf_umax[i])));
+    int bounded = 1;
+    for (int i = 0; i < SF_M; ++i) {
+      if (isfinite(sf_umin[i])) ubig = fmax(ubig, fabs(sf_umin[i])); else bounded = 0;
+      if (isfinite(sf_umax[i])) ubig = fmax(ubig, fabs(sf_umax[i])); else bounded = 0;
+    }
+    if (!bounded) { /* as qp._row_scale: the controls in play, the phase-one vertex's */
+      ubig = fmax(ubig, 1.0);
+      for (int i = 0; i < SF_M; ++i) ubig = fmax(ubig, fabs(uvert[i]));
+    }
     for (int i = 0; i < k; ++i) {
       double row = fabs(b[i]);
       for (int l = 0; l < SF_M; ++l) row += fabs(a[i * SF_M + l]) * ubig;

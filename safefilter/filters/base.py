@@ -376,15 +376,15 @@ class SafetyFilter:
             return None
         rows, y = found
         safety = [self.rows.labels(oa.shape[0])[i] for i in np.flatnonzero(active)]
-        k, m = c.safety_b.size, self.system.n_u
+        k, box = c.safety_b.size, c.box_rows()
         members: list[RowLabel | BoundLabel] = []
         for i in rows:
             if i < k:
                 members.append(safety[i])
-            elif i < k + 2 * m:
-                members.append(BoundLabel("u_max" if i < k + m else "u_min", int(i - k) % m))
+            elif i < k + len(box):
+                members.append(BoundLabel(*box[i - k]))
             else:
-                members.append(BoundLabel("input", int(i - k - 2 * m)))
+                members.append(BoundLabel("input", int(i - k - len(box))))
         a = np.vstack([c.safety_A, c.hard_A])[rows]
         b = np.concatenate([c.safety_b, c.hard_b])[rows]
         return Conflict(tuple(members), a, b, y)
