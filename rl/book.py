@@ -286,8 +286,7 @@ class RunBook:
         self._last_save = time.monotonic()
         self._out = open_append(paths.records)
         self._held = hold_file(paths.records, self._held)
-        with open(paths.records, "rb") as f:
-            self._head = f.readline()  # the header line as the file has it
+        self._head = self._file_head() or b""  # the header line as the file has it
         self._size = len(self._written())
 
     def _file_head(self) -> bytes | None:

@@ -255,7 +255,7 @@ def test_random_expressions_of_every_operation_enclose_their_values():
     # bounds, not NaN, for most boxes: the test can fail. 5.7% are unknown here: the boxes
     # that may hold a NaN (0 / 0, 0 * inf, a root below 0...), which had [-inf, inf], or a
     # finite range made of it by a bounded operation, before no range could stand for NaN
-    assert joins > 10 and np.mean(unknowns) < 0.1
+    assert joins > 10 and np.mean(unknowns) < 0.06  # 5.7% on this seed
 
 
 def test_fmod_and_remainder_by_a_constant_are_exact_on_one_branch():

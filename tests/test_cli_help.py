@@ -3,29 +3,9 @@ is caught before it parses, and each of its options (and its subcommands') must 
 help text."""
 
 import argparse
-import importlib
 
 import pytest
-
-COMMANDS = ["safefilter.__main__", "envs.__main__", "verify.__main__", "rl.experiments",
-            "rl.verdicts", "rl.stats"]  # fmt: skip
-
-
-class _Caught(BaseException):  # not Exception: a main may catch those
-    def __init__(self, parser):
-        self.parser = parser
-
-
-def _parser_of(module_name, monkeypatch):
-    module = importlib.import_module(module_name)
-
-    def catch(self, *args, **kwargs):
-        raise _Caught(self)
-
-    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", catch)
-    with pytest.raises(_Caught) as caught:
-        module.main([]) if "argv" in module.main.__code__.co_varnames else module.main()
-    return caught.value.parser
+from cli_helpers import COMMANDS, parser_of
 
 
 def _silent(parser, where):
@@ -42,7 +22,7 @@ def _silent(parser, where):
     return missing
 
 
-@pytest.mark.parametrize("module_name", COMMANDS)
+@pytest.mark.parametrize("module_name", sorted(COMMANDS.values()))
 def test_every_option_has_help(module_name, monkeypatch):
-    parser = _parser_of(module_name, monkeypatch)
+    parser = parser_of(module_name, monkeypatch)
     assert _silent(parser, f"python -m {module_name.removesuffix('.__main__')}") == []

@@ -7,8 +7,8 @@ parsing it with the parser its ``main`` builds (options, choices and values), no
 running it: most train for hours. The quick ones run in ``tests/test_readme.py``.
 """
 
-import argparse
 import importlib
+import os
 import re
 import shlex
 import subprocess
@@ -16,6 +16,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_helpers import COMMANDS as CLI
+from cli_helpers import parser_of
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -53,38 +55,6 @@ def test_every_code_block_of_a_page_runs(page, capsys, monkeypatch, tmp_path):
         exec(compile(block, f"docs/{page}", "exec"), namespace)
 
 
-PARSERS = {
-    "safefilter": "safefilter.__main__",
-    "envs": "envs.__main__",
-    "verify": "verify.__main__",
-    "rl.experiments": "rl.experiments",
-    "rl.verdicts": "rl.verdicts",
-    "rl.stats": "rl.stats",
-}
-
-
-class _Parsed(BaseException):
-    pass
-
-
-def _parser(module_name, monkeypatch):
-    """The parser ``main`` builds, caught as it is about to parse."""
-    module = importlib.import_module(module_name)
-    caught = {}
-
-    def catch(self, *args, **kwargs):
-        caught["parser"] = self
-        raise _Parsed
-
-    with monkeypatch.context() as m:
-        m.setattr(argparse.ArgumentParser, "parse_args", catch)
-        try:
-            module.main([]) if "argv" in module.main.__code__.co_varnames else module.main()
-        except _Parsed:
-            pass
-    return caught["parser"]
-
-
 def _commands():
     texts = [("README.md", (ROOT / "README.md").read_text())]
     texts += [(f"docs/{p.name}", p.read_text()) for p in PAGES]
@@ -116,10 +86,10 @@ def test_the_commands_are_found():
     "where, module, args", COMMANDS, ids=[f"{w}: {m} {' '.join(a)}"[:90] for w, m, a in COMMANDS]
 )
 def test_every_command_is_one_its_command_line_accepts(where, module, args, monkeypatch):
-    if module not in PARSERS:
+    if module not in CLI:
         assert module in ("pytest", "venv", "pip"), f"{where}: no parser known for {module}"
         return
-    parser = _parser(PARSERS[module], monkeypatch)
+    parser = parser_of(CLI[module], monkeypatch)
     if module == "rl.experiments" and args and args[0] == "reproduce":
         args = [a if not a.endswith(".jsonl") else str(ROOT / a) for a in args]
     try:
@@ -147,7 +117,7 @@ def test_the_quick_commands_run_as_written(module, args, tmp_path):
         capture_output=True,
         text=True,
         timeout=600,
-        env={**__import__("os").environ, "PYTHONPATH": str(ROOT)},
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.strip()

@@ -124,7 +124,7 @@ def test_the_compiler_is_part_of_a_runs_provenance(tmp_path, monkeypatch):
     run(cfg, StopRule(min_episodes=1), paths)
     header, _ = read_records(paths.records)
     assert header["toolchain"]["cc"] == " ".join(compiler_command())
-    assert "avx" in header["machine"]["features"] or header["machine"]["features"] == ""
+    assert header["machine"]["features"] == " ".join(rl.book.cpu_features())
     monkeypatch.setenv("CC", "cc -ffp-contract=off")
     with pytest.raises(RecordsError, match="C compiler 'cc'") as err:
         run(cfg, StopRule(min_episodes=2), paths)
