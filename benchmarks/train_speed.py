@@ -11,15 +11,19 @@ share of each step spent in the filter, the environment and the update is measur
 timing those calls, and the update's matmul FLOPs (torch's ``FlopCounterMode``) over its
 time give its rate beside a lone 256x256 float32 matmul's: how far a faster kernel could
 take it. The population (``rl.population``) trains P SSA+RL runs (seeds 0..P-1) in one
-process on one core; its rate counts every member's steps.
+process on one core; its rate counts every member's steps, and its update's rate (the
+same matmul FLOPs per member as the single run's, over the stacked update's time) is
+printed beside this core's float32 peak, measured by a loop of independent AVX fused
+multiply-adds (the roofline's compute roof: the update's matmuls are compute-bound).
 
 Run: python benchmarks/train_speed.py [--steps 3000] [--repeats 2] [--sizes 2 8 16]
-[--dtypes float32 bfloat16]
+[--dtypes portable float32 bfloat16]
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import numpy as np
@@ -72,6 +76,47 @@ def matmul_gflops(n: int = 256, repeats: int = 200) -> float:
     return float(np.median(rates))
 
 
+_PEAK_C = """
+#include <immintrin.h>
+#include <stdint.h>
+float fma_loop(int64_t n) { /* 12 independent chains of 8-lane FMAs: the FMA units' peak */
+    __m256 a[12];
+    const __m256 m = _mm256_set1_ps(0.999999f), c = _mm256_set1_ps(1e-6f);
+    for (int i = 0; i < 12; ++i) a[i] = _mm256_set1_ps(1.0f + i);
+    for (int64_t k = 0; k < n; ++k)
+#pragma GCC unroll 12
+        for (int i = 0; i < 12; ++i) a[i] = _mm256_fmadd_ps(a[i], m, c);
+    float s = 0;
+    for (int i = 0; i < 12; ++i) s += a[i][0];
+    return s;
+}
+"""
+
+
+def fma_peak_gflops(seconds: float = 0.3) -> float:
+    """This core's float32 peak (GFLOP/s), measured: 8-lane FMAs on 12 independent chains
+    (two FMA units of 4-cycle latency are kept busy), the best of 5 runs. AVX2 and FMA
+    are needed; 0.0 where the CPU lacks them."""
+    import ctypes
+
+    from safefilter.cache import build_library
+
+    flags = open("/proc/cpuinfo").read() if sys.platform == "linux" else ""
+    if " fma " not in flags or " avx2 " not in flags:
+        return 0.0
+    path, _ = build_library(_PEAK_C, flags=("-O3", "-mavx2", "-mfma", "-shared", "-fPIC"))
+    loop = ctypes.CDLL(str(path)).fma_loop
+    loop.argtypes, loop.restype = [ctypes.c_int64], ctypes.c_float
+    n, best = 1_000_000, 0.0
+    for _ in range(5):
+        start = time.perf_counter()
+        loop(n)
+        elapsed = time.perf_counter() - start
+        best = max(best, 12 * 8 * 2 * n / elapsed / 1e9)
+        n = max(n, int(n * seconds / max(elapsed, 1e-6)))
+    return best
+
+
 def ours(steps: int, seed: int = 0) -> dict[str, float]:
     cfg = RunConfig(variant="SSA+RL", seed=seed, td3=TD3Config(learning_starts=WARMUP))
     trainer = Trainer(cfg)
@@ -121,9 +166,17 @@ def population(size: int, dtype: str, steps: int, seed: int = 0) -> dict[str, fl
                 pop.trainers[slot].begin_episode()
 
     advance(WARMUP + 1)  # every member past its warm-up
+    assert pop.stack is not None
+    update = Timer(pop.stack.update)
+    pop.stack.update = update  # type: ignore[method-assign]
     start = time.perf_counter()
     advance(steps)
-    return {"steps_per_s": size * steps / (time.perf_counter() - start), "steps": size * steps}
+    elapsed = time.perf_counter() - start
+    return {
+        "steps_per_s": size * steps / elapsed,
+        "steps": size * steps,
+        "update_s": update.total / max(update.calls, 1),
+    }
 
 
 def sb3(steps: int, seed: int = 0) -> dict[str, float]:
@@ -231,9 +284,22 @@ def _measure(
           + f", the rest (policy, buffers, Python) {100 * rest:.1f}%")  # fmt: skip
     mflop, gflops = (float(np.median([x[k] for x in runs["ours"]]))
                      for k in ("update_mflop", "update_gflops"))  # fmt: skip
+    peak = fma_peak_gflops()
     print(f"The single run's update: {mflop:.0f} MFLOP of matmuls (torch's FlopCounterMode), "
           f"done at {gflops:.1f} GFLOP/s; a lone 256x256 by 256x256 float32 matmul runs at "
           f"{matmul_gflops():.1f} GFLOP/s on this core")  # fmt: skip
+    roof = f"{peak:.1f} GFLOP/s (measured: 8-lane FMAs, 12 chains)" if peak else "not measured"
+    print(f"\nRoofline: this core's float32 peak is {roof}; the update's matmuls are "
+          "compute-bound (256x256 weights, batch 256)\n")  # fmt: skip
+    print("| update | ms per stacked update | GFLOP/s | of the peak |")
+    print("| --- | ---: | ---: | ---: |")
+    share = (lambda g: f"{100 * g / peak:.0f}%") if peak else (lambda g: "-")
+    print(f"| single run (1 member) | {1e3 * mflop / gflops / 1e3:.1f} | {gflops:.1f} | "
+          f"{share(gflops)} |")  # fmt: skip
+    for p, d in pops:
+        t = float(np.median([x["update_s"] for x in runs[f"pop{p}-{d}"]]))
+        g = p * mflop / 1e3 / t
+        print(f"| population P={p}, {d} | {1e3 * t:.1f} | {g:.1f} | {share(g)} |")
     return rows
 
 
@@ -245,9 +311,14 @@ if __name__ == "__main__":
     parser.add_argument(
         "--dtypes",
         nargs="+",
-        choices=("float32", "bfloat16"),
-        default=["float32", "bfloat16"],
-        help="the populations' precisions (bfloat16 crawls on CPUs with AVX2 only)",
+        choices=("portable", "float32", "bfloat16"),
+        default=None,
+        help="the populations' precisions (default: portable and float32, and bfloat16 where "
+        "the CPU multiplies it natively: it crawls on CPUs with AVX2 only)",
     )
     args = parser.parse_args()
+    if args.dtypes is None:
+        from rl.fused import native_bf16
+
+        args.dtypes = ["portable", "float32"] + (["bfloat16"] if native_bf16() else [])
     main(args.steps, args.repeats, tuple(args.sizes), tuple(args.dtypes))

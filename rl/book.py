@@ -154,8 +154,8 @@ def machine_note(header: dict[str, Any]) -> str:
     """Empty where ``header``'s run was computed on this kind of CPU (or the header does
     not say), else a sentence saying that it was not and what follows."""
     theirs = header.get("machine")
-    if not theirs or theirs.get("kind") == machine()["kind"]:
-        return ""
+    if not theirs or theirs.get("kind") == machine()["kind"] or header.get("dtype") == "portable":
+        return ""  # a portable run's bits are the same on every x86-64 CPU
     return (
         f" It was computed on another kind of CPU ({theirs.get('cpu')}, {theirs.get('isa')}; "
         f"this one is {machine()['cpu']}, {machine()['isa']}), whose matmul kernels round "
@@ -279,6 +279,10 @@ class RunBook:
                 "machine": machine(),
                 "toolchain": toolchain(),
             }
+            if cfg.dtype == "portable":  # what its kernels were built for (not its bits)
+                from .portable import describe
+
+                self.header["kernels"] = describe()
             write_atomic(paths.records, (json.dumps({"header": self.header}) + "\n").encode())
         elif self._torn:
             truncate_torn(paths.records)  # a kill mid-line: that line was never a record

@@ -165,11 +165,13 @@ class RunConfig:
     different kernels, so their numbers differ; a run is resumed by the trainer that
     started it. Hashed only when not "single"."""
     dtype: str = "float32"
-    """The population's matmul precision: "float32" or "bfloat16" (the hidden layers in
-    bfloat16; see :mod:`rl.stacked`). Hashed only when not "float32"."""
+    """The population's precision: "float32" (torch's kernels), "bfloat16" (the hidden
+    layers in bfloat16; see :mod:`rl.stacked`) or "portable" (float32 in the toolkit's own
+    kernels, the same bits on every x86-64 CPU; see :mod:`rl.portable`). Hashed only when
+    not "float32"."""
 
     TRAINERS = ("single", "population")
-    DTYPES = ("float32", "bfloat16")
+    DTYPES = ("float32", "bfloat16", "portable")
 
     def __post_init__(self) -> None:
         if self.trainer not in self.TRAINERS:
@@ -184,6 +186,12 @@ class RunConfig:
             raise ValueError(
                 f"dtype {self.dtype!r} needs trainer='population' (the single trainer is "
                 "float32 only)."
+            )
+        if self.dtype == "portable" and "rnd" in self.variant.lower():
+            raise ValueError(
+                f"{self.variant} trains its RND predictor with torch's kernels, whose bits "
+                "depend on the CPU: the portable precision cannot promise its records; use "
+                "dtype 'float32' for it."
             )
         if self.trainer == "population" and self.variant.replace(" ", "").upper() == "CPO":
             raise ValueError("CPO trains one run per process: use trainer='single' for it.")

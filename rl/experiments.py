@@ -381,7 +381,10 @@ def _started_dtype(cfg: RunConfig, args: argparse.Namespace) -> str | None:
         header, _ = read_records(RunPaths.of(cfg, args.out, args.out / "checkpoints").records)
     except (RecordsError, OSError):
         return None
-    dtype = ((header or {}).get("config") or {}).get("dtype")
+    recorded = (header or {}).get("config")
+    if not recorded:
+        return None
+    dtype = recorded.get("dtype", "float32")  # the default is not written (nor hashed)
     return dtype if dtype in RunConfig.DTYPES else None
 
 
@@ -406,7 +409,7 @@ def _configs(args: argparse.Namespace) -> list[RunConfig]:
         if args.trainer == "single" or variant(name).algo == "cpo":  # CPO: one per process
             return replace(base, variant=name, seed=seed)
         cfg = replace(base, variant=name, seed=seed, trainer="population")
-        return replace(cfg, dtype=args.dtype or _started_dtype(cfg, args) or default_dtype())
+        return replace(cfg, dtype=args.dtype or _started_dtype(cfg, args) or default_dtype(name))
 
     from .fused import default_dtype
 
@@ -536,13 +539,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     runs.add_argument(
         "--dtype",
-        choices=("float32", "bfloat16"),
+        choices=("portable", "float32", "bfloat16"),
         default=None,
-        help="the population's matmul precision (default: the faster for this CPU, "
-        "rl.fused.default_dtype: bfloat16, the hidden layers' matmuls in bfloat16 (see "
-        "rl.stacked), where the CPU multiplies bfloat16 natively (AVX-512 or AMX: 3x "
-        "float32's speed), float32 elsewhere (AVX2 only, where bfloat16 runs at 0.7x); the "
-        "two do not differ in a paired 10-seed comparison, results/README.md)",
+        help="the population's precision (default: rl.fused.default_dtype, the faster for "
+        "this CPU: bfloat16, the hidden layers' matmuls in bfloat16, where the CPU "
+        "multiplies bfloat16 natively (AVX-512 or AMX), portable elsewhere). portable: "
+        "float32 in the toolkit's own kernels, whose records are the same bit for bit on "
+        "every x86-64 CPU (rl.portable); float32: torch's kernels (the bits depend on the "
+        "CPU); a run resumes with the precision it started with",
     )
     runs.add_argument(
         "--pin",

@@ -10,19 +10,29 @@ from torch import nn
 from .td3 import mlp
 
 
-def perturbed_copy(actor: nn.Module, std: float, generator: torch.Generator) -> nn.Module:
+def perturbed_copy(
+    actor: nn.Module, std: float, generator: torch.Generator, portable: bool = False
+) -> nn.Module:
     """PSN (Plappert et al. 2018): a copy of ``actor`` with N(0, std^2) added to every weight.
 
     Drawn once per episode; the copy acts for the whole episode, the learner trains the
     original. Its weights are contiguous whatever the original's layout: a population
     member's weights are transposed views of the stack (a member draws its first episode
     after a resume before it joins the stack), and a matmul's bits depend on the layout.
+    ``portable``: the draws of :func:`rl.portable.standard_normal` (the same on every CPU),
+    not ``torch.randn``'s.
     """
     noisy = copy.deepcopy(actor)
     with torch.no_grad():
         for p in noisy.parameters():
             p.data = p.data.contiguous()
-            p.add_(torch.randn(p.shape, generator=generator, dtype=p.dtype) * std)
+            if portable:
+                from .portable import standard_normal
+
+                draw = standard_normal(tuple(p.shape), generator)
+            else:
+                draw = torch.randn(p.shape, generator=generator, dtype=p.dtype)
+            p.add_(draw * std)
     return noisy
 
 

@@ -97,12 +97,17 @@ def native_bf16() -> bool:
         return bool({"avx512bw", "avx512_bf16", "amx_bf16"} & set(flags))
 
 
-def default_dtype() -> str:
+def default_dtype(variant: str = "") -> str:
     """The population's precision for this CPU: bfloat16 where torch multiplies bfloat16
-    matrices natively (:func:`native_bf16`: about 3x float32's speed there), float32
-    elsewhere (where bfloat16 is emulated, 0.7x). Read from the CPU's features, so a
-    machine always makes the same choice; every record's header says which was taken."""
-    return "bfloat16" if native_bf16() else "float32"
+    matrices natively (:func:`native_bf16`: about 3x float32's speed there), elsewhere
+    the portable float32 (:mod:`rl.portable`: faster than torch's float32 on a CPU with
+    AVX2 only, and its records reproduce on any x86-64 CPU), or torch's float32 for a
+    variant the portable kernels do not cover (RND's predictor). Read from the CPU's
+    features, so a machine always makes the same choice; every record's header says which
+    was taken."""
+    if native_bf16():
+        return "bfloat16"
+    return "float32" if "rnd" in variant.lower() else "portable"
 
 
 def bmm16(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -78,6 +78,7 @@ class Trainer(TrainerBase):
         super().__init__(cfg)
         td3 = cfg.td3
         self.agent = TD3(OBS_DIM, ACT_DIM, td3, action_scale=float(self.max_action[0]))
+        self.agent.portable = cfg.dtype == "portable"  # it acts with the portable kernels
         self.buffer = ReplayBuffer(OBS_DIM, ACT_DIM, td3.buffer_size)
         self.demo = ReplayBuffer(OBS_DIM, ACT_DIM, td3.buffer_size) if self.variant.lfd else None
         self.rnd = (
@@ -128,7 +129,11 @@ class Trainer(TrainerBase):
         self._start = time.perf_counter()
         self._obs, info = self.env.reset(seed=cfg.seed if self.episode == 0 else None)
         psn = self.variant.psn
-        self._actor = perturbed_copy(self.agent.actor, cfg.psn_std, self.psn_gen) if psn else None
+        self._actor = (
+            perturbed_copy(self.agent.actor, cfg.psn_std, self.psn_gen, self.agent.portable)
+            if psn
+            else None
+        )
         self._ep = _EpisodeTally(min_distance=float(info["min_distance"]))
 
     def env_step(self) -> bool:

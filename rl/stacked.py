@@ -35,10 +35,10 @@ import torch
 from torch import nn
 from torch.optim.adam import adam as adam_step
 
-from . import fused
+from . import fused, portable
 from .td3 import TD3, Batch
 
-PRECISIONS = ("float32", "bfloat16")
+PRECISIONS = ("float32", "bfloat16", "portable")
 BETAS, EPS = (0.9, 0.999), 1e-8  # torch.optim.Adam's defaults, as rl.td3 uses them
 
 
@@ -119,8 +119,11 @@ class StackedTD3:
             raise ValueError("StackedTD3 needs one generator per agent, and some agents.")
         self.agents, self.generators = list(agents), list(generators)
         self.cfg, self.low = agents[0].cfg, dtype == "bfloat16"
-        if self.low:
-            fused.library()  # built (or found) now: no compiler stops a run before it starts
+        self.portable = dtype == "portable"
+        if self.low:  # built (or found) now: no compiler stops a run before it starts
+            fused.library()
+        if self.portable:
+            portable.library()
         self.slots = max(2, len(agents))  # a single slot would take another matmul kernel
         self.nets: dict[str, _Net] = {}
         for name, heads in _modules(agents[0]).items():
@@ -195,6 +198,9 @@ class StackedTD3:
         for i in learn:
             self.agents[i].updates += 1
         due = [i for i in learn if self.agents[i].updates % cfg.policy_delay == 0]
+        if self.portable:
+            portable.update(self, b, learn, due)
+            return
         target = self._td_target(b, learn)
         critic = self.nets["critic"]
         q = self._critic(critic.weights(), b.obs, b.act)  # (slots, 2, B, 1)

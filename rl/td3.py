@@ -91,6 +91,8 @@ class TD3:
         self.critic_target = copy.deepcopy(self.critic)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, fused=True)
         self.updates = 0
+        self.portable = False
+        """Act with :func:`rl.portable.act` (a portable population member does)."""
         self._online_params: list[torch.Tensor] = [
             *self.critic.parameters(),
             *self.actor.parameters(),
@@ -103,6 +105,10 @@ class TD3:
     @torch.no_grad()
     def act(self, obs: np.ndarray, actor: nn.Module | None = None) -> np.ndarray:
         """The (normalised) action of ``actor`` (default: the learner's) at ``obs``."""
+        if self.portable:
+            from .portable import act
+
+            return act((actor or self.actor).net, obs)  # type: ignore[union-attr, arg-type]
         x = torch.as_tensor(obs, dtype=torch.float32, device=self.device).reshape(1, -1)
         return (actor or self.actor)(x)[0].cpu().numpy().astype(np.float64)
 

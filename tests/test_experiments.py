@@ -277,8 +277,9 @@ def test_tables_without_efficiency_data_leave_table_two_out(tmp_path):
 
 def test_the_default_precision_is_the_cpus_and_a_run_keeps_its_own(tmp_path, monkeypatch):
     """Without --dtype a new population run takes the faster precision for this CPU
-    (bfloat16 only where it is native), and a recorded run resumes in the one it started
-    with."""
+    (bfloat16 only where it is native, else the portable float32, or torch's float32 for
+    RND, which the portable kernels do not cover), and a recorded run resumes in the one it
+    started with."""
     import rl.fused
     from rl.experiments import _configs, build_parser
 
@@ -288,14 +289,21 @@ def test_the_default_precision_is_the_cpus_and_a_run_keeps_its_own(tmp_path, mon
         )
         return _configs(args)
 
-    for native, want in ((True, "bfloat16"), (False, "float32")):
+    for native, want in ((True, "bfloat16"), (False, "portable")):
         monkeypatch.setattr(rl.fused, "native_bf16", lambda native=native: native)
         assert {c.dtype for c in configs()} == {want}
         assert {c.dtype for c in configs("--dtype", "bfloat16")} == {"bfloat16"}
+        rnd = {c.dtype for c in configs("--variants", "RND+SSA+RL")}
+        assert rnd == {"bfloat16" if native else "float32"}
     started = replace(configs("--dtype", "bfloat16")[1], trainer="population")
     paths = RunPaths.of(started, tmp_path, tmp_path / "checkpoints")
     paths.records.parent.mkdir(parents=True)
     header = {"header": {"config": started.to_dict(), "config_hash": started.config_hash()}}
     paths.records.write_text(json.dumps(header) + "\n")
     monkeypatch.setattr(rl.fused, "native_bf16", lambda: False)
-    assert [c.dtype for c in configs()] == ["float32", "bfloat16"]  # seed 1 started so
+    assert [c.dtype for c in configs()] == ["portable", "bfloat16"]  # seed 1 started so
+    older = replace(started, seed=0, dtype="float32")  # a float32 run from before portable
+    older_paths = RunPaths.of(older, tmp_path, tmp_path / "checkpoints")
+    header = {"header": {"config": older.to_dict(), "config_hash": older.config_hash()}}
+    older_paths.records.write_text(json.dumps(header) + "\n")
+    assert [c.dtype for c in configs()] == ["float32", "bfloat16"]

@@ -1,0 +1,462 @@
+/* The portable population's float32 kernels (rl/portable.py): every layer of the stacked
+ * two-hidden-layer ReLU MLP, forward and backward, Adam with the target update, the TD
+ * target, tanh and the target-smoothing noise, for S independent slots.
+ *
+ * The same bits on every x86-64 CPU, at every instruction-set level this file is built
+ * for (x86-64-v2 without FMA, AVX2, AVX-512):
+ * - every multiply-add is one explicit fused multiply-add (vfma, fmaf), rounded once,
+ *   and the build contracts nothing else (-ffp-contract=off); where the CPU has no FMA,
+ *   fmaf computes the same correctly rounded result in software;
+ * - every sum runs in one order that depends only on the shapes: an output of a matmul
+ *   is one chain over its inner index in ascending order; a dot product is LANES partial
+ *   chains added pairwise; the vector width only decides how many chains run at once;
+ * - tanh, log, cos and the normal draws are computed here from +, -, *, / and sqrt,
+ *   never by a library whose bits depend on the CPU.
+ *
+ * Shapes (contiguous, slot-major): x (S,B,I), w1 (S,I,H), b1 (S,H), w2 (S,H,H), b2 (S,H),
+ * w3 (S,H,N), w3t (S,N,H) (w3 transposed), b3 (S,N); activations (S,B,H), Q (S,B,N).
+ */
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+#if defined(__AVX512F__) || defined(__FMA__)
+#include <immintrin.h>
+#endif
+
+#define LANES 16 /* the chains of a dot product, whatever the vector width */
+#define MR 6     /* rows of a matmul's output block */
+
+/* vn: the widest vector this build has (W floats); vfma(a, b, c) = a * b + c in every
+ * lane, rounded once */
+#if defined(__AVX512F__)
+#define W 16
+typedef __m512 vn;
+static inline vn vfma(vn a, vn b, vn c) { return _mm512_fmadd_ps(a, b, c); }
+static inline vn vsplat(float a) { return _mm512_set1_ps(a); }
+#elif defined(__FMA__)
+#define W 8
+typedef __m256 vn;
+static inline vn vfma(vn a, vn b, vn c) { return _mm256_fmadd_ps(a, b, c); }
+static inline vn vsplat(float a) { return _mm256_set1_ps(a); }
+#else
+#define W 4
+typedef float vn __attribute__((vector_size(16)));
+static inline vn vfma(vn a, vn b, vn c) {
+    vn r;
+    for (int j = 0; j < W; ++j) r[j] = fmaf(a[j], b[j], c[j]);
+    return r;
+}
+static inline vn vsplat(float a) { return (vn){a, a, a, a}; }
+#endif
+#define NR (2 * W) /* columns of a matmul's output block: two vectors */
+#ifndef NC
+#define NC 256 /* columns whose panels a row block is multiplied with in turn */
+#endif
+typedef int32_t vi __attribute__((vector_size(sizeof(vn))));
+
+static inline vn vload(const float *p) {
+    vn v;
+    memcpy(&v, p, sizeof v);
+    return v;
+}
+
+static inline void vstore(float *p, vn v) { memcpy(p, &v, sizeof v); }
+
+static inline vn vrelu(vn a) { return (vn)((vi)a & (vi)(a > (vn){0})); }
+
+static inline vn vmask(vn g, vn h) { return (vn)((vi)g & (vi)(h > (vn){0})); }
+
+const char *portable_level(void) { /* what this build multiplies with */
+#if defined(__AVX512F__)
+    return "avx512f+fma";
+#elif defined(__FMA__)
+    return "avx2+fma";
+#else
+    return "fmaf";
+#endif
+}
+
+/* sum_k a[k] * b[k]: LANES chains over k = j, j + LANES, ..., added pairwise, then the
+ * tail in order: the same bits whatever the vector width */
+static float dot(const float *restrict a, const float *restrict b, int n) {
+    vn acc[LANES / W];
+    for (int v = 0; v < LANES / W; ++v) acc[v] = (vn){0};
+    const int whole = n - n % LANES;
+    for (int k = 0; k < whole; k += LANES)
+        for (int v = 0; v < LANES / W; ++v)
+            acc[v] = vfma(vload(a + k + v * W), vload(b + k + v * W), acc[v]);
+    float t[LANES];
+    for (int v = 0; v < LANES / W; ++v) vstore(t + v * W, acc[v]);
+    for (int w = LANES / 2; w > 0; w /= 2)
+        for (int j = 0; j < w; ++j) t[j] += t[j + w];
+    float s = t[0];
+    for (int k = whole; k < n; ++k) s = fmaf(a[k], b[k], s);
+    return s;
+}
+
+/* ---- the matmul: C (M x N) = init + sum_p A(m, p) B(p, n), p ascending ----------------
+ * A(m, p) = a[m * ars + p * acs]; B(p, n) = b[p * brs + n * bcs]; init: bias[n] (or 0);
+ * then relu (mode RELU) or the mask of another matrix (mode MASK: C = 0 where mask(m, n)
+ * <= 0, mask row-major with N columns). B's columns are packed NR at a time into panel
+ * (K * NR floats); a block of MR x NR outputs is held in registers over the whole chain. */
+enum { PLAIN = 0, RELU = 1, MASK = 2 };
+
+static inline vn finish(vn acc, int mode, const float *mask_at) {
+    if (mode == RELU) return vrelu(acc);
+    if (mode == MASK) return vmask(acc, vload(mask_at));
+    return acc;
+}
+
+static float finish1(float acc, int mode, const float *mask_at) {
+    if (mode == RELU) return acc > 0.0f ? acc : 0.0f;
+    if (mode == MASK && !(*mask_at > 0.0f)) return 0.0f;
+    return acc;
+}
+
+#define ROW(r)                                      \
+    do {                                            \
+        const vn ar = vsplat(ap[(r) * ra]);         \
+        x##r = vfma(ar, b0, x##r);                  \
+        y##r = vfma(ar, b1, y##r);                  \
+    } while (0)
+
+/* the MR x NR block at (m0, n0) from A's rows (A(m0 + r, p) = apk[r * ra + p * pa]) and
+ * B's packed panel (bp[p * NR + j]), rows past M not stored */
+static inline void block(int M, int N, int K, int m0, int n0, const float *restrict apk,
+                         int64_t ra, int64_t pa, const float *restrict bp, const float *bias,
+                         int mode, const float *mask, float *c) {
+    const vn i0 = bias ? vload(bias + n0) : (vn){0}, i1 = bias ? vload(bias + n0 + W) : (vn){0};
+    vn x0 = i0, x1 = i0, x2 = i0, x3 = i0, x4 = i0, x5 = i0;
+    vn y0 = i1, y1 = i1, y2 = i1, y3 = i1, y4 = i1, y5 = i1;
+#pragma GCC unroll 4
+    for (int p = 0; p < K; ++p) {
+        const vn b0 = vload(bp + p * NR), b1 = vload(bp + p * NR + W);
+        const float *ap = apk + p * pa;
+        ROW(0);
+        ROW(1);
+        ROW(2);
+        ROW(3);
+        ROW(4);
+        ROW(5);
+    }
+    const vn xs[MR] = {x0, x1, x2, x3, x4, x5}, ys[MR] = {y0, y1, y2, y3, y4, y5};
+    for (int r = 0; r < MR && m0 + r < M; ++r) {
+        const int64_t at = (int64_t)(m0 + r) * N + n0;
+        vstore(c + at, finish(xs[r], mode, mask ? mask + at : 0));
+        vstore(c + at + W, finish(ys[r], mode, mask ? mask + at + W : 0));
+    }
+}
+
+/* work: K * N + K * MR floats */
+static void gemm(int M, int N, int K, const float *a, int64_t ars, int64_t acs,
+                 const float *b, int64_t brs, int64_t bcs, const float *bias, int mode,
+                 const float *mask, float *c, float *restrict work) {
+    const int whole = N - N % NR;
+    float *restrict panels = work, *restrict apk = work + (int64_t)K * whole;
+    for (int n0 = 0; n0 < whole; n0 += NR) { /* B in panels of NR columns, read along B */
+        float *bp = panels + (int64_t)n0 * K;
+        if (bcs >= brs)
+            for (int j = 0; j < NR; ++j)
+                for (int p = 0; p < K; ++p) bp[p * NR + j] = b[p * brs + (n0 + j) * bcs];
+        else
+            for (int p = 0; p < K; ++p)
+                for (int j = 0; j < NR; ++j) bp[p * NR + j] = b[p * brs + (n0 + j) * bcs];
+    }
+    for (int c0 = 0; c0 < whole; c0 += NC) /* NC columns at a time: their panels in L2 */
+        for (int m0 = 0; m0 < M; m0 += MR) {
+            const float *rows = a + m0 * ars;
+            int64_t ra = ars, pa = acs;
+            if (acs != 1 || m0 + MR > M) { /* A's MR rows packed, zeros past M */
+                for (int p = 0; p < K; ++p)
+                    for (int r = 0; r < MR; ++r)
+                        apk[p * MR + r] = m0 + r < M ? a[(m0 + r) * ars + p * acs] : 0.0f;
+                rows = apk, ra = 1, pa = MR;
+            }
+            for (int n0 = c0; n0 < whole && n0 < c0 + NC; n0 += NR)
+                block(M, N, K, m0, n0, rows, ra, pa, panels + (int64_t)n0 * K, bias, mode, mask, c);
+        }
+    for (int n = whole; n < N; ++n) /* columns past the last whole block: the same chains */
+        for (int m = 0; m < M; ++m) {
+            float acc = bias ? bias[n] : 0.0f;
+            for (int p = 0; p < K; ++p) acc = fmaf(a[m * ars + p * acs], b[p * brs + n * bcs], acc);
+            const int64_t at = (int64_t)m * N + n;
+            c[at] = finish1(acc, mode, mask ? mask + at : 0);
+        }
+}
+
+/* h2 = relu(h1 @ w2 + b2), per slot; panel: scratch of H * (N + MR) floats */
+void pf_hidden(int S, int B, int H, int N, const float *h1, const float *w2, const float *b2,
+               float *h2, float *panel) {
+    for (int s = 0; s < S; ++s)
+        gemm(B, N, H, h1 + (int64_t)s * B * H, H, 1, w2 + (int64_t)s * H * N, N, 1,
+             b2 + (int64_t)s * N, RELU, 0, h2 + (int64_t)s * B * N, panel);
+}
+
+/* gz1 = (h1 > 0) * (gz2 @ w2^T): the hidden layer's gradient to its input, masked by
+ * the first layer's ReLU */
+void pf_hidden_back_input(int S, int B, int H, int N, const float *gz2, const float *w2,
+                          const float *h1, float *gz1, float *panel) {
+    for (int s = 0; s < S; ++s)
+        gemm(B, H, N, gz2 + (int64_t)s * B * N, N, 1, w2 + (int64_t)s * H * N, 1, N, 0, MASK,
+             h1 + (int64_t)s * B * H, gz1 + (int64_t)s * B * H, panel);
+}
+
+/* gw = a^T @ g (a (B, M), g (B, N)): a weight's gradient, each a chain over the rows */
+void pf_weight_grad(int S, int B, int M, int N, const float *a, const float *g, float *gw,
+                    float *panel) {
+    for (int s = 0; s < S; ++s)
+        gemm(M, N, B, a + (int64_t)s * B * M, 1, M, g + (int64_t)s * B * N, N, 1, 0, PLAIN, 0,
+             gw + (int64_t)s * M * N, panel);
+}
+
+/* out[k] = sum_b g[b, k], b ascending: a bias's gradient */
+void pf_colsum(int S, int B, int N, const float *g, float *out) {
+    for (int s = 0; s < S; ++s) {
+        const float *gs = g + (int64_t)s * B * N;
+        float *o = out + (int64_t)s * N;
+        for (int n = 0; n < N; ++n) o[n] = 0.0f;
+        for (int b = 0; b < B; ++b)
+            for (int n = 0; n < N; ++n) o[n] += gs[(int64_t)b * N + n];
+    }
+}
+
+/* h1 = relu(b1 + sum_i x_i w1[i, :]), i ascending */
+void pf_layer1(int S, int B, int I, int H, const float *x, const float *w1, const float *b1,
+               float *h1) {
+    for (int s = 0; s < S; ++s) {
+        const float *xs = x + (int64_t)s * B * I, *w = w1 + (int64_t)s * I * H;
+        const float *bias = b1 + (int64_t)s * H;
+        float *hs = h1 + (int64_t)s * B * H;
+        for (int b = 0; b < B; ++b) {
+            const float *xb = xs + (int64_t)b * I;
+            int k = 0;
+            for (; k + W <= H; k += W) {
+                vn acc = vload(bias + k);
+                for (int i = 0; i < I; ++i) acc = vfma(vsplat(xb[i]), vload(w + i * H + k), acc);
+                vstore(hs + (int64_t)b * H + k, vrelu(acc));
+            }
+            for (; k < H; ++k) {
+                float acc = bias[k];
+                for (int i = 0; i < I; ++i) acc = fmaf(xb[i], w[i * H + k], acc);
+                hs[(int64_t)b * H + k] = acc > 0.0f ? acc : 0.0f;
+            }
+        }
+    }
+}
+
+/* gx[b, i] = dot(gz1[b, :], w1[i, :]): the gradient to the network's input */
+void pf_layer1_back_input(int S, int B, int I, int H, const float *gz1, const float *w1,
+                          float *gx) {
+    for (int s = 0; s < S; ++s)
+        for (int b = 0; b < B; ++b)
+            for (int i = 0; i < I; ++i)
+                gx[((int64_t)s * B + b) * I + i] =
+                    dot(gz1 + ((int64_t)s * B + b) * H, w1 + ((int64_t)s * I + i) * H, H);
+}
+
+/* ---- tanh, from the double operations alone ---------------------------------------- */
+static double exp_m1(double x) { /* e^x - 1 for |x| <= 20, within a few ulp */
+    const double ln2 = 0.6931471805599453094;
+    const double n = nearbyint(x / ln2), r = x - n * ln2; /* |r| <= ln2 / 2 */
+    double term = r, sum = r; /* expm1(r): its Taylor series to r^17 / 17! */
+    for (int k = 2; k <= 17; ++k) {
+        term = term * r / k;
+        sum += term;
+    }
+    if (n == 0.0) return sum;
+    return ldexp(sum + 1.0, (int)n) - 1.0;
+}
+
+static float tanh_f(float x) {
+    const double ax = fabs((double)x);
+    if (ax > 9.5) return x > 0 ? 1.0f : -1.0f; /* tanh is 1 in float beyond 9.01 */
+    const double e = exp_m1(2.0 * ax), t = e / (e + 2.0);
+    return (float)(x < 0 ? -t : t);
+}
+
+/* q = b3 + h2 @ w3 (each output a dot over the units), then tanh where squash is set */
+void pf_output(int S, int B, int H, int N, const float *h2, const float *w3t, const float *b3,
+               int squash, float *q) {
+    for (int s = 0; s < S; ++s)
+        for (int b = 0; b < B; ++b)
+            for (int n = 0; n < N; ++n) {
+                const int64_t row = (int64_t)s * B + b;
+                const float v = b3[s * N + n] + dot(h2 + row * H, w3t + ((int64_t)s * N + n) * H, H);
+                q[row * N + n] = squash ? tanh_f(v) : v;
+            }
+}
+
+/* gz2 = (h2 > 0) * (g @ w3^T), n ascending; with gw3t: gw3t[n, :] = sum_b g[b, n] h2[b, :]
+ * and gb3[n] = sum_b g[b, n], b ascending */
+void pf_output_back(int S, int B, int H, int N, const float *h2, const float *w3t,
+                    const float *g, float *gz2, float *gw3t, float *gb3) {
+    for (int s = 0; s < S; ++s) {
+        const float *w = w3t + (int64_t)s * N * H;
+        float *gw = gw3t ? gw3t + (int64_t)s * N * H : 0;
+        if (gw) {
+            memset(gw, 0, sizeof(float) * N * H);
+            for (int n = 0; n < N; ++n) gb3[s * N + n] = 0.0f;
+        }
+        for (int b = 0; b < B; ++b) {
+            const int64_t row = (int64_t)s * B + b;
+            const float *hb = h2 + row * H, *gr = g + row * N;
+            float *out = gz2 + row * H;
+            for (int k = 0; k + W <= H; k += W) {
+                vn t = {0};
+                for (int n = 0; n < N; ++n) t = vfma(vsplat(gr[n]), vload(w + n * H + k), t);
+                vstore(out + k, vmask(t, vload(hb + k)));
+            }
+            for (int k = H - H % W; k < H; ++k) {
+                float t = 0.0f;
+                for (int n = 0; n < N; ++n) t = fmaf(gr[n], w[n * H + k], t);
+                out[k] = hb[k] > 0.0f ? t : 0.0f;
+            }
+            if (gw)
+                for (int n = 0; n < N; ++n) {
+                    gb3[s * N + n] += gr[n];
+                    float *gwn = gw + n * H;
+                    int k = 0;
+                    for (; k + W <= H; k += W)
+                        vstore(gwn + k, vfma(vsplat(gr[n]), vload(hb + k), vload(gwn + k)));
+                    for (; k < H; ++k) gwn[k] = fmaf(gr[n], hb[k], gwn[k]);
+                }
+        }
+    }
+}
+
+/* ga = g * (1 - a * a): the gradient through a = tanh(z), a the forward's output */
+void pf_tanh_back(int64_t n, const float *a, const float *g, float *out) {
+    for (int64_t k = 0; k < n; ++k) out[k] = g[k] * (1.0f - a[k] * a[k]);
+}
+
+/* ---- a whole network, slot by slot (each slot's activations stay in the caches) ---- */
+
+/* out = the MLP on x (tanh of its output where squash), keeping h1 and h2 for the
+ * backward; work: H1 * (H2 + 8) floats */
+void pf_forward(int S, int B, int I, int H1, int H2, int N, const float *x, const float *w1,
+                const float *b1, const float *w2, const float *b2, const float *w3t,
+                const float *b3, int squash, float *h1, float *h2, float *out, float *work) {
+    for (int64_t s = 0; s < S; ++s) {
+        float *h1s = h1 + s * B * H1, *h2s = h2 + s * B * H2;
+        pf_layer1(1, B, I, H1, x + s * B * I, w1 + s * I * H1, b1 + s * H1, h1s);
+        pf_hidden(1, B, H1, H2, h1s, w2 + s * H1 * H2, b2 + s * H2, h2s, work);
+        pf_output(1, B, H2, N, h2s, w3t + s * N * H2, b3 + s * N, squash, out + s * B * N);
+    }
+}
+
+/* the gradients from g, the loss's gradient to the output before any tanh: to the
+ * parameters where gw1 is not NULL (gw1, gb1, gw2, gb2, gw3t, gb3), to the input where gx
+ * is not NULL; work: max(B, H2) * (max(H1, H2) + 8) + B * (H1 + H2) floats */
+void pf_backward(int S, int B, int I, int H1, int H2, int N, const float *x, const float *w1,
+                 const float *w2, const float *w3t, const float *h1, const float *h2,
+                 const float *g, float *gw1, float *gb1, float *gw2, float *gb2, float *gw3t,
+                 float *gb3, float *gx, float *work) {
+    const int64_t k = B > H2 ? B : H2, n = H1 > H2 ? H1 : H2;
+    float *gz2 = work + k * (n + 8), *gz1 = gz2 + (int64_t)B * H2;
+    for (int64_t s = 0; s < S; ++s) {
+        const float *h1s = h1 + s * B * H1, *h2s = h2 + s * B * H2, *xs = x + s * B * I;
+        const float *w1s = w1 + s * I * H1, *w2s = w2 + s * H1 * H2;
+        pf_output_back(1, B, H2, N, h2s, w3t + s * N * H2, g + s * B * N, gz2,
+                       gw1 ? gw3t + s * N * H2 : 0, gw1 ? gb3 + s * N : 0);
+        pf_hidden_back_input(1, B, H1, H2, gz2, w2s, h1s, gz1, work);
+        if (gx) pf_layer1_back_input(1, B, I, H1, gz1, w1s, gx + s * B * I);
+        if (!gw1) continue;
+        pf_weight_grad(1, B, I, H1, xs, gz1, gw1 + s * I * H1, work);
+        pf_colsum(1, B, H1, gz1, gb1 + s * H1);
+        pf_weight_grad(1, B, H1, H2, h1s, gz2, gw2 + s * H1 * H2, work);
+        pf_colsum(1, B, H2, gz2, gb2 + s * H2);
+    }
+}
+
+/* ---- the update's elementwise parts -------------------------------------------------- */
+static double log_d(double x) { /* log x for x > 0 (normal), within a few ulp */
+    int e;
+    double m = frexp(x, &e); /* x = m 2^e, m in [0.5, 1) */
+    if (m < 0.70710678118654752440) {
+        m *= 2.0;
+        e -= 1;
+    }
+    const double s = (m - 1.0) / (m + 1.0), s2 = s * s; /* |s| <= 0.1716 */
+    double term = s, sum = s;
+    for (int k = 3; k <= 27; k += 2) {
+        term *= s2;
+        sum += term / k;
+    }
+    return e * 0.6931471805599453094 + 2.0 * sum;
+}
+
+static double cos_turn(uint32_t u) { /* cos(2 pi u / 2^24) for u < 2^24 */
+    const uint32_t quarter = u >> 22, rest = u & 0x3fffffu; /* angle = quarter pi/2 + f */
+    const double f = rest * (1.5707963267948966192 / 4194304.0);
+    double c = 1.0, s = f, tc = 1.0, ts = f; /* Taylor series of cos f and sin f */
+    const double f2 = f * f;
+    for (int k = 1; k <= 11; ++k) {
+        tc = -tc * f2 / ((2 * k - 1) * (2 * k));
+        ts = -ts * f2 / ((2 * k) * (2 * k + 1));
+        c += tc;
+        s += ts;
+    }
+    switch (quarter) {
+        case 0: return c;
+        case 1: return -s;
+        case 2: return -c;
+        default: return s;
+    }
+}
+
+/* noise[k] = clamp(std * z, -clip, clip), z = sqrt(-2 log u1) cos(2 pi u2) (Box-Muller),
+ * u1 = (bits[2k] + 0.5) / 2^24 and u2 = bits[2k + 1] / 2^24 from 24 random bits each */
+void pf_normal_noise(int64_t n, const int32_t *bits, float std, float clip, float *noise) {
+    for (int64_t k = 0; k < n; ++k) {
+        const double u1 = ((double)bits[2 * k] + 0.5) / 16777216.0;
+        const double z = sqrt(-2.0 * log_d(u1)) * cos_turn((uint32_t)bits[2 * k + 1]);
+        const float v = (float)z * std;
+        noise[k] = v < -clip ? -clip : v > clip ? clip : v;
+    }
+}
+
+/* standard normal draws (for parameter noise): z as above, float */
+void pf_normal(int64_t n, const int32_t *bits, float *z) {
+    for (int64_t k = 0; k < n; ++k) {
+        const double u1 = ((double)bits[2 * k] + 0.5) / 16777216.0;
+        z[k] = (float)(sqrt(-2.0 * log_d(u1)) * cos_turn((uint32_t)bits[2 * k + 1]));
+    }
+}
+
+/* y = r + discount * go_on * min(q1, q2), go_on = 1 - terminated unless bootstrap_all;
+ * q_t (S, 2, B, 1) */
+void pf_td_target(int S, int B, const float *r, const float *term, const float *q_t,
+                  float discount, int bootstrap_all, float *y) {
+    for (int s = 0; s < S; ++s)
+        for (int b = 0; b < B; ++b) {
+            const int64_t k = (int64_t)s * B + b;
+            const float q1 = q_t[(int64_t)s * 2 * B + b], q2 = q_t[((int64_t)s * 2 + 1) * B + b];
+            const float go_on = bootstrap_all ? 1.0f : 1.0f - term[k];
+            y[k] = r[k] + discount * go_on * (q1 < q2 ? q1 : q2);
+        }
+}
+
+/* Adam on the rows of the listed slots of one stacked parameter (row_len numbers a
+ * slot), each slot with its own bias corrections (step_size = lr / (1 - beta1^t),
+ * bc2_sqrt = sqrt(1 - beta2^t)); then target += tau (p - target) for the slots whose
+ * lerp flag is set. Every operation rounded on its own. */
+void pf_adam(int n, const int *restrict slots, const float *restrict step_size,
+             const float *restrict bc2_sqrt, const int *restrict lerp, int64_t row_len,
+             float *restrict p, const float *restrict g, float *restrict m, float *restrict v,
+             float beta1, float beta2, float eps, float *restrict target, float tau) {
+    for (int r = 0; r < n; ++r) {
+        const int64_t off = (int64_t)slots[r] * row_len;
+        const float a = step_size[r], c = bc2_sqrt[r];
+        float *pr = p + off, *mr = m + off, *vr = v + off;
+        const float *gr = g + off;
+        for (int64_t k = 0; k < row_len; ++k) {
+            mr[k] = mr[k] * beta1 + (1.0f - beta1) * gr[k];
+            vr[k] = vr[k] * beta2 + (1.0f - beta2) * gr[k] * gr[k];
+            pr[k] -= a * mr[k] / (sqrtf(vr[k]) / c + eps);
+        }
+        if (target && lerp[r]) {
+            float *tr = target + off;
+            for (int64_t k = 0; k < row_len; ++k) tr[k] += tau * (pr[k] - tr[k]);
+        }
+    }
+}

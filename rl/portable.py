@@ -1,0 +1,284 @@
+"""The population's portable precision: float32 TD3 whose numbers are the same on every
+x86-64 CPU (AVX2, AVX-512, AMX), at whatever vector width its kernels are built for.
+
+Every computation of the learner and the policy runs in C (``csrc/portable.c``): the
+three layers of each stacked MLP forward and backward (the hidden 256x256 layer a
+register-blocked matmul, its bias and ReLU inside), tanh, the TD target, Adam with the
+target update, and the normal draws of target smoothing and parameter noise (Box-Muller
+from 24-bit uniform integers of the member's own torch stream, with log and cos computed
+from IEEE operations alone). Every multiply-add is one explicit fused multiply-add and
+every sum one fixed chain (the kernels' header says which), and the library is built
+with ``-ffp-contract=off``: so the bits depend on neither the CPU nor the
+``-march`` the library is built for (``tests/test_portable.py`` builds it for
+x86-64-v2, x86-64-v3 and the machine's own level and requires identical records).
+
+No autograd: :func:`update` writes the backward passes out. Torch holds the tensors and
+does only what is exact on any CPU (copies, concatenation, clamps, the loss gradient's
+elementwise products); the environment, the filter (compiled for the baseline x86-64
+without ``-march``) and numpy's action noise are portable already.
+
+``PORTABLE_MARCH`` (environment variable) builds the kernels for another instruction-set
+level than the machine's (``-march=x86-64-v2``, say): the numbers do not change, only the
+speed, which is how the tests check that they do not.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import os
+from importlib import resources
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from safefilter.cache import build_library, fingerprint, open_library
+from safefilter.errors import CompilerNotFoundError
+
+from .fused import _cpu
+
+if TYPE_CHECKING:
+    from .stacked import StackedTD3, _Net
+    from .td3 import Batch
+
+_P, _I, _F, _L = ctypes.c_void_p, ctypes.c_int, ctypes.c_float, ctypes.c_int64
+_SIGNATURES = {
+    "pf_layer1": [_I, _I, _I, _I, _P, _P, _P, _P],
+    "pf_hidden": [_I, _I, _I, _I, _P, _P, _P, _P, _P],
+    "pf_output": [_I, _I, _I, _I, _P, _P, _P, _I, _P],
+    "pf_output_back": [_I, _I, _I, _I, _P, _P, _P, _P, _P, _P],
+    "pf_hidden_back_input": [_I, _I, _I, _I, _P, _P, _P, _P, _P],
+    "pf_weight_grad": [_I, _I, _I, _I, _P, _P, _P, _P],
+    "pf_colsum": [_I, _I, _I, _P, _P],
+    "pf_layer1_back_input": [_I, _I, _I, _I, _P, _P, _P],
+    "pf_tanh_back": [_L, _P, _P, _P],
+    "pf_normal_noise": [_L, _P, _F, _F, _P],
+    "pf_normal": [_L, _P, _P],
+    "pf_td_target": [_I, _I, _P, _P, _P, _F, _I, _P],
+    "pf_forward": [*[_I] * 6, *[_P] * 7, _I, *[_P] * 4],
+    "pf_backward": [*[_I] * 6, *[_P] * 15],
+    "pf_adam": [_I, _P, _P, _P, _P, _L, _P, _P, _P, _P, _F, _F, _F, _P, _F],
+}
+FLAGS = ("-O3", "-ffp-contract=off", "-fno-math-errno", "-shared", "-fPIC", "-std=gnu99")
+"""No contraction of a * b + c but the kernels' own fused multiply-adds; -fno-math-errno
+lets sqrt inline (it changes no result)."""
+
+
+def march() -> str:
+    """The instruction-set level the kernels are built for: ``$PORTABLE_MARCH`` or native."""
+    return os.environ.get("PORTABLE_MARCH", "native")
+
+
+@functools.cache
+def _library(level: str) -> ctypes.CDLL:
+    body = resources.files("rl").joinpath("csrc/portable.c").read_text()
+    fp = fingerprint("rl-portable/1", {"cpu": _cpu(), "march": level}, body)
+    source = f'{body}\nconst char *portable_fingerprint(void) {{ return "{fp}"; }}\n'
+    try:
+        path, _ = build_library(source, flags=(f"-march={level}", *FLAGS))
+    except CompilerNotFoundError as exc:
+        raise CompilerNotFoundError(
+            "a portable population runs its kernels in C (rl/csrc/portable.c) and no C "
+            "compiler was found (looked for $CC, cc, gcc and clang on PATH): install one "
+            "(e.g. `apt-get install gcc`) or set CC, or train in float32 (--dtype float32)."
+        ) from exc
+    lib = open_library(path, "portable_fingerprint", fp)
+    for name, args in _SIGNATURES.items():
+        fn = getattr(lib, name)
+        fn.argtypes, fn.restype = args, None
+    lib.portable_level.restype = ctypes.c_char_p
+    return lib
+
+
+def library() -> ctypes.CDLL:
+    """The compiled kernels for :func:`march` (built once into the compile cache)."""
+    return _library(march())
+
+
+def level() -> str:
+    """What the loaded kernels multiply with ("avx2+fma", "avx512f+fma" or "fmaf")."""
+    return library().portable_level().decode()
+
+
+def describe() -> dict[str, str]:
+    """What the kernels of this machine are built with, for a record's header: the flags
+    and what they multiply with (the records' numbers do not depend on either)."""
+    return {"flags": " ".join((f"-march={march()}", *FLAGS)), "level": level()}
+
+
+def _p(t: torch.Tensor | np.ndarray | None) -> int | None:
+    if t is None:
+        return None
+    return t.ctypes.data if isinstance(t, np.ndarray) else t.data_ptr()
+
+
+# -- the MLP ------------------------------------------------------------------------------
+class Cache:
+    """A forward pass's input, activations and (contiguous) weights, for its backward."""
+
+    def __init__(self, x: torch.Tensor, params: list[torch.Tensor], squash: bool) -> None:
+        n = x.shape[0]
+        w1, b1, w2, b2, w3, b3 = (t.reshape(n, *t.shape[2:]) for t in params)
+        self.x, self.squash = x, squash
+        self.w1, self.b1 = w1.contiguous(), b1.contiguous()
+        self.w2, self.b2 = w2.contiguous(), b2.contiguous()
+        self.w3t, self.b3 = w3.transpose(1, 2).contiguous(), b3.contiguous()
+        self.h1 = self.h2 = self.out = torch.empty(0)
+
+
+def forward(params: list[torch.Tensor], x: torch.Tensor, squash: bool = False) -> Cache:
+    """The stacked MLP of ``params`` (six ``(slots, heads, ...)`` tensors, weights
+    ``(in, out)``; ``heads`` folded into the rows of ``x``, ``(slots * heads, B, in)``) on
+    ``x``; ``cache.out`` is its output (tanh of it where ``squash``)."""
+    c = Cache(x.contiguous(), params, squash)
+    n, batch, n_in = c.x.shape
+    h1w, h2w, n_out = c.w1.shape[2], c.w2.shape[2], c.w3t.shape[1]
+    c.h1, c.h2 = torch.empty(n, batch, h1w), torch.empty(n, batch, h2w)
+    c.out, work = torch.empty(n, batch, n_out), torch.empty(h1w * (h2w + 8))
+    library().pf_forward(
+        n, batch, n_in, h1w, h2w, n_out, _p(c.x), _p(c.w1), _p(c.b1), _p(c.w2), _p(c.b2),
+        _p(c.w3t), _p(c.b3), squash, _p(c.h1), _p(c.h2), _p(c.out), _p(work),
+    )  # fmt: skip
+    return c
+
+
+def backward(
+    c: Cache, g_out: torch.Tensor, params: bool = True, inputs: bool = False
+) -> tuple[list[torch.Tensor] | None, torch.Tensor | None]:
+    """The gradients of the loss whose gradient to ``c.out`` is ``g_out``: to the six
+    parameters (shaped as :func:`forward`'s rows) where ``params``, to the input where
+    ``inputs``."""
+    lib = library()
+    n, batch, n_in = c.x.shape
+    h1w, h2w, n_out = c.w1.shape[2], c.w2.shape[2], c.w3t.shape[1]
+    g = g_out.contiguous()
+    if c.squash:
+        g_pre = torch.empty_like(g)
+        lib.pf_tanh_back(g.numel(), _p(c.out), _p(g), _p(g_pre))
+        g = g_pre
+    grads = None
+    if params:
+        grads = [
+            torch.empty(n, n_in, h1w), torch.empty(n, h1w), torch.empty(n, h1w, h2w),
+            torch.empty(n, h2w), torch.empty(n, n_out, h2w), torch.empty(n, n_out),
+        ]  # fmt: skip
+    gx = torch.empty(n, batch, n_in) if inputs else None
+    work = torch.empty(max(batch, h2w) * (max(h1w, h2w) + 8) + batch * (h1w + h2w))
+    out: list[torch.Tensor | None] = list(grads) if grads is not None else [None] * 6
+    lib.pf_backward(
+        n, batch, n_in, h1w, h2w, n_out, _p(c.x), _p(c.w1), _p(c.w2), _p(c.w3t), _p(c.h1),
+        _p(c.h2), _p(g), *(_p(t) for t in out), _p(gx), _p(work),
+    )  # fmt: skip
+    if grads is not None:
+        grads[4] = grads[4].transpose(1, 2).contiguous()  # (n, h2w, n_out), as w3 is stored
+    return grads, gx
+
+
+def _heads(params: list[torch.Tensor], head: int | None) -> list[torch.Tensor]:
+    return params if head is None else [t[:, head : head + 1] for t in params]
+
+
+# -- the draws ----------------------------------------------------------------------------
+def _bits(n: int, generator: torch.Generator | None) -> torch.Tensor:
+    return torch.randint(0, 1 << 24, (2 * n,), generator=generator, dtype=torch.int32)
+
+
+def standard_normal(shape: tuple[int, ...], generator: torch.Generator | None) -> torch.Tensor:
+    """N(0, 1) draws from ``generator``'s stream (two 24-bit integers a draw), the same
+    bits on every CPU (``torch.randn``'s depend on the CPU's vector kernels)."""
+    n = int(np.prod(shape))
+    out, bits = torch.empty(n), _bits(n, generator)
+    library().pf_normal(n, _p(bits), _p(out))
+    return out.view(shape)
+
+
+def smoothing_noise(
+    shape: tuple[int, ...], std: float, clip: float, generator: torch.Generator
+) -> torch.Tensor:
+    """TD3's target-smoothing noise, ``clamp(std * N(0, 1), -clip, clip)``."""
+    n = int(np.prod(shape))
+    out, bits = torch.empty(n), _bits(n, generator)
+    library().pf_normal_noise(n, _p(bits), std, clip, _p(out))
+    return out.view(shape)
+
+
+# -- acting -------------------------------------------------------------------------------
+def act(net: torch.nn.Sequential, obs: np.ndarray) -> np.ndarray:
+    """The policy ``tanh(net(obs))`` of one actor (its three ``nn.Linear`` layers)."""
+    linears = [m for m in net if isinstance(m, torch.nn.Linear)]
+    params = []
+    for lin in linears:
+        params += [lin.weight.detach().t().contiguous()[None, None], lin.bias.detach()[None, None]]
+    x = torch.as_tensor(obs, dtype=torch.float32).reshape(1, 1, -1)
+    return forward(params, x, squash=True).out[0, 0].numpy().astype(np.float64)
+
+
+# -- one TD3 update of every member with a batch -----------------------------------------
+def update(stack: StackedTD3, b: Batch, learn: list[int], due: list[int]) -> None:
+    """The TD3 step of :meth:`rl.stacked.StackedTD3.update` for the portable precision:
+    ``b`` the members' stacked batches, ``learn`` the slots that update, ``due`` those whose
+    actor and targets move."""
+    cfg, nets, s = stack.cfg, stack.nets, stack.slots
+    batch = b.obs.shape[1]
+    # the TD target, with each member's own smoothing noise
+    noise = torch.zeros_like(b.act)
+    for i in learn:
+        std, clip = cfg.policy_noise, cfg.noise_clip
+        if cfg.absolute_target_noise:
+            std, clip = std / stack.agents[i].action_scale, clip / stack.agents[i].action_scale
+        noise[i] = smoothing_noise(tuple(b.act.shape[1:]), std, clip, stack.generators[i])
+    next_act = forward(nets["actor_target"].params, b.next_obs, squash=True).out
+    next_act = (next_act + noise).clamp(-1.0, 1.0)
+    q_t = forward(nets["critic_target"].params, _pairs(b.next_obs, next_act, 2)).out
+    y = torch.empty(s, batch, 1)
+    library().pf_td_target(
+        s, batch, _p(b.reward.contiguous()), _p(b.terminated.contiguous()), _p(q_t),
+        cfg.discount, int(cfg.bootstrap_terminal), _p(y),
+    )  # fmt: skip
+    # the critics: d/dq of each head's mean squared error
+    critic = nets["critic"]
+    c = forward(critic.params, _pairs(b.obs, b.act, 2))
+    g_q = (c.out.view(s, 2, batch, 1) - y.unsqueeze(1)) * (2.0 / batch)
+    grads, _ = backward(c, g_q.view(2 * s, batch, 1))
+    assert grads is not None
+    _adam(stack, "critic", grads, learn, cfg.critic_lr, due)
+    if not due:
+        return
+    # the actor, through the stepped critic's first head: d(-mean q1)/d(action)
+    a = forward(nets["actor"].params, b.obs, squash=True)
+    q1 = forward(_heads(critic.params, 0), _pairs(b.obs, a.out, 1))
+    _, g_in = backward(q1, torch.full((s, batch, 1), -1.0 / batch), params=False, inputs=True)
+    assert g_in is not None
+    grads, _ = backward(a, g_in[:, :, b.obs.shape[2] :])
+    assert grads is not None
+    _adam(stack, "actor", grads, due, cfg.actor_lr, due)
+
+
+def _pairs(obs: torch.Tensor, act: torch.Tensor, heads: int) -> torch.Tensor:
+    """The critic's input ``[obs, act]`` once per head: ``(slots * heads, B, in)``."""
+    sa = torch.cat([obs, act], dim=2)
+    return sa.unsqueeze(1).expand(sa.shape[0], heads, *sa.shape[1:]).reshape(-1, *sa.shape[1:])
+
+
+def _adam(
+    stack: StackedTD3, name: str, grads: list[torch.Tensor], slots: list[int], lr: float,
+    due: list[int],
+) -> None:  # fmt: skip
+    net: _Net = stack.nets[name]
+    target = stack.nets[f"{name}_target"]
+    assert net.exp_avg is not None and net.exp_avg_sq is not None and net.steps is not None
+    beta1, beta2 = (0.9, 0.999)
+    t = np.array([net.steps[i] + 1 for i in slots], dtype=np.float64)
+    rows = np.array(slots, dtype=np.int32)
+    step_size = (lr / (1.0 - beta1**t)).astype(np.float32)
+    bc2_sqrt = np.sqrt(1.0 - beta2**t).astype(np.float32)
+    lerp = np.array([i in due for i in slots], dtype=np.int32)
+    for j, p in enumerate(net.params):
+        library().pf_adam(
+            len(slots), _p(rows), _p(step_size), _p(bc2_sqrt), _p(lerp), p[0].numel(),
+            _p(p.data), _p(grads[j]), _p(net.exp_avg[j]), _p(net.exp_avg_sq[j]), beta1,
+            beta2, 1e-8, _p(target.params[j].data), stack.cfg.tau,
+        )  # fmt: skip
+    for i in slots:
+        net.steps[i] += 1

@@ -1,0 +1,228 @@
+"""The portable precision: its kernels compute the MLP's gradients and TD3's update, and
+their bits do not depend on the instruction-set level they are built for."""
+
+import json
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from rl_helpers import TINY_TD3, tiny
+
+from rl import portable
+from rl.config import RunConfig, StopRule
+from rl.population import run_population
+from rl.runner import RunPaths
+from rl.stacked import StackedTD3
+from rl.td3 import TD3, Batch
+
+HERE = Path(__file__).parent
+ROOT = HERE.parent
+
+
+def _params(slots, heads, sizes, seed):
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for n_in, n_out in zip(sizes[:-1], sizes[1:], strict=True):
+        out.append(torch.randn(slots, heads, n_in, n_out, generator=g) / n_in**0.5)
+        out.append(torch.randn(slots, heads, n_out, generator=g) * 0.1)
+    return out
+
+
+def _autograd(params, x, squash):
+    """The same MLP by torch's autograd, in float64: the reference."""
+    ps = [p.double().reshape(x.shape[0], *p.shape[2:]).requires_grad_(True) for p in params]
+    xd = x.double().requires_grad_(True)
+    h = xd
+    for j in range(0, 6, 2):
+        h = torch.baddbmm(ps[j + 1].unsqueeze(1), h, ps[j])
+        if j < 4:
+            h = torch.relu(h)
+    return (torch.tanh(h) if squash else h), ps, xd
+
+
+@pytest.mark.parametrize("squash", [False, True])
+@pytest.mark.parametrize("sizes", [(8, 256, 256, 1), (6, 37, 21, 2)])  # odd sizes: the tails
+def test_forward_and_backward_are_the_mlps(squash, sizes):
+    slots, heads, batch = 3, 2, 29
+    params = _params(slots, heads, sizes, seed=1)
+    x = torch.randn(slots * heads, batch, sizes[0], generator=torch.Generator().manual_seed(2))
+    g_out = torch.randn(slots * heads, batch, sizes[-1], generator=torch.Generator().manual_seed(3))
+    cache = portable.forward(params, x, squash)
+    grads, gx = portable.backward(cache, g_out, params=True, inputs=True)
+    ref, ps, xd = _autograd(params, x, squash)
+    (ref * g_out.double()).sum().backward()
+    np.testing.assert_allclose(cache.out, ref.detach(), rtol=1e-5, atol=1e-6)
+    for got, want in zip([*grads, gx], [*[p.grad for p in ps], xd.grad], strict=True):
+        np.testing.assert_allclose(got.reshape(want.shape), want, rtol=1e-4, atol=1e-5)
+
+
+def test_a_relu_at_zero_passes_no_gradient():
+    params = _params(1, 1, (2, 16, 16, 1), seed=0)
+    params[1].fill_(-10.0)  # every first-layer unit off
+    cache = portable.forward(params, torch.rand(1, 4, 2), squash=False)
+    grads, gx = portable.backward(cache, torch.ones(1, 4, 1), inputs=True)
+    assert torch.all(cache.h1 == 0)
+    assert torch.all(grads[0] == 0) and torch.all(grads[2] == 0) and torch.all(gx == 0)
+
+
+def test_tanh_and_the_normal_draws_are_close_to_the_librarys():
+    one, zero = torch.ones(1, 1, 1, 1), torch.zeros(1, 1, 1)
+    layers = [one, zero + 12, one, zero, one, zero - 12]  # the output: x, rounded twice
+    x = torch.linspace(-12, 12, 4001).view(1, -1, 1)
+    pre = portable.forward(layers, x, squash=False).out.double()
+    out = portable.forward(layers, x, squash=True).out
+    np.testing.assert_allclose(out, torch.tanh(pre), atol=1.2e-7, rtol=0)  # within an ulp
+    draws = portable.standard_normal((200_000,), torch.Generator().manual_seed(0)).double()
+    assert abs(draws.mean()) < 0.01 and abs(draws.std() - 1) < 0.01
+    assert abs((draws.abs() < 1).double().mean() - 0.6827) < 0.005  # the normal's mass
+    again = portable.standard_normal((200_000,), torch.Generator().manual_seed(0)).double()
+    assert torch.equal(draws, again)
+    noise = portable.smoothing_noise((1000,), 0.2, 0.5, torch.Generator().manual_seed(1))
+    assert noise.abs().max() == 0.5 and (noise.abs() == 0.5).sum() > 0
+
+
+def _agents(n, hidden=32, **td3):
+    cfg = replace(TINY_TD3, hidden=hidden, **td3)
+    agents, gens = [], []
+    for seed in range(n):
+        torch.manual_seed(seed)
+        agents.append(TD3(6, 2, cfg, action_scale=0.005))
+        gens.append(torch.Generator().manual_seed(seed))
+    return agents, gens
+
+
+def _batch(seed, k, n=64):
+    g = torch.Generator().manual_seed(100 * seed + k)
+    return Batch(
+        torch.randn(n, 6, generator=g),
+        torch.rand(n, 2, generator=g) * 2 - 1,
+        torch.randn(n, 1, generator=g),
+        torch.randn(n, 6, generator=g),
+        (torch.rand(n, 1, generator=g) < 0.1).float(),
+    )
+
+
+def _weights(agent):
+    nets = (agent.actor, agent.critic, agent.actor_target, agent.critic_target)
+    return torch.cat([p.detach().flatten() for net in nets for p in net.parameters()])
+
+
+def test_the_update_is_td3s():
+    """Without target noise (the one draw the two precisions make differently), a portable
+    update moves the weights as torch's float32 update does, up to float32 rounding."""
+    (a32, g32), (ap, gp) = _agents(2, policy_noise=0.0), _agents(2, policy_noise=0.0)
+    f32, port = StackedTD3(a32, g32, "float32"), StackedTD3(ap, gp, "portable")
+    for k in range(2):  # the second update is due: the actor and the targets move too
+        f32.update([_batch(0, k), _batch(1, k)])
+        port.update([_batch(0, k), _batch(1, k)])
+        for x, y in zip(a32, ap, strict=True):
+            before = _weights(x)
+            np.testing.assert_allclose(_weights(y), before, rtol=0, atol=2e-6)
+    moved = _weights(ap[0]) - _weights(_agents(1, policy_noise=0.0)[0][0])
+    assert moved.abs().max() > 1e-4  # it learned
+
+
+def test_a_portable_member_is_the_same_alone_and_among_others():
+    alone, gens = _agents(1)
+    crowd, crowd_gens = _agents(4)
+    lone, many = StackedTD3(alone, gens, "portable"), StackedTD3(crowd, crowd_gens, "portable")
+    for k in range(5):
+        lone.update([_batch(0, k)])
+        many.update([_batch(0, k), _batch(1, k) if k % 2 else None, _batch(2, k), None])
+    assert torch.equal(_weights(alone[0]), _weights(crowd[0]))
+    assert not torch.equal(_weights(crowd[0]), _weights(crowd[2]))
+
+
+_LEVEL_SCRIPT = """
+import hashlib, sys, torch
+sys.path.insert(0, {tests!r})
+from test_portable import _agents, _batch, _weights
+from rl import portable
+from rl.stacked import StackedTD3
+agents, gens = _agents(2, hidden=40)
+stack = StackedTD3(agents, gens, "portable")
+for k in range(3):
+    stack.update([_batch(0, k, 24), _batch(1, k, 24)])
+act = agents[0].act(_batch(0, 9).obs[0].numpy().astype("float64"))
+blob = b"".join(_weights(a).numpy().tobytes() for a in agents) + act.tobytes()
+print(portable.level(), hashlib.sha256(blob).hexdigest())
+"""
+
+
+def _levels():
+    """The -march levels this CPU runs: x86-64-v2 (no FMA), v3 (AVX2, FMA), native."""
+    flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    if "x86_64" not in os.uname().machine or " fma " not in flags:
+        pytest.skip("the instruction-set levels are x86-64's, and v3 needs FMA")
+    return ["x86-64-v2", "x86-64-v3", "native"]
+
+
+def _at(level, script, *args, timeout=600):
+    env = {**os.environ, "PORTABLE_MARCH": level, "PYTHONPATH": str(ROOT)}
+    return subprocess.run(
+        [sys.executable, "-c", script, *args], env=env, capture_output=True, text=True,
+        timeout=timeout, check=True, cwd=ROOT,
+    ).stdout.split()  # fmt: skip
+
+
+@pytest.mark.slow
+def test_updates_have_the_same_bits_at_every_instruction_set_level():
+    got = {level: _at(level, _LEVEL_SCRIPT.format(tests=str(HERE))) for level in _levels()}
+    assert got["x86-64-v2"][0] == "fmaf" and got["x86-64-v3"][0] == "avx2+fma"
+    assert len({h for _, h in got.values()}) == 1, got
+
+
+_RUN_SCRIPT = """
+import json, sys
+sys.path.insert(0, {tests!r})
+from dataclasses import replace
+from pathlib import Path
+from rl_helpers import tiny
+from rl.config import StopRule
+from rl.population import run_population
+from rl.runner import RunPaths
+out = Path(sys.argv[1])
+cfgs = [replace(tiny(v, seed=s), trainer="population", dtype="portable")
+        for s, v in enumerate(("SSA+RL", "PSN+SSA+RL", "LfD+SSA+RL"))]
+paths = [RunPaths.of(c, out, out / "ck") for c in cfgs]
+done, failed = run_population(cfgs, StopRule(min_episodes=3), paths, checkpoint_seconds=0)
+assert not failed, failed
+recs = [[{{k: v for k, v in r.items() if k != "wall_time"}} for r in done[i]] for i in range(3)]
+print(json.dumps(recs, sort_keys=True).replace(" ", ""))
+"""
+
+
+@pytest.mark.slow
+def test_records_are_the_same_at_every_instruction_set_level(tmp_path):
+    runs = {
+        level: _at(level, _RUN_SCRIPT.format(tests=str(HERE)), str(tmp_path / level))[0]
+        for level in _levels()
+    }
+    assert len(set(runs.values())) == 1
+    records = json.loads(runs["native"])
+    assert all(len(r) == 3 for r in records) and records[0] != records[1]
+
+
+def test_rnd_is_refused_with_the_portable_precision():
+    with pytest.raises(ValueError, match="RND predictor .* use dtype 'float32'"):
+        RunConfig(variant="RND+SSA+RL", trainer="population", dtype="portable")
+
+
+def test_a_portable_member_resumes_exactly(tmp_path):
+    cfgs = [replace(tiny(v, seed=s), trainer="population", dtype="portable")
+            for s, v in enumerate(("SSA+RL", "PSN+RL"))]  # fmt: skip
+
+    def train(out, n):
+        paths = [RunPaths.of(c, out, out / "ck") for c in cfgs]
+        done, failed = run_population(cfgs, StopRule(min_episodes=n), paths, checkpoint_seconds=0)
+        assert not failed
+        return [[{k: v for k, v in r.items() if k != "wall_time"} for r in done[i]] for i in (0, 1)]
+
+    ref = train(tmp_path / "ref", 4)
+    train(tmp_path / "b", 2)
+    assert train(tmp_path / "b", 4) == ref
