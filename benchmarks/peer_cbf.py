@@ -1,4 +1,5 @@
-"""This toolkit's CBF filters against cbfpy's (JAX) on the three standard examples.
+"""This toolkit's CBF filters against cbfpy's (JAX) on the three standard examples, and
+its CLF-CBF against cbfpy's on adaptive cruise control.
 
 For the joint limits, the 3-D point robot (moving obstacle + box) and adaptive cruise
 control of ``examples/``, the same filter is built with cbfpy (hard-constrained QP,
@@ -14,6 +15,10 @@ toolkit, and both are run on the same random states and reference controls:
   cbfpy's QP to :data:`FEAS_TOL` (relative to the row's size);
 - the time per call: cbfpy jitted, single and ``vmap``-ped over the batch; ours compiled,
   single and ``batch``; medians of repeated runs, in one process.
+
+The CLF-CBF row is cbfpy's adaptive cruise control example (its constants: the speed CLF
+``(v_f - 24)^2`` at rate 1, relaxation penalty 10, ``H = 2 / m^2``, ``F = -2 F_r / m^2``)
+with the barrier hard (``relax_qp=False``), against ``examples/cruise_control.tracking``.
 
 cbfpy differentiates only the robot's state (the obstacle is an argument), so the point
 robot's barrier is compared with ``robot_only=True``.
@@ -139,6 +144,107 @@ def _configs():  # type: ignore[no-untyped-def]
     return {"joint limits": Joints, "point robot": Point, "cruise control": Cruise}
 
 
+def _clf_config():  # type: ignore[no-untyped-def]
+    """cbfpy's adaptive cruise control CLF-CBF, its barrier hard."""
+    import jax.numpy as jnp
+    from cbfpy import CLFCBFConfig
+
+    c = cruise_control
+
+    class Tracking(CLFCBFConfig):
+        def __init__(self) -> None:
+            g, m = c.G, c.MASS
+            super().__init__(
+                n=3, m=1, u_min=[-c.C_D * m * g], u_max=[c.C_A * m * g], relax_qp=False,
+                clf_relaxation_penalty=c.CLF_PENALTY, solver_tol=SOLVER_TOL,
+            )  # fmt: skip
+
+        def f(self, z):  # type: ignore[no-untyped-def]
+            return jnp.array([-c.drag(z[0]) / c.MASS, 0.0, z[1] - z[0]])
+
+        def g(self, z):  # type: ignore[no-untyped-def]
+            return jnp.array([[1.0 / c.MASS], [0.0], [0.0]])
+
+        def h_1(self, z):  # type: ignore[no-untyped-def]
+            v_f, v_l, gap = z
+            return jnp.array([gap - c.T_HEADWAY * v_f - 0.5 * (v_l - v_f) ** 2 / (c.C_D * c.G)])
+
+        def alpha(self, h):  # type: ignore[no-untyped-def]
+            return c.GAMMA * h
+
+        def V_1(self, z, z_des):  # type: ignore[no-untyped-def]
+            return jnp.array([(z[0] - c.V_DES) ** 2])
+
+        def gamma(self, v):  # type: ignore[no-untyped-def]
+            return c.CLF_RATE * v
+
+        def H(self, z):  # type: ignore[no-untyped-def]
+            return jnp.eye(1) * (2.0 / c.MASS**2)
+
+        def F(self, z):  # type: ignore[no-untyped-def]
+            return jnp.array([-2.0 * c.drag(z[0]) / c.MASS**2])
+
+    return Tracking
+
+
+def compare_clf(n: int = 1000, repeats: int = 5, seed: int = 0) -> dict[str, float]:
+    """The CLF-CBF row: agreement of ``u`` and the time per call (see the module docstring)."""
+    import jax
+    import qpax
+    from cbfpy import CLFCBF
+
+    rng = np.random.default_rng(seed)
+    x = scenes("cruise control", n, rng)["x"]
+    z_des = np.zeros((n, 3))  # cbfpy's CLF takes a desired state; this one ignores it
+    peer = CLFCBF.from_config(_clf_config()())
+
+    def solve(z, zd):  # type: ignore[no-untyped-def]
+        p, q, a_eq, b_eq, g, h = peer.qp_data(z, zd)
+        sol, _, _, _, _, _ = qpax.solve_qp(
+            p, q, a_eq, b_eq, g, h, solver_tol=SOLVER_TOL, max_iter=MAX_ITER
+        )
+        size = 1.0 + jax.numpy.abs(h) + jax.numpy.abs(g) @ jax.numpy.abs(sol)
+        solved = jax.numpy.all(jax.numpy.isfinite(sol)) & jax.numpy.all(
+            g @ sol - h <= FEAS_TOL * size
+        )
+        return sol[: peer.m], solved
+
+    u_peer, solved = (np.asarray(v) for v in jax.jit(jax.vmap(solve))(x, z_des))
+    filt = cruise_control.tracking()
+    fast = filt.compile(max_obstacles=1)
+    res = fast.batch(x, None, None, None)
+    both = solved.astype(bool) & (res.status_code != 2)
+    diff = np.abs(res.u - u_peer).max(axis=1)[both]
+    single_peer = jax.jit(peer.controller)
+    vmapped = jax.jit(jax.vmap(peer.controller))
+    k = min(n, 200)
+    jax.block_until_ready(single_peer(x[0], z_des[0]))
+    jax.block_until_ready(vmapped(x, z_des))
+
+    def peer_single() -> None:
+        for i in range(k):
+            jax.block_until_ready(single_peer(x[i], z_des[i]))
+
+    def ours_single() -> None:
+        for i in range(k):
+            fast(x[i], None, None)
+
+    return {
+        "states": n,
+        "compared": int(both.sum()),
+        "peer_unsolved": int((~solved.astype(bool)).sum()),
+        "ours_infeasible": int((res.status_code == 2).sum()),
+        "max_abs_diff": float(diff.max()) if diff.size else float("nan"),
+        "max_rel_diff": float(diff.max() / float(np.max(np.abs(filt.system.u_max)))),
+        "peer_single_us": 1e6 * _median_time(peer_single, repeats) / k,
+        "peer_vmap_us": 1e6
+        * _median_time(lambda: jax.block_until_ready(vmapped(x, z_des)), repeats)
+        / n,
+        "ours_single_us": 1e6 * _median_time(ours_single, repeats) / k,
+        "ours_batch_us": 1e6 * _median_time(lambda: fast.batch(x, None, None, None), repeats) / n,
+    }
+
+
 def scenes(name: str, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
     """Random states, obstacles (point robot) and reference controls for one example."""
     if name == "joint limits":
@@ -256,8 +362,11 @@ def main(argv: list[str] | None = None) -> int:
         "cbfpy jit single (us) | cbfpy vmap (us/state) | ours compiled single (us) | "
         "ours batch (us/state) |\n|---|---|---|---|---|---|---|---|"
     )
-    for name in ("joint limits", "point robot", "cruise control"):
-        r = compare(name, args.states, args.repeats)
+    for name in ("joint limits", "point robot", "cruise control", "cruise control CLF-CBF"):
+        if name.endswith("CLF-CBF"):
+            r = compare_clf(args.states, args.repeats)
+        else:
+            r = compare(name, args.states, args.repeats)
         print(
             f"| {name} | {r['compared']} of {r['states']} | {r['max_abs_diff']:.2g} | "
             f"{r['max_rel_diff']:.2g} | {r['peer_single_us']:.1f} | {r['peer_vmap_us']:.2f} | "

@@ -18,10 +18,13 @@ def finish(fig: Any, title: str, path: str | Path | None) -> Any:
     return fig
 
 
-def main(name: str, doc: str, draw: Callable[[Path], str]) -> None:
+def main(
+    name: str, doc: str, draw: Callable[..., str], flags: dict[str, str] | None = None
+) -> None:
     """The example's command line: run the closed loop, draw it to ``--out`` (a file in
     the system's temporary folder by default, so a run never overwrites the figures the
-    documentation shows) and say what it found and where it wrote."""
+    documentation shows) and say what it found and where it wrote. ``flags``: the
+    example's own switches (name: help), passed to ``draw`` as keywords."""
     parser = argparse.ArgumentParser(
         prog=f"python examples/{name}.py", description=doc.strip().split("\n")[0]
     )
@@ -29,9 +32,12 @@ def main(name: str, doc: str, draw: Callable[[Path], str]) -> None:
     parser.add_argument(
         "--out", type=Path, default=default, help=f"where to save the figure (default {default})"
     )
+    for flag, text in (flags or {}).items():
+        parser.add_argument(f"--{flag}", action="store_true", help=text)
     args = parser.parse_args()
     import matplotlib
 
     matplotlib.use("Agg")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    print(f"{draw(args.out)}; figure saved to {args.out}")
+    options = {flag: getattr(args, flag) for flag in flags or {}}
+    print(f"{draw(args.out, **options)}; figure saved to {args.out}")

@@ -5,6 +5,7 @@ and each filter projects a reference control onto the controls that keep phi
 decreasing, reporting exactly when no such control exists.
 """
 
+from .clf import CLF, QuadraticCost
 from .codegen import CompiledFilter
 from .errors import (
     CodegenError,
@@ -41,6 +42,8 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CBF",
+    "CLF",
+    "QuadraticCost",
     "BoundLabel",
     "CodegenError",
     "Conflict",

@@ -124,6 +124,11 @@ class FilterResult:
         solve_time: wall-clock seconds spent in the call.
         rows: the filter's row layout, which names each row (``active_rows``); None only
             for results made by hand.
+        clf: for a filter with CLFs (:mod:`safefilter.clf`), shape (3, CLFs): per CLF
+            ``V(x)``, the decrease asked for ``gamma(V)``, and the relaxation
+            ``delta >= 0`` the answer used (``V_dot <= -gamma(V) + delta``; 0 where the
+            CLF is met as asked), also as ``clf_value``, ``clf_rate`` and
+            ``clf_relaxation``; None without CLFs.
     """
 
     u: NDArray[np.float64]
@@ -133,10 +138,27 @@ class FilterResult:
     active: NDArray[np.bool_]
     solve_time: float
     rows: RowLayout | None = field(default=None, repr=False, compare=False)
+    clf: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
-        for arr in (self.u, self.phi, self.active):
-            arr.setflags(write=False)
+        for arr in (self.u, self.phi, self.active, self.clf):
+            if arr is not None:
+                arr.setflags(write=False)
+
+    @property
+    def clf_value(self) -> NDArray[np.float64] | None:
+        """V(x) of each CLF (None without CLFs)."""
+        return None if self.clf is None else self.clf[0]
+
+    @property
+    def clf_rate(self) -> NDArray[np.float64] | None:
+        """gamma(V), the decrease each CLF asked for (None without CLFs)."""
+        return None if self.clf is None else self.clf[1]
+
+    @property
+    def clf_relaxation(self) -> NDArray[np.float64] | None:
+        """delta, the relaxation each CLF's row used (None without CLFs)."""
+        return None if self.clf is None else self.clf[2]
 
     @classmethod
     def _from_fresh(
@@ -148,6 +170,7 @@ class FilterResult:
         active: NDArray[np.bool_],
         solve_time: float,
         rows: RowLayout | None = None,
+        clf: NDArray[np.float64] | None = None,
     ) -> FilterResult:
         """The compiled filter's hot path: fields set directly, arrays made read-only.
 
@@ -165,6 +188,7 @@ class FilterResult:
             active=active,
             solve_time=solve_time,
             rows=rows,
+            clf=clf,
         )
         return obj
 

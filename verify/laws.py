@@ -11,7 +11,11 @@ independent solvers are HiGHS for the phase-one linear program and qpOASES for t
    in tests/test_qp.py, since nearly parallel rows make that point ill-posed);
 3. minimality: no control in the constraint set is closer to u_ref than a projected u;
 4. passthrough: no constraint active and u_ref in U(x) gives u == u_ref exactly;
-5./6. :func:`rollout` simulates the closed loop for the invariance laws.
+5./6. :func:`rollout` simulates the closed loop for the invariance laws;
+7. a CLF never weakens a barrier (:func:`check_clf_laws`): with CLFs the call is infeasible
+   exactly when it is without, with the same slack, and otherwise meets every barrier row;
+   its CLF rows hold with the relaxation it reports, and its ``(u, delta)`` is the QP's
+   optimum by qpOASES.
 """
 
 from __future__ import annotations
@@ -138,6 +142,43 @@ def check_laws(
     assert not (nothing_active and in_set), "u_ref met every row but was changed"
 
 
+def check_clf_laws(
+    filt: Any, plain: Any, x: NDArray, obstacles: NDArray, u_ref: Any, run: Any = None
+) -> None:
+    """Law 7 for one call of ``filt`` (a filter with CLFs; ``run``: its compiled form, if
+    that is what is checked) against ``plain`` (the same barriers without them) at
+    ``(x, obstacles, u_ref)``."""
+    tracked, bare = (run or filt)(x, obstacles, u_ref), plain(x, obstacles, u_ref)
+    c, _, _ = filt.constraints(x, obstacles)
+    u = tracked.u
+    assert c.hard_violation(u) <= TOL, f"u={u} leaves U(x) by {c.hard_violation(u):.3g}"
+    assert (tracked.status == "infeasible") == (bare.status == "infeasible"), (
+        f"with CLFs the call is {tracked.status}, without {bare.status}"
+    )
+    if tracked.status == "infeasible":
+        assert abs(tracked.slack - bare.slack) <= 1e-9 * max(1.0, bare.slack), (
+            f"slack {tracked.slack:.12g} with CLFs, {bare.slack:.12g} without"
+        )
+        return
+    assert c.safety_violation(u) <= TOL, f"with CLFs u={u} violates a barrier row"
+    delta = tracked.clf_relaxation
+    assert delta is not None and np.all(delta >= -TOL), f"relaxation {delta}"
+    for clf, d in zip(filt.clfs, delta, strict=True):
+        v, lf, lg, gamma = clf.evaluate(x)
+        assert lf + lg @ u <= -gamma + d + TOL * max(1.0, abs(gamma), abs(lf)), (
+            f"CLF {clf.name!r}: V_dot={lf + lg @ u:.9g} above -gamma(V) + delta = {-gamma + d:.9g}"
+        )
+    ua = None if u_ref is None else np.asarray(u_ref, dtype=float)
+    q, z_ref, cz = filt._qp(np.asarray(x, float), np.asarray(obstacles, float), ua, c)
+    z = np.concatenate([u, delta * filt._s_scale])
+    best = independent_projection(q, z_ref, cz)
+    if cz.safety_violation(best) <= TOL and cz.hard_violation(best) <= TOL:
+        cost_z, cost_best = ((v - z_ref) @ q @ (v - z_ref) for v in (z, best))
+        assert cost_z <= cost_best * (1 + 1e-6) + 1e-12, (
+            f"(u, s)={z} costs {cost_z:.9g}; qpOASES finds {best} costing {cost_best:.9g}"
+        )
+
+
 @dataclass(frozen=True)
 class Rollout:
     """A closed-loop simulation: phi and distance per step and obstacle, statuses."""
@@ -217,7 +258,9 @@ def simulate(
     """Integrate ``x_dot = f(x) + g(x) u`` (RK4, ``substeps`` per control period ``dt``)
     with ``u = filt(x, obstacles, policy(x, t))`` held for ``dt``; the obstacles move
     as their model says (forward Euler over ``dt``: exact at constant velocity).
-    ``obstacles0`` is None for a filter without per-obstacle indices."""
+    ``obstacles0`` is None for a filter without per-obstacle indices; ``policy`` is None
+    for a filter with a cost (its ``u_ref`` is None, and the cost's own minimiser is
+    recorded as the reference)."""
     plain = filt if hasattr(filt, "indices") else filt.filter
     system = plain.system
     dyn = system.dynamics_fn
@@ -246,9 +289,9 @@ def simulate(
     rows.append(r_)
     h = dt / substeps
     for k in range(n):
-        u_ref = np.asarray(policy(x, k * dt), float)
+        u_ref = None if policy is None else np.asarray(policy(x, k * dt), float)
         r = filt(x, obs if model is not None else None, u_ref)
-        refs.append(u_ref)
+        refs.append(plain.cost.reference(x) if u_ref is None else u_ref)
         us.append(r.u.copy())
         st.append(r.status)
         for _ in range(substeps):

@@ -8,11 +8,17 @@
  *
  * Compiled together with (1) a block of #defines written by safefilter/codegen.py and
  * (2) the CasADi-generated function SF_PROBLEM(x, O, mask) -> (phi, Lf, Lg, lower, A,
- * upper[, S]) for SF_K obstacle slots: SF_NS safety rows, first SF_P per-obstacle
+ * upper[, S][, u0][, clf]) for SF_K obstacle slots: SF_NS safety rows, first SF_P per-obstacle
  * indices of SF_K slots each (row p * SF_K + j: index p, slot j; used where mask[j] is
  * set), then SF_S rows of state indices (always used); row j decays at SF_DECAY_OF(j). Reentrant: nothing here is static and mutable;
  * every scratch array lives on the caller's stack and every call gets its own buffers,
  * so any number of threads may call one library at once.
+ *
+ * With SF_NC control Lyapunov functions (safefilter/clf.py) the QP's variables are the
+ * SF_MU controls and SF_NC scaled relaxations, SF_M in all: the generated rows are over
+ * all of them (the CLF rows among the input rows, the relaxations unbounded), u0 is a
+ * cost's reference control (SF_COST; the caller's u_ref is then not read) and clf holds
+ * each CLF's V and gamma(V); SF_METRIC is a cost's constant metric.
  *
  * Status codes: 0 passthrough, 1 projected, 2 infeasible; negative codes are errors
  * that the Python side turns into exceptions; SF_FAR asks it to solve the problem with
@@ -49,6 +55,13 @@
 
 static const double sf_umin[SF_M] = SF_UMIN;
 static const double sf_umax[SF_M] = SF_UMAX;
+static const double sf_sscale[SF_NC + 1] = SF_SSCALE; /* s = sscale * delta, per CLF */
+#if SF_METRIC
+static const double sf_q[SF_M * SF_M] = SF_Q;
+static const double sf_qchol[SF_M * SF_M] = SF_CHOL;
+#endif
+#define SF_OUT_U0 (6 + SF_ADAPTED)
+#define SF_OUT_CLF (SF_OUT_U0 + SF_COST)
 
 /* What this library was built for; codegen.py refuses a library that reports otherwise. */
 const char* sf_fingerprint(void) { return SF_FINGERPRINT; }
@@ -257,7 +270,7 @@ static int sf_qp(const double* q, const double* chol, const double* uref, int nr
   int nk, act[SF_L], na = 0, p = -1;
   *certified = 1;
   if (!sf_normalize(nrows, a, b, n, rhs, &nk)) return 0;
-#if SF_ADAPTED
+#if SF_ADAPTED || SF_METRIC
   double g[SF_ROWS][SF_M];
   for (int i = 0; i < nk; ++i) /* g_i = L^{-1} n_i */
     for (int l = 0; l < SF_M; ++l) {
@@ -280,7 +293,7 @@ static int sf_qp(const double* q, const double* chol, const double* uref, int nr
     *certified = sf_farkas(n, rhs, p, act, r, na);
     return 0;
   }
-#if SF_ADAPTED
+#if SF_ADAPTED || SF_METRIC
   for (int l = SF_M - 1; l >= 0; --l) { /* u = L^{-T} w */
     double s = w[l];
     for (int j = l + 1; j < SF_M; ++j) s -= chol[j * SF_M + l] * u[j];
@@ -508,25 +521,32 @@ static int sf_far(const double* uref) {
   return 0;
 }
 
-/* One problem. o: SF_K slots of SF_NO numbers; mask: 1 for a slot in use; phi and
- * active: SF_NS rows; *steps gets the solver steps taken. */
-static int sf_one(const double* x, const double* o, const double* mask, const double* uref,
+/* One problem. o: SF_K slots of SF_NO numbers; mask: 1 for a slot in use; uref: SF_MU
+ * numbers (unread with SF_COST); u: SF_M (the controls, then the relaxations s); phi and
+ * active: SF_NS rows; clf: V, gamma(V) and delta of each CLF; *steps gets the solver
+ * steps taken. */
+static int sf_one(const double* x, const double* o, const double* mask, const double* uref_in,
                   double* u, double* slack, double* phi, unsigned char* active, int* bad,
-                  int* steps) {
+                  int* steps, double* clf) {
   double lf[SF_NS + 1], lg[SF_NS * SF_M + 1], lo[SF_R + 1], ain[SF_R * SF_M + 1], up[SF_R + 1];
-  double s[SF_M * SF_M];
+  double s[SF_M * SF_M], uref[SF_M], clfv[2 * SF_NC + 1];
   double a[SF_ROWS * SF_M], b[SF_ROWS], relaxed[SF_ROWS];
   casadi_int iw[SF_SZ_IW + 1];
   casadi_real w[SF_SZ_W + 1];
   *bad = -1;
   *slack = 0.0;
   *steps = 0;
-  if (!sf_finite(SF_N, x) || !sf_finite(SF_M, uref)) return SF_ERR_NONFINITE;
+  if (!sf_finite(SF_N, x) || (!SF_COST && !sf_finite(SF_MU, uref_in))) return SF_ERR_NONFINITE;
   for (int j = 0; j < SF_K; ++j)
     if (mask[j] != 0.0 && !sf_finite(SF_NO, o + j * SF_NO)) { *bad = j; return SF_ERR_NONFINITE; }
+  for (int i = 0; i < SF_M; ++i) uref[i] = !SF_COST && i < SF_MU ? uref_in[i] : 0.0;
   const casadi_real* arg[SF_SZ_ARG + 1] = {x, o, mask};
-  casadi_real* res[SF_SZ_RES + 1] = {phi, lf, lg, lo, ain, up, s};
+  casadi_real* res[SF_SZ_RES + 1] = {phi, lf, lg, lo, ain, up, s, s, s};
+  res[SF_OUT_U0] = uref; /* with SF_COST: the reference control, written over the zeros */
+  res[SF_OUT_CLF] = clfv;
   if (SF_PROBLEM(arg, res, iw, w, 0)) return SF_ERR_SOLVER;
+  for (int i = 0; i < SF_NC; ++i) { clf[i] = clfv[i]; clf[SF_NC + i] = clfv[SF_NC + i]; }
+  if (SF_COST && !sf_finite(SF_MU, uref)) return SF_ERR_UNDEFINED;
   int k = 0;
   for (int j = 0; j < SF_NS; ++j) {
     int on = j >= SF_PK || mask[j % SF_K] != 0.0;
@@ -565,6 +585,7 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
   for (int i = 0; i < nrows && pass_ok; ++i) pass_ok = sf_dot(SF_M, a + i * SF_M, uref) <= b[i];
   if (pass_ok) {
     memcpy(u, uref, sizeof(double) * SF_M);
+    for (int i = 0; i < SF_NC; ++i) clf[2 * SF_NC + i] = 0.0;
     return SF_PASSTHROUGH;
   }
   double q[SF_M * SF_M], chol[SF_M * SF_M];
@@ -577,6 +598,9 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
       chol[i * SF_M + j] = i == j ? sqrt(v) : v / chol[j * SF_M + j];
       if (i != j) chol[j * SF_M + i] = 0.0;
     }
+#elif SF_METRIC
+  memcpy(q, sf_q, sizeof q);
+  memcpy(chol, sf_qchol, sizeof chol);
 #else
   for (int i = 0; i < SF_M * SF_M; ++i) q[i] = chol[i] = (i % (SF_M + 1)) == 0;
 #endif
@@ -623,28 +647,30 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
     }
   }
   for (int i = 0; i < SF_M; ++i) u[i] = fmin(fmax(u[i], sf_umin[i]), sf_umax[i]);
+  for (int i = 0; i < SF_NC; ++i) clf[2 * SF_NC + i] = u[SF_MU + i] / sf_sscale[i];
   return status;
 }
 
 /* One problem in the caller's buffers: ctx = {x, O, u_ref, u, slack, phi, active, bad,
- * steps} (every call passes its own, so filters loaded from one library never share
+ * steps, clf} (every call passes its own, so filters loaded from one library never share
  * state); the first k obstacle slots are in use. */
 int sf_call(void** ctx, int k) {
   double mask[SF_K];
   for (int j = 0; j < SF_K; ++j) mask[j] = j < k;
-  return sf_one(ctx[0], ctx[1], mask, ctx[2], ctx[3], ctx[4], ctx[5], ctx[6], ctx[7], ctx[8]);
+  return sf_one(ctx[0], ctx[1], mask, ctx[2], ctx[3], ctx[4], ctx[5], ctx[6], ctx[7], ctx[8],
+                ctx[9]);
 }
 
 /* n problems, arrays stacked row by row; returns the first error's problem index or -1
  * (SF_FAR is not an error: the caller solves those problems exactly). */
 int sf_batch(int n, const double* x, const double* o, const double* mask, const double* uref,
              double* u, double* slack, double* phi, unsigned char* active, int* status,
-             int* bad, int* steps) {
+             int* bad, int* steps, double* clf) {
   int first_error = -1;
   for (int i = 0; i < n; ++i) {
-    status[i] = sf_one(x + i * SF_N, o + i * SF_K * SF_NO, mask + i * SF_K, uref + i * SF_M,
+    status[i] = sf_one(x + i * SF_N, o + i * SF_K * SF_NO, mask + i * SF_K, uref + i * SF_MU,
                        u + i * SF_M, slack + i, phi + i * SF_NS, active + i * SF_NS, bad + i,
-                       steps + i);
+                       steps + i, clf + i * (3 * SF_NC + 1));
     if (status[i] < 0 && status[i] != SF_FAR && first_error < 0) first_error = i;
   }
   return first_error;

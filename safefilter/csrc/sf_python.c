@@ -1,6 +1,6 @@
 /* The single call as a CPython extension function, appended to sf_filter.c when Python's
  * and NumPy's headers are there (safefilter/codegen.py): it reads the three arrays
- * through the buffer protocol, runs sf_one with the GIL released and builds the
+ * (exact C-contiguous float64 ndarrays), runs sf_one with the GIL released and builds the
  * FilterResult itself, so a call costs one C call instead of ctypes and a dozen Python
  * steps. It takes only the common case (C-contiguous float64 arrays of the compiled
  * shapes) and an answer without error; everything else returns None and the Python
@@ -18,7 +18,7 @@
 
 static PyObject* sf_result_type = NULL;
 static PyObject* sf_names[3] = {NULL, NULL, NULL};
-static PyObject* sf_keys[7] = {NULL, NULL, NULL, NULL, NULL, NULL, NULL};
+static PyObject* sf_keys[8] = {NULL};
 
 static double sf_now(void) {
   struct timespec ts;
@@ -26,20 +26,16 @@ static double sf_now(void) {
   return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
 }
 
-/* A C-contiguous float64 buffer of ndim dimensions, or 0 (no error set). */
-static int sf_view(PyObject* obj, Py_buffer* view, int ndim) {
-  if (!PyObject_CheckBuffer(obj) ||
-      PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) {
-    PyErr_Clear();
-    return 0;
-  }
-  const char* f = view->format;
-  if (view->ndim != ndim || view->itemsize != 8 || f == NULL ||
-      !(strcmp(f, "d") == 0 || strcmp(f, "<d") == 0 || strcmp(f, "=d") == 0)) {
-    PyBuffer_Release(view);
-    return 0;
-  }
-  return 1;
+/* The data of an exact, aligned, C-contiguous float64 ndarray of ndim dimensions, or
+ * NULL (anything else takes the long way); its shape in *shape. */
+static const double* sf_array(PyObject* obj, int ndim, const npy_intp** shape) {
+  if (!PyArray_CheckExact(obj)) return NULL;
+  PyArrayObject* arr = (PyArrayObject*)obj;
+  if (PyArray_NDIM(arr) != ndim || PyArray_TYPE(arr) != NPY_DOUBLE ||
+      !PyArray_ISCARRAY_RO(arr) || PyArray_ISBYTESWAPPED(arr))
+    return NULL;
+  *shape = PyArray_DIMS(arr);
+  return (const double*)PyArray_DATA(arr);
 }
 
 static PyObject* sf_py_setup(PyObject* self, PyObject* args) {
@@ -47,8 +43,8 @@ static PyObject* sf_py_setup(PyObject* self, PyObject* args) {
   (void)self;
   if (!PyArg_ParseTuple(args, "OOOO", &cls, &a, &b, &c)) return NULL;
   if (sf_result_type == NULL) {
-    const char* keys[7] = {"u", "status", "slack", "phi", "active", "solve_time", "rows"};
-    for (int i = 0; i < 7; ++i) sf_keys[i] = PyUnicode_InternFromString(keys[i]);
+    const char* keys[8] = {"u", "status", "slack", "phi", "active", "solve_time", "rows", "clf"};
+    for (int i = 0; i < 8; ++i) sf_keys[i] = PyUnicode_InternFromString(keys[i]);
     Py_INCREF(cls); Py_INCREF(a); Py_INCREF(b); Py_INCREF(c);
     sf_names[0] = a; sf_names[1] = b; sf_names[2] = c;
     sf_result_type = cls;
@@ -57,42 +53,38 @@ static PyObject* sf_py_setup(PyObject* self, PyObject* args) {
 }
 
 /* solve(x, obstacles, u_ref, rows): obstacles may be None when the filter has no
- * per-obstacle index (SF_P == 0); rows (the filter's RowLayout) goes into the result. */
+ * per-obstacle index (SF_P == 0), u_ref is None for a filter with a cost (SF_COST); rows
+ * (the filter's RowLayout) goes into the result. */
 static PyObject* sf_py_solve(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
   double start = sf_now();
   (void)self;
   if (nargs != 4 || sf_result_type == NULL) Py_RETURN_NONE;
-  Py_buffer vx, vo, vu;
+  const npy_intp *sx = NULL, *so = NULL, *su = NULL;
   int has_o = !(SF_P == 0 && args[1] == Py_None);
-  if (!sf_view(args[0], &vx, 1)) Py_RETURN_NONE;
-  if (has_o && !sf_view(args[1], &vo, 2)) { PyBuffer_Release(&vx); Py_RETURN_NONE; }
-  if (!sf_view(args[2], &vu, 1)) {
-    PyBuffer_Release(&vx);
-    if (has_o) PyBuffer_Release(&vo);
+  const double* px = sf_array(args[0], 1, &sx);
+  const double* po = has_o ? sf_array(args[1], 2, &so) : NULL;
+  const double* pu_in = SF_COST ? NULL : sf_array(args[2], 1, &su);
+  if (px == NULL || (has_o && po == NULL) || (SF_COST ? args[2] != Py_None : pu_in == NULL))
     Py_RETURN_NONE;
-  }
-  Py_ssize_t k = has_o ? vo.shape[0] : 0;
-  int ok = vx.shape[0] == SF_N && vu.shape[0] == SF_M && k <= SF_K &&
-           (!has_o || vo.shape[1] == SF_NO) && (SF_P > 0 || k == 0);
-  double x[SF_N], o[SF_K * SF_NO + 1], mask[SF_K], uref[SF_M];
-  if (ok) {
-    memcpy(x, vx.buf, sizeof x);
-    if (k > 0) memcpy(o, vo.buf, sizeof(double) * (size_t)(k * SF_NO));
-    memcpy(uref, vu.buf, sizeof uref);
-  }
-  PyBuffer_Release(&vx); PyBuffer_Release(&vu);
-  if (has_o) PyBuffer_Release(&vo);
-  if (!ok) Py_RETURN_NONE;
-  for (Py_ssize_t j = 0; j < SF_K; ++j) mask[j] = j < k;
-  for (Py_ssize_t j = k * SF_NO; j < SF_K * SF_NO; ++j) o[j] = 0.0;
-  double u[SF_M], slack, phi[SF_NS];
+  npy_intp k = has_o ? so[0] : 0;
+  if (sx[0] != SF_N || (!SF_COST && su[0] != SF_MU) || k > SF_K ||
+      (has_o && so[1] != SF_NO) || (SF_P == 0 && k > 0))
+    Py_RETURN_NONE;
+  double x[SF_N], o[SF_K * SF_NO + 1], mask[SF_K], uref[SF_MU];
+  memcpy(x, px, sizeof x);
+  if (k > 0) memcpy(o, po, sizeof(double) * (size_t)(k * SF_NO));
+  if (!SF_COST) memcpy(uref, pu_in, sizeof uref);
+  for (npy_intp j = 0; j < SF_K; ++j) mask[j] = j < k;
+  for (npy_intp j = k * SF_NO; j < SF_K * SF_NO; ++j) o[j] = 0.0;
+  double u[SF_M], slack, phi[SF_NS], clf[3 * SF_NC + 1];
   unsigned char active[SF_NS];
   int bad, steps, code;
   Py_BEGIN_ALLOW_THREADS
-  code = sf_one(x, o, mask, uref, u, &slack, phi, active, &bad, &steps);
+  code = sf_one(x, o, mask, uref, u, &slack, phi, active, &bad, &steps, clf);
   Py_END_ALLOW_THREADS
   if (code < 0) Py_RETURN_NONE; /* an error or the far field: the long way */
-  npy_intp dm = SF_M, dk = SF_P * k + SF_S;
+  npy_intp dm = SF_MU, dk = SF_P * k + SF_S, dc[2] = {3, SF_NC};
+  PyObject* pclf = NULL;
   PyObject* pu = PyArray_SimpleNew(1, &dm, NPY_DOUBLE);
   PyObject* pphi = PyArray_SimpleNew(1, &dk, NPY_DOUBLE);
   PyObject* pact = PyArray_SimpleNew(1, &dk, NPY_BOOL);
@@ -100,7 +92,13 @@ static PyObject* sf_py_solve(PyObject* self, PyObject* const* args, Py_ssize_t n
   PyObject* dict = NULL;
   PyObject *pslack = NULL, *ptime = NULL;
   if (pu == NULL || pphi == NULL || pact == NULL) goto done;
-  memcpy(PyArray_DATA((PyArrayObject*)pu), u, sizeof u);
+  if (SF_NC > 0) { /* rows V, gamma(V), delta; a column per CLF */
+    pclf = PyArray_SimpleNew(2, dc, NPY_DOUBLE);
+    if (pclf == NULL) goto done;
+    memcpy(PyArray_DATA((PyArrayObject*)pclf), clf, sizeof(double) * 3 * SF_NC);
+    PyArray_CLEARFLAGS((PyArrayObject*)pclf, NPY_ARRAY_WRITEABLE);
+  }
+  memcpy(PyArray_DATA((PyArrayObject*)pu), u, sizeof(double) * SF_MU);
   { /* the rows in use, compacted: each index's first k slots, then the state rows */
     double* dphi = PyArray_DATA((PyArrayObject*)pphi);
     unsigned char* dact = PyArray_DATA((PyArrayObject*)pact);
@@ -121,8 +119,8 @@ static PyObject* sf_py_solve(PyObject* self, PyObject* const* args, Py_ssize_t n
   pslack = PyFloat_FromDouble(slack);
   if (dict == NULL || pslack == NULL) { Py_CLEAR(res); goto done; }
   ptime = PyFloat_FromDouble(sf_now() - start);
-  PyObject* vals[7] = {pu, sf_names[code], pslack, pphi, pact, ptime, args[3]};
-  for (int i = 0; i < 7; ++i)
+  PyObject* vals[8] = {pu, sf_names[code], pslack, pphi, pact, ptime, args[3], pclf};
+  for (int i = 0; i < (SF_NC > 0 ? 8 : 7); ++i)
     if (vals[i] == NULL || PyDict_SetItem(dict, sf_keys[i], vals[i]) != 0) {
       Py_CLEAR(res);
       break;
@@ -130,6 +128,7 @@ static PyObject* sf_py_solve(PyObject* self, PyObject* const* args, Py_ssize_t n
 done:
   Py_XDECREF(pu); Py_XDECREF(pphi); Py_XDECREF(pact);
   Py_XDECREF(pslack); Py_XDECREF(ptime); Py_XDECREF(dict);
+  Py_XDECREF(pclf);
   return res;
 }
 

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..clf import CLF, QuadraticCost, clf_list, relaxation_scale
 from ..errors import (
     ConfigurationError,
     InputShapeError,
@@ -154,7 +155,13 @@ class SafetyFilter:
     constrain_all: bool = False
     """Constrain every obstacle passed in (CBF) rather than those with phi >= 0 (SSA)."""
 
-    def __init__(self, index: Indices, decay: float | Sequence[float]) -> None:
+    def __init__(
+        self,
+        index: Indices,
+        decay: float | Sequence[float],
+        clf: CLF | Sequence[CLF] | None = None,
+        cost: QuadraticCost | None = None,
+    ) -> None:
         what = type(self).__name__
         self.indices = index_list(index, what)
         self.obstacle_indices: tuple[SafetyIndex, ...] = tuple(
@@ -182,6 +189,19 @@ class SafetyFilter:
         self._state_decay = np.array(
             [self.decays[pos[id(i)]] for i in self.state_indices for _ in range(i.n_rows)]
         )
+        self.clfs = clf_list(clf, self.system, what)
+        """The CLFs the filter tracks (:mod:`safefilter.clf`); () for a pure safety filter."""
+        if cost is not None and not isinstance(cost, QuadraticCost):
+            raise ConfigurationError(
+                f"{what}: cost must be a QuadraticCost(system, H, F); got {type(cost).__name__}."
+            )
+        if cost is not None and cost.system is not self.system:
+            raise ConfigurationError(
+                f"{what}: the cost is built on another system than the indices."
+            )
+        self.cost = cost
+        """The objective in place of |u - u_ref|^2 (then the call takes u_ref=None)."""
+        self._s_scale = relaxation_scale(self.clfs, cost)
 
     def row_decays(self, k: int) -> NDArray[np.float64]:
         """The decay rate of every row with ``k`` obstacles (the order of :attr:`rows`)."""
@@ -333,7 +353,9 @@ class SafetyFilter:
         )
         return c, phi, active
 
-    def filter(self, x: ArrayLike, obstacles: ArrayLike | None, u_ref: ArrayLike) -> FilterResult:
+    def filter(
+        self, x: ArrayLike, obstacles: ArrayLike | None, u_ref: ArrayLike | None
+    ) -> FilterResult:
         """Project ``u_ref`` onto the safe controls at state ``x``.
 
         Args:
@@ -341,28 +363,83 @@ class SafetyFilter:
             obstacles: obstacle states, shape (K, n_o), K may be 0 (``np.zeros((0, n_o))``:
                 none); None for a filter without per-obstacle indices (the only value it
                 takes, and one a filter with them refuses).
-            u_ref: reference control, shape (m,).
+            u_ref: reference control, shape (m,); None for a filter with a cost (the cost
+                is its objective).
         """
         start = time.perf_counter()
-        if u_ref is None:
-            raise InputTypeError("u_ref is None; pass the reference control, shape (m,).")
+        self._check_reference(u_ref)
         xa, oa, ua = self.check_inputs(x, obstacles, u_ref)
-        assert ua is not None
         c, phi, active = self._constraints(xa, oa)
-        sol = project(self.metric(xa, oa), ua, c)
+        q, z_ref, cz = self._qp(xa, oa, ua, c)
+        sol = project(q, z_ref, cz)
         if sol.status == "infeasible":
             log.debug("no safe control at x=%s: slack %.3g", xa, sol.slack)
+        m = self.system.n_u
+        clf = None
+        if self.clfs:
+            values = [c.evaluate(xa) for c in self.clfs]
+            clf = np.array(
+                [[v[0] for v in values], [v[3] for v in values], sol.u[m:] / self._s_scale]
+            )
         return FilterResult(
-            u=sol.u,
+            u=sol.u[:m].copy() if self.clfs else sol.u,
             status=sol.status,
             slack=sol.slack,
             phi=phi,
             active=active,
             solve_time=time.perf_counter() - start,
             rows=self.rows,
+            clf=clf,
         )
 
-    def __call__(self, x: ArrayLike, obstacles: ArrayLike | None, u_ref: ArrayLike) -> FilterResult:
+    def _check_reference(self, u_ref: object) -> None:
+        if self.cost is None and u_ref is None:
+            raise InputTypeError("u_ref is None; pass the reference control, shape (m,).")
+        if self.cost is not None and u_ref is not None:
+            raise InputTypeError(
+                "this filter minimises its cost (QuadraticCost), so it takes no reference "
+                "control: pass u_ref=None."
+            )
+
+    def _qp(
+        self,
+        x: NDArray[np.float64],
+        obstacles: NDArray[np.float64],
+        u_ref: NDArray[np.float64] | None,
+        c: Constraints,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], Constraints]:
+        """The QP the call solves: its metric, its reference and its rows, over ``u`` or,
+        with CLFs, over ``(u, s)`` (:mod:`safefilter.clf`)."""
+        if self.cost is not None:
+            u_ref, q = self.cost.reference(x), self.cost.H / self.cost.scale
+        else:
+            q = self.metric(x, obstacles)
+        assert u_ref is not None
+        if not self.clfs:
+            return q, u_ref, c
+        m, nc = self.system.n_u, len(self.clfs)
+        rows = [clf.evaluate(x) for clf in self.clfs]
+        lg = np.array([r[2] for r in rows])
+        rhs = np.array([-r[1] - r[3] for r in rows])
+        pad = np.zeros((c.safety_b.size, nc))
+        clf_rows = np.hstack([lg, -np.diag(1.0 / self._s_scale)])
+        cz = Constraints(
+            safety_A=np.hstack([c.safety_A.reshape(-1, m), pad]),
+            safety_b=c.safety_b,
+            u_min=np.concatenate([c.u_min, np.full(nc, -np.inf)]),
+            u_max=np.concatenate([c.u_max, np.full(nc, np.inf)]),
+            input_A=np.vstack(
+                [np.hstack([c.input_A.reshape(-1, m), np.zeros((c.input_b.size, nc))]), clf_rows]
+            ),
+            input_b=np.concatenate([c.input_b, rhs]),
+        )
+        qz = np.zeros((m + nc, m + nc))
+        qz[:m, :m], qz[m:, m:] = q, np.eye(nc)
+        return qz, np.concatenate([u_ref, np.zeros(nc)]), cz
+
+    def __call__(
+        self, x: ArrayLike, obstacles: ArrayLike | None, u_ref: ArrayLike | None
+    ) -> FilterResult:
         return self.filter(x, obstacles, u_ref)
 
     def conflict(self, x: ArrayLike, obstacles: ArrayLike | None) -> Conflict | None:

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 
 import casadi as ca
 
+from ..clf import CLF, QuadraticCost
 from ..index import SafetyIndex
 from ..systems import ControlAffineSystem, ObstacleModel
 from .base import Index, Indices, SafetyFilter, gains, index_list
@@ -30,13 +31,23 @@ class CBF(SafetyFilter):
         index: the safety index (the paper's "CBF with the SSA index" uses SSA's phi), or
             a list of indices, per-obstacle and state ones mixed.
         gamma: the class-K gain; one number for every index, or one per index.
+        clf: control Lyapunov functions to track besides (:class:`~safefilter.CLF`, one or
+            a list): the CLF-CBF QP, the barriers hard and the CLFs relaxed.
+        cost: a :class:`~safefilter.QuadraticCost` objective in place of ``|u - u_ref|^2``
+            (the call then takes ``u_ref=None``).
     """
 
     constrain_all = True
 
-    def __init__(self, index: Indices, gamma: float | Sequence[float] = 0.5) -> None:
+    def __init__(
+        self,
+        index: Indices,
+        gamma: float | Sequence[float] = 0.5,
+        clf: CLF | Sequence[CLF] | None = None,
+        cost: QuadraticCost | None = None,
+    ) -> None:
         self.gammas = gains(gamma, len(index_list(index, type(self).__name__)), "gamma")
-        super().__init__(index, decay=self.gammas)
+        super().__init__(index, decay=self.gammas, clf=clf, cost=cost)
         self.gamma = self.decay
         """gamma when every index has the same one (else None: see ``gammas``)."""
 
@@ -59,10 +70,12 @@ class LinearCBF(CBF):
         k: float = 1.0,
         gamma: float | Sequence[float] = 0.5,
         also: Index | Sequence[Index] = (),
+        clf: CLF | Sequence[CLF] | None = None,
+        cost: QuadraticCost | None = None,
     ) -> None:
         barrier = linear_barrier(system, obstacle, d_min, k)
         extra = [also] if hasattr(also, "per_obstacle") else list(also)  # type: ignore[arg-type]
-        super().__init__([barrier, *extra], gamma)
+        super().__init__([barrier, *extra], gamma, clf=clf, cost=cost)
         self.d_min, self.k = float(d_min), float(k)
 
 

@@ -91,7 +91,9 @@ class ProbabilisticShield(SafetyFilter):
         self._robot_forecast = ca.Function("shield_robot", [x, u], [ca.vec(robot)])
         self._steps = np.arange(1, self.horizon + 1) * self.dt
 
-    def filter(self, x: ArrayLike, obstacles: ArrayLike | None, u_ref: ArrayLike) -> FilterResult:
+    def filter(
+        self, x: ArrayLike, obstacles: ArrayLike | None, u_ref: ArrayLike | None
+    ) -> FilterResult:
         start = time.perf_counter()
         if u_ref is None:
             raise InputTypeError("u_ref is None; pass the reference control, shape (m,).")

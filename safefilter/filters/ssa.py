@@ -18,6 +18,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from ..clf import CLF, QuadraticCost
 from ..errors import ConfigurationError
 from .base import Indices, SafetyFilter, gains, index_list
 
@@ -29,11 +30,19 @@ class SSA(SafetyFilter):
         index: the safety index, or a list of indices (per-obstacle and state ones mixed).
         eta: the decay rate in ``phi_dot <= -eta phi`` (the paper's 0.5); one number for
             every index, or one per index.
+        clf: control Lyapunov functions to track besides, as for :class:`~safefilter.CBF`.
+        cost: an objective in place of ``|u - u_ref|^2``, as for :class:`~safefilter.CBF`.
     """
 
-    def __init__(self, index: Indices, eta: float | Sequence[float] = 0.5) -> None:
+    def __init__(
+        self,
+        index: Indices,
+        eta: float | Sequence[float] = 0.5,
+        clf: CLF | Sequence[CLF] | None = None,
+        cost: QuadraticCost | None = None,
+    ) -> None:
         self.etas = gains(eta, len(index_list(index, type(self).__name__)), "eta")
-        super().__init__(index, decay=self.etas)
+        super().__init__(index, decay=self.etas, clf=clf, cost=cost)
         self.eta = self.decay
         """eta when every index has the same one (else None: see ``etas``)."""
 
@@ -75,6 +84,7 @@ class AdaptedSSA(SSA):
     ) -> None:
         super().__init__(index, eta)
         first = self.obstacle_indices[0] if self.obstacle_indices else None
+        # its metric is its own: no cost, and a CLF's relaxation would need a metric beside it
         if self.obstacle is None:
             raise ConfigurationError(
                 "AdaptedSSA weighs controls by the obstacles' forecast positions, but none of "
