@@ -69,19 +69,37 @@ def plot_control_space(
     "no safe control"), u_ref and each filter's u, for a 2-D control.
 
     The half-planes are those of the first filter in ``filters`` (SSA's: the obstacles
-    with phi >= 0); every filter's u is marked.
+    with phi >= 0); every filter's u is marked. Where that filter finds no safe control,
+    the rows of its conflict (:attr:`safefilter.FilterResult.conflict`: the fewest rows
+    that alone admit no control) are drawn solid and red, and the box sides among them
+    thick.
     """
     first = next(iter(filters.values()))
     x, obstacles, u_ref = (np.asarray(v, dtype=float) for v in (x, obstacles, u_ref))
     control, safe, c = safe_polygon(first, x, obstacles)
+    plain = first if hasattr(first, "indices") else first.filter  # a compiled filter's own
+    _, _, active = plain.constraints(x, obstacles)
+    labels = [plain.rows.labels(len(obstacles))[j] for j in np.flatnonzero(active)]
+    conflict = first(x, obstacles, u_ref).conflict
+    members = set(conflict.members) if conflict is not None else set()
     fig, ax = figure_axes(ax, size=5.2)
     ax.fill(*control.T, color="0.92", ec="0.4", lw=1, label="control set U(x)")
     span = np.linspace(c.u_min[0] * 1.5, c.u_max[0] * 1.5, 2)
     for i, (a, b) in enumerate(zip(c.safety_A, c.safety_b, strict=True)):
+        lab = labels[i]
+        who = f"obstacle {lab.obstacle}" if lab.obstacle is not None else f"{lab.name} {lab.row}"
+        style: dict[str, Any] = {"lw": 1, "ls": "--", "label": f"safety row {i} ({who})"}
+        if lab in members:
+            style = {"lw": 2.2, "ls": "-", "color": "#9d0208", "label": f"conflict: {who}"}
         if abs(a[1]) > 1e-12 * np.abs(a).max():
-            ax.plot(span, (b - a[0] * span) / a[1], lw=1, ls="--", label=f"safety row {i}")
+            ax.plot(span, (b - a[0] * span) / a[1], **style)
         else:
-            ax.axvline(b / a[0], lw=1, ls="--", label=f"safety row {i}")
+            ax.axvline(b / a[0], **style)
+    for m in members:  # a box side in the conflict
+        if getattr(m, "kind", None) in ("u_min", "u_max"):
+            side = (c.u_max if m.kind == "u_max" else c.u_min)[m.entry]
+            draw = ax.axvline if m.entry == 0 else ax.axhline
+            draw(side, lw=3, color="#9d0208", alpha=0.6, label=f"conflict: {m.kind}[{m.entry}]")
     if len(safe) >= 3:
         ax.fill(*safe.T, color="#95d5b2", alpha=0.8, label="safe controls")
     else:

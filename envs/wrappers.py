@@ -55,9 +55,11 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     constrained: :attr:`safefilter.FilterResult.safety_intervened`; a u_ref that only
     left the control set, the robot at its speed limit pushing on, is not one),
     ``projections`` (every step it changed the action, for any reason) and
-    ``infeasible_steps``. With a compiled filter of ``max_obstacles`` slots,
-    only the nearest that many sensed obstacles are passed; ``obstacles_dropped`` counts
-    the rest.
+    ``infeasible_steps``, and ``conflict``: on an infeasible step the rows that alone
+    admit no control (:attr:`safefilter.FilterResult.conflict`; an obstacle is named by
+    its place among the sensed obstacles passed, nearest first), else None. With a
+    compiled filter of ``max_obstacles`` slots, only the nearest that many sensed
+    obstacles are passed; ``obstacles_dropped`` counts the rest.
 
     Given a vector environment, this returns a :class:`SafetyFilterVectorWrapper`.
     """
@@ -112,6 +114,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             projections=self.projections,
             infeasible_steps=self.infeasible_steps,
             obstacles_dropped=dropped,
+            conflict=result.conflict if result.status == "infeasible" else None,
         )
         return obs, float(reward), terminated, truncated, info
 
@@ -122,8 +125,9 @@ class SafetyFilterVectorWrapper(VectorWrapper):
     A compiled filter (with ``batch``) filters all environments in one C call; another
     filter is called once per environment. ``info["filter_status"]`` holds codes
     0 passthrough, 1 projected, 2 infeasible, ``info["safety_intervened"]`` the step's
-    safety interventions; the counters (as in :class:`SafetyFilterWrapper`) are per
-    episode (N,) arrays.
+    safety interventions, ``info["conflict_obstacles"]`` how many obstacles each
+    infeasible step's conflict holds (-1 where the step is not infeasible); the counters
+    (as in :class:`SafetyFilterWrapper`) are per episode (N,) arrays.
     """
 
     def __init__(self, env: VectorEnv, filt: Any) -> None:
@@ -150,16 +154,17 @@ class SafetyFilterVectorWrapper(VectorWrapper):
         )
         return obs, info
 
-    def _filter(self, action: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    def _filter(self, action: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
         """Filter the sub-environments that step now; those about to reset (their action
         is ignored) keep their action, unfiltered: their state is an episode's last, which
         the filter need not be defined at (an obstacle inside a collision, say)."""
         n = len(action)
         u, codes = action.copy(), np.zeros(n, dtype=np.int64)
         slack, safety = np.zeros(n), np.zeros(n, dtype=bool)
+        sizes = np.full(n, -1, dtype=np.int64)
         live = np.flatnonzero(~self._ended)
         if not len(live):
-            return u, codes, slack, safety
+            return u, codes, slack, safety, sizes
         info = self._info
         x, obs, mask = (
             info["robot_state"][live],
@@ -177,19 +182,22 @@ class SafetyFilterVectorWrapper(VectorWrapper):
             res = self.filter.batch(x, obs, mask, action[live])
             u[live], codes[live], slack[live] = res.u, res.status_code, res.slack
             safety[live] = res.safety_intervened
-            return u, codes, slack, safety
+            sizes[live] = res.conflict_obstacles()
+            return u, codes, slack, safety, sizes
         for j, i in enumerate(live):
             r = self.filter(x[j], obs[j][mask[j]], action[i])
             u[i], codes[i], slack[i] = r.u, STATUS_CODES[r.status], r.slack
             safety[i] = r.safety_intervened
-        return u, codes, slack, safety
+            if r.conflict is not None:
+                sizes[i] = r.conflict.obstacles
+        return u, codes, slack, safety, sizes
 
     def step(self, actions: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray, dict[str, Any]]:
         if not self._info:
             raise RuntimeError("call reset() before step().")
         shape = (self.num_envs, *(self.single_action_space.shape or (2,)))
         actions = _learner_action(self.env, actions, shape, "actions")
-        u, codes, slack, safety = self._filter(actions)
+        u, codes, slack, safety, sizes = self._filter(actions)
         codes[self._ended] = 0  # these sub-environments reset now; their action is ignored
         safety[self._ended] = False
         self.interventions[self._ended] = 0
@@ -211,5 +219,6 @@ class SafetyFilterVectorWrapper(VectorWrapper):
             interventions=self.interventions.copy(),
             projections=self.projections.copy(),
             infeasible_steps=self.infeasible_steps.copy(),
+            conflict_obstacles=sizes,
         )
         return obs, reward, terminated, truncated, info

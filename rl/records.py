@@ -493,8 +493,18 @@ def restore_lines(path: Path, state: dict[str, Any]) -> str:
     return f"{state['records_episodes']} episode line(s) written back from its checkpoint"
 
 
+ADDED_LATER = ("conflicts",)
+"""Fields the runner records since some runs were recorded: an episode recomputed by
+newer code (``--allow-mixed``) carries one its record lacks, and is the same episode."""
+
+
 def same_episode(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    """Two records of one episode agree (every field but the wall-clock time)."""
-    return {k: v for k, v in a.items() if k != "wall_time"} == {
-        k: v for k, v in b.items() if k != "wall_time"
-    }
+    """Two records of one episode agree (every field but the wall-clock time, and the
+    fields of :data:`ADDED_LATER` where only one of them has it)."""
+    ka = {k: v for k, v in a.items() if k != "wall_time"}
+    kb = {k: v for k, v in b.items() if k != "wall_time"}
+    for name in ADDED_LATER:
+        if (name in ka) != (name in kb):
+            ka.pop(name, None)
+            kb.pop(name, None)
+    return ka == kb

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,6 +69,8 @@ class _EpisodeTally:
     interventions: int = 0
     projections: int = 0
     infeasible: int = 0
+    conflicts: Counter[int] = field(default_factory=Counter)
+    """Infeasible steps by the number of obstacles in their conflict."""
     info: dict[str, Any] = field(default_factory=dict)
 
 
@@ -160,6 +163,8 @@ class Trainer(TrainerBase):
         ep.interventions += safety
         ep.projections += info.get("filter_status", "passthrough") != "passthrough"
         ep.infeasible += info.get("filter_status") == "infeasible"
+        if info.get("conflict") is not None:
+            ep.conflicts[info["conflict"].obstacles] += 1
         ep.min_distance = min(ep.min_distance, float(info["min_distance"]))
         ep.info = info
         self._obs = next_obs
@@ -181,6 +186,7 @@ class Trainer(TrainerBase):
             "interventions": ep.interventions,
             "projections": ep.projections,
             "infeasible_steps": ep.infeasible,
+            "conflicts": {str(k): ep.conflicts[k] for k in sorted(ep.conflicts)},
             "min_distance": ep.min_distance,
             "wall_time": time.perf_counter() - self._start,
         }

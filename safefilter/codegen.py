@@ -25,7 +25,7 @@ import sys
 import sysconfig
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -45,7 +45,7 @@ from .errors import (
     SolverError,
     UndefinedIndexError,
 )
-from .result import Conflict, FilterResult, Status
+from .result import Conflict, FilterResult, RowLayout, Status
 
 if TYPE_CHECKING:
     from .filters.base import SafetyFilter
@@ -126,7 +126,7 @@ def _c_array(values: NDArray[np.float64]) -> str:
     return "{" + ", ".join(one(float(v)) for v in values) + "}"
 
 
-def generate(filt: SafetyFilter, slots: int) -> tuple[str, str]:
+def generate(filt: SafetyFilter, slots: int, conflicts: bool = True) -> tuple[str, str]:
     """The complete C source of the compiled filter and the fingerprint it reports.
 
     The source is the configuration, the CasADi code and the driver; the fingerprint
@@ -161,6 +161,7 @@ def generate(filt: SafetyFilter, slots: int) -> tuple[str, str]:
         "SF_PROBLEM": "sf_problem",
         "SF_SZ_ARG": max(fn.sz_arg(), 3),
         "SF_SZ_RES": max(fn.sz_res(), 9),
+        "SF_CONFLICT": int(conflicts),
         "SF_SZ_IW": fn.sz_iw(),
         "SF_SZ_W": fn.sz_w(),
     }
@@ -174,7 +175,7 @@ def generate(filt: SafetyFilter, slots: int) -> tuple[str, str]:
         f"{defines}\n{decay_table}{cg.dump()}\n{driver}\n#ifdef SF_PYTHON\n{python}#endif\n"
     )
     keys = ("SF_N", "SF_NO", "SF_M", "SF_K", "SF_P", "SF_S", "SF_R", "SF_ADAPTED", "SF_NC",
-            "SF_COST")  # fmt: skip
+            "SF_COST", "SF_CONFLICT")  # fmt: skip
     shape = {k: config[k] for k in keys}
     fp = build_fingerprint("safefilter-filter/3", shape, body)
     module = _module_name(fp)
@@ -204,9 +205,9 @@ def _module_name(fingerprint: str) -> str:
     return "sf_" + fingerprint.rsplit("src=", 1)[1][:24]
 
 
-def generate_source(filt: SafetyFilter, slots: int) -> str:
+def generate_source(filt: SafetyFilter, slots: int, conflicts: bool = True) -> str:
     """The complete C source of the compiled filter (see :func:`generate`)."""
-    return generate(filt, slots)[0]
+    return generate(filt, slots, conflicts)[0]
 
 
 @dataclass(frozen=True)
@@ -225,6 +226,36 @@ class BatchResult:
     clf: NDArray[np.float64] | None = None
     """With CLFs, (N, 3, CLFs): per problem V, gamma(V) and delta of each CLF (see
     :attr:`FilterResult.clf`); also as ``clf_value``, ``clf_rate``, ``clf_relaxation``."""
+
+    conflicts: NDArray[np.float64] | None = field(default=None, repr=False)
+    """The C code's conflict rows of every problem (decoded by :meth:`conflict`)."""
+    rows: RowLayout | None = field(default=None, repr=False)
+    slots: int = 0
+
+    def conflict(self, i: int) -> Conflict | None:
+        """Problem ``i``'s conflict where it is infeasible (see :attr:`FilterResult.conflict`;
+        an obstacle is named by its slot); None otherwise."""
+        if self.conflicts is None or self.rows is None or self.status_code[i] != 2:
+            return None
+        n = int(self.conflicts[i, 0])
+        if n == 0:
+            return None
+        width = 3 + self.u.shape[1]
+        table = self.conflicts[i, 1 : 1 + n * width].reshape(n, width)
+        return self.rows.decode_conflict((table, self.slots))
+
+    def conflict_obstacles(self) -> NDArray[np.int64]:
+        """Per problem: how many obstacle rows its conflict holds, -1 where it is not
+        infeasible (read off the C code's rows, without naming them)."""
+        out = np.full(self.u.shape[0], -1, dtype=np.int64)
+        if self.conflicts is None or self.rows is None:
+            return out
+        width, head = 3 + self.u.shape[1], len(self.rows.obstacle_indices) * self.slots
+        for i in np.flatnonzero(self.status_code == 2):
+            n = int(self.conflicts[i, 0])
+            ids = self.conflicts[i, 1 : 1 + n * width : width]
+            out[i] = int(np.sum(ids < head))
+        return out
 
     @property
     def clf_value(self) -> NDArray[np.float64] | None:
@@ -279,7 +310,7 @@ class CompiledFilter:
         self._lib = open_library(path, "sf_fingerprint", fingerprint)
         self._lib.sf_call.argtypes = [_P, ctypes.c_int]
         self._lib.sf_call.restype = ctypes.c_int
-        self._lib.sf_batch.argtypes = [ctypes.c_int] + [_P] * 12
+        self._lib.sf_batch.argtypes = [ctypes.c_int] + [_P] * 13
         self._lib.sf_batch.restype = ctypes.c_int
         n, n_o, m, k = filt.system.n_x, filt.n_obstacle, filt.system.n_u, max_obstacles
         self._n, self._n_o, self._m = n, n_o, m
@@ -292,6 +323,8 @@ class CompiledFilter:
         self._u, self._slack, self._phi = np.zeros(m + self._nc), np.zeros(1), np.zeros(self._rows)
         self._active, self._bad = np.zeros(self._rows, np.bool_), np.zeros(1, np.int32)
         self._steps, self._clf = np.zeros(1, np.int32), np.zeros(3 * self._nc + 1)
+        self._conf_width = 3 + m
+        self._conf = np.zeros(1 + (m + self._nc + 1) * self._conf_width)  # SF_CONF_SIZE
         self._buffers = (
             self._x,
             self._o,
@@ -303,16 +336,19 @@ class CompiledFilter:
             self._bad,
             self._steps,
             self._clf,
+            self._conf,
         )  # kept alive: the context holds their addresses
         self._ctx = (_P * len(self._buffers))(*(a.ctypes.data for a in self._buffers))
         self._ctx_address = ctypes.addressof(self._ctx)
         self._call = self._lib.sf_call
         self._lock = threading.Lock()
         self._solve = _load_extension(path, fingerprint) if extension else None
+        self.conflicts = True
+        """Whether an infeasible result names its conflict (``compile(conflicts=...)``)."""
 
     def __reduce__(self) -> tuple:
         """Pickle by what defines it; the copy re-attaches to (or rebuilds) the library."""
-        return (_reattach, (self.filter, self.max_obstacles, self._cache_dir))
+        return (_reattach, (self.filter, self.max_obstacles, self._cache_dir, self.conflicts))
 
     def _raise(self, code: int, bad: int, x: NDArray, obstacles: NDArray, u_ref: NDArray) -> None:
         if code == -1:
@@ -362,7 +398,8 @@ class CompiledFilter:
     def conflict(self, x: ArrayLike, obstacles: ArrayLike | None) -> Conflict | None:
         """Why no safe control exists at ``x``: the filter's own
         :meth:`~safefilter.filters.base.SafetyFilter.conflict` (computed in Python, for
-        the rows this compiled filter imposes: the same rows)."""
+        the rows this compiled filter imposes: the same rows). An infeasible result of
+        the compiled call carries its own (:attr:`FilterResult.conflict`)."""
         return self.filter.conflict(x, obstacles)
 
     def _call_ctypes(
@@ -401,6 +438,11 @@ class CompiledFilter:
                 return self.filter.filter(x, obstacles, given)
             if code < 0:
                 self._raise(code, int(self._bad[0]), x, obstacles, given)  # type: ignore[arg-type]
+            n_conf = int(self._conf[0])
+            conflict = None
+            if n_conf:
+                table = self._conf[1 : 1 + n_conf * self._conf_width].reshape(n_conf, -1)
+                conflict = (table.copy(), self.max_obstacles)
             return FilterResult._from_fresh(
                 self._u[: self._m].copy(),
                 STATUSES[code],
@@ -410,6 +452,7 @@ class CompiledFilter:
                 time.perf_counter() - start,
                 self._layout,
                 self._clf_rows(self._clf),
+                conflict,
             )
 
     def _clf_rows(self, buf: NDArray[np.float64]) -> NDArray[np.float64] | None:
@@ -483,7 +526,8 @@ class CompiledFilter:
         phi, active = np.empty((n_prob, self._rows)), np.empty((n_prob, self._rows), np.bool_)
         status, bad = np.empty(n_prob, np.int32), np.empty(n_prob, np.int32)
         steps, clf = np.zeros(n_prob, np.int32), np.zeros((n_prob, 3 * self._nc + 1))
-        buffers = (xa, oa, ma, ua, u, slack, phi, active, status, bad, steps, clf)
+        conf = np.zeros((n_prob, self._conf.size))
+        buffers = (xa, oa, ma, ua, u, slack, phi, active, status, bad, steps, clf, conf)
         first = self._lib.sf_batch(n_prob, *(a.ctypes.data for a in buffers))
         if first >= 0:
             code = int(status[first])
@@ -505,7 +549,7 @@ class CompiledFilter:
             u[i, :m], slack[i], status[i] = one.u, one.slack, STATUSES.index(one.status)
         return BatchResult(
             u[:, :m], status, slack, phi, active, time.perf_counter() - start, steps,
-            self._clf_rows(clf),
+            self._clf_rows(clf), conf, self._layout, k,
         )  # fmt: skip
 
 
@@ -547,8 +591,10 @@ def real(value: ArrayLike, name: str) -> NDArray[np.float64]:
     return as_real(name, value)
 
 
-def _reattach(filt: SafetyFilter, max_obstacles: int, cache_dir: Path | None) -> CompiledFilter:
-    return compile_filter(filt, max_obstacles, cache_dir=cache_dir)
+def _reattach(
+    filt: SafetyFilter, max_obstacles: int, cache_dir: Path | None, conflicts: bool = True
+) -> CompiledFilter:
+    return compile_filter(filt, max_obstacles, cache_dir=cache_dir, conflicts=conflicts)
 
 
 # The methods whose behaviour the generated C reproduces; a subclass or an instance that
@@ -579,9 +625,15 @@ def _check_compilable(filt: SafetyFilter) -> None:
 
 
 def compile_filter(
-    filt: SafetyFilter, max_obstacles: int = 8, *, cache_dir: str | Path | None = None
+    filt: SafetyFilter,
+    max_obstacles: int = 8,
+    *,
+    cache_dir: str | Path | None = None,
+    conflicts: bool = True,
 ) -> CompiledFilter:
-    """Generate, compile (or load from the cache) and wrap ``filt``.
+    """Generate, compile (or load from the cache) and wrap ``filt``. ``conflicts``: an
+    infeasible result names its conflicting rows (:attr:`FilterResult.conflict`); False
+    builds without (for measuring what that costs).
 
     Raises:
         CodegenError: ``max_obstacles`` is not a positive integer, the filter's decision
@@ -604,10 +656,12 @@ def compile_filter(
             f"{MAX_SLOTS} nearest obstacles, or use the uncompiled filter."
         )
     _check_compilable(filt)
-    source, fp = generate(filt, max_obstacles)
+    source, fp = generate(filt, max_obstacles, conflicts)
     cache = None if cache_dir is None else Path(cache_dir)
     path, hit, extension = build_filter_library(source, cache)
-    return CompiledFilter(filt, max_obstacles, path, hit, fp, cache, extension=extension)
+    out = CompiledFilter(filt, max_obstacles, path, hit, fp, cache, extension=extension)
+    out.conflicts = conflicts
+    return out
 
 
 def build_filter_library(source: str, cache_dir: Path | None = None) -> tuple[Path, bool, bool]:

@@ -36,6 +36,9 @@ class RowLayout:
 
     obstacle_indices: tuple[tuple[str, int], ...]
     state_indices: tuple[tuple[str, int, int], ...]
+    bounds: tuple[tuple[str, int], ...] = ()
+    """The control box's finite sides, as the hard rows order them: ("u_max", j) for each
+    bounded control, then ("u_min", j) (to name a conflict's members)."""
 
     @property
     def state_rows(self) -> int:
@@ -53,6 +56,30 @@ class RowLayout:
             RowLabel(name, pos, i, None) for name, pos, r in self.state_indices for i in range(r)
         ]
         return tuple(out)
+
+    def decode_conflict(self, raw: tuple[NDArray[np.float64], int]) -> Conflict:
+        """The compiled filter's conflict (:func:`Conflict` rows as the C code reports
+        them: each row's id, multiplier, b and A; ids count the buffer rows of ``slots``
+        obstacle slots, then the hard rows) with its members named."""
+        table, slots = raw
+        k_rows = len(self.obstacle_indices) * slots
+        state = [(name, pos, i) for name, pos, r in self.state_indices for i in range(r)]
+        members: list[RowLabel | BoundLabel] = []
+        for rid in table[:, 0].astype(np.int64):
+            if rid < k_rows:
+                name, pos = self.obstacle_indices[rid // slots]
+                members.append(RowLabel(name, pos, 0, int(rid % slots)))
+            elif rid < k_rows + len(state):
+                name, pos, i = state[rid - k_rows]
+                members.append(RowLabel(name, pos, i, None))
+            else:
+                h = int(rid - k_rows - len(state))
+                members.append(
+                    BoundLabel(*self.bounds[h])
+                    if h < len(self.bounds)
+                    else BoundLabel("input", h - len(self.bounds))
+                )
+        return Conflict(tuple(members), table[:, 3:].copy(), table[:, 2].copy(), table[:, 1].copy())
 
     def obstacles_of(self, n_rows: int) -> int:
         """The obstacle count ``k`` that gives ``n_rows`` rows."""
@@ -85,6 +112,11 @@ class Conflict:
     A: NDArray[np.float64]
     b: NDArray[np.float64]
     multipliers: NDArray[np.float64]
+
+    @property
+    def obstacles(self) -> int:
+        """How many of the members are obstacle rows (0: state rows and bounds alone)."""
+        return sum(isinstance(m, RowLabel) and m.obstacle is not None for m in self.members)
 
     def proof(self) -> tuple[float, float]:
         """``(|y A|, y b)``: the certificate holds where the first is round-off (relative
@@ -139,11 +171,27 @@ class FilterResult:
     solve_time: float
     rows: RowLayout | None = field(default=None, repr=False, compare=False)
     clf: NDArray[np.float64] | None = None
+    _conflict = None  # an infeasible result's conflict: a Conflict, or the C code's rows
 
     def __post_init__(self) -> None:
         for arr in (self.u, self.phi, self.active, self.clf):
             if arr is not None:
                 arr.setflags(write=False)
+
+    @property
+    def conflict(self) -> Conflict | None:
+        """Where the result is "infeasible": the rows that alone admit no control, named
+        and proved (:class:`Conflict`; minimal: drop any one and some control meets the
+        rest); None otherwise, and for the probabilistic shield, whose "infeasible" is
+        its own score's verdict, not rows. The compiled filter reports the rows and
+        decodes them here, when asked."""
+        raw = self._conflict
+        if raw is None or isinstance(raw, Conflict):
+            return raw
+        assert self.rows is not None
+        decoded = self.rows.decode_conflict(raw)
+        object.__setattr__(self, "_conflict", decoded)
+        return decoded
 
     @property
     def clf_value(self) -> NDArray[np.float64] | None:
@@ -171,6 +219,7 @@ class FilterResult:
         solve_time: float,
         rows: RowLayout | None = None,
         clf: NDArray[np.float64] | None = None,
+        conflict: tuple[NDArray[np.float64], int] | None = None,
     ) -> FilterResult:
         """The compiled filter's hot path: fields set directly, arrays made read-only.
 
@@ -190,6 +239,8 @@ class FilterResult:
             rows=rows,
             clf=clf,
         )
+        if conflict is not None:
+            obj.__dict__["_conflict"] = conflict
         return obj
 
     @property

@@ -97,3 +97,72 @@ def test_a_state_row_against_the_control_box_is_named():
     check(conflict, result)
     assert str(conflict) == "no control meets these together: floor row 0; u_max[0]"
     assert cbf.conflict(np.array([0.2]), None) is None  # u = 0.3 is safe there
+
+
+def _same(got, want):
+    assert got.members == want.members
+    np.testing.assert_allclose(got.multipliers, want.multipliers, rtol=1e-9)
+    np.testing.assert_allclose(got.b, want.b, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(got.A, want.A, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+def test_the_result_carries_its_conflict_in_every_path(paper_filter):
+    """result.conflict: the Python filter's, the compiled call's (the CPython extension's
+    and ctypes'), and a batch's (obstacles named by their slots), the same rows."""
+    compiled = paper_filter.compile(max_obstacles=6)
+    rng = np.random.default_rng(11)
+    scenes = [crowded(rng) for _ in range(300)]
+    obstacles = np.zeros((len(scenes), 6, 4))
+    mask = np.zeros((len(scenes), 6))
+    for i, (_, obs) in enumerate(scenes):
+        obstacles[i, : len(obs)], mask[i, : len(obs)] = obs, 1
+    xs = np.array([x for x, _ in scenes])
+    batch = compiled.batch(xs, obstacles, mask, np.zeros((len(scenes), 2)))
+    infeasible = 0
+    for i, (x, obs) in enumerate(scenes):
+        want = paper_filter.conflict(x, obs)
+        results = (paper_filter(x, obs, np.zeros(2)), compiled(x, obs, np.zeros(2)),
+                   compiled._call_ctypes(x, obs, np.zeros(2)))  # fmt: skip
+        for result in results:
+            assert (result.conflict is None) == (want is None) == (result.status != "infeasible")
+            if want is not None:
+                _same(result.conflict, want)
+                check(result.conflict, result)
+        if want is None:
+            assert batch.conflict(i) is None
+            continue
+        infeasible += 1
+        _same(batch.conflict(i), want)  # the first k slots hold obstacles 0..k-1
+    assert infeasible > 40
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+def test_the_compiled_conflict_names_the_control_box():
+    q, u = ca.SX.sym("q", 1), ca.SX.sym("u", 1)
+    system = ControlAffineSystem.from_dynamics(q, u, x_dot=u, u_min=-0.4, u_max=0.4)
+    cbf = CBF([StateIndex(system, [0.5 - q[0]], name="floor")], gamma=1.0).compile()
+    result = cbf(np.zeros(1), None, np.zeros(1))
+    assert result.conflict.members == (RowLabel("floor", 0, 0, None), BoundLabel("u_max", 0))
+    assert cbf(np.array([0.2]), None, np.zeros(1)).conflict is None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+def test_ten_thousand_scenes_every_conflict_minimal_and_proved(paper_filter):
+    """Every infeasible result of 10,000 random crowded scenes (batched, compiled): its
+    conflict is proved (Farkas, checked) and minimal (HiGHS: infeasible together,
+    feasible with any one member dropped)."""
+    compiled = paper_filter.compile(max_obstacles=6)
+    rng = np.random.default_rng(2026)
+    n = 10_000
+    xs, obstacles, mask = np.zeros((n, 4)), np.zeros((n, 6, 4)), np.zeros((n, 6))
+    for i in range(n):
+        xs[i], obs = crowded(rng)
+        obstacles[i, : len(obs)], mask[i, : len(obs)] = obs, 1
+    batch = compiled.batch(xs, obstacles, mask, np.zeros((n, 2)))
+    bad = np.flatnonzero(batch.status_code == 2)
+    assert len(bad) > 1000
+    for i in bad:
+        conflict = batch.conflict(int(i))
+        check(conflict, type("R", (), {"slack": batch.slack[i]})())

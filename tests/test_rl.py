@@ -183,6 +183,8 @@ def test_every_variant_trains_a_few_hundred_steps(tmp_path, name):
     for r in records:
         assert r["outcome"] in ("success", "failure", "collision")
         assert r["interventions"] <= r["projections"] <= r["steps"]
+        if v.algo != "cpo" and v.filter != "shield":  # each infeasible step, by its conflict
+            assert sum(r["conflicts"].values()) == r["infeasible_steps"]
         if v.filter is None:
             assert r["projections"] == 0 and r["infeasible_steps"] == 0
     assert (tmp_path / "records" / slug(name) / "seed0.jsonl").exists()
@@ -209,3 +211,40 @@ def test_an_in_process_run_leaves_the_floating_point_mode_alone(tmp_path):
     cfg = tiny("SSA+RL", steps=20)
     run(cfg, StopRule(min_episodes=1), RunPaths.of(cfg, tmp_path, tmp_path / "ck"))
     assert np.float64(5e-324) * np.float64(1.0) != 0.0  # subnormals still exist
+
+
+def test_a_record_counts_each_infeasible_step_by_its_conflict(monkeypatch, tmp_path):
+    """``conflicts`` counts the infeasible steps by how many obstacles their conflict
+    (the wrapper's ``info["conflict"]``) holds; the counts sum to ``infeasible_steps``."""
+    import envs.wrappers
+    from safefilter import BoundLabel, Conflict, RowLabel
+
+    cfg = tiny("SSA+RL", steps=40)
+    real = envs.wrappers.SafetyFilterWrapper.step
+    pocket = Conflict(
+        (RowLabel("phi", 0, 0, 0), RowLabel("phi", 0, 0, 3), BoundLabel("u_max", 1)),
+        np.eye(3, 2), -np.ones(3), np.ones(3),
+    )  # fmt: skip
+    calls = []
+
+    def every_third_step_infeasible(self, action):
+        out = real(self, action)
+        calls.append(1)
+        if len(calls) % 3 == 0:
+            out[4].update(filter_status="infeasible", conflict=pocket)
+        return out
+
+    monkeypatch.setattr(envs.wrappers.SafetyFilterWrapper, "step", every_third_step_infeasible)
+    r = run(cfg, StopRule(min_episodes=1), RunPaths.of(cfg, tmp_path, tmp_path / "ck"))[0]
+    assert r["infeasible_steps"] == r["steps"] // 3 > 0
+    assert r["conflicts"] == {"2": r["infeasible_steps"]}
+
+
+def test_an_episode_recorded_before_conflicts_were_counted_is_the_same_episode():
+    from rl.records import same_episode
+
+    old = {"episode": 3, "steps": 10, "infeasible_steps": 2, "wall_time": 1.0}
+    new = {**old, "conflicts": {"2": 2}, "wall_time": 2.0}
+    assert same_episode(new, old) and same_episode(old, new)
+    assert not same_episode(new, {**new, "conflicts": {"3": 2}})
+    assert not same_episode(new, {**old, "steps": 11, "conflicts": {"2": 2}})

@@ -64,10 +64,41 @@ def test_wrapper_counts_infeasible_steps(ssa):
         [[0.05, 0], [-0.05, 0], [0, 0.05], [0, -0.05]],
         [[-0.02, 0], [0.02, 0], [0, -0.02], [0, 0.02]],
     )
-    env.step(np.zeros(2))
+    _, _, _, _, first = env.step(np.zeros(2))
     _, _, _, _, info = env.step(np.zeros(2))
     assert info["filter_status"] == "infeasible" and info["slack"] > 0
     assert info["infeasible_steps"] >= 1
+    conflict = info["conflict"]  # which sensed obstacles (nearest first) close the pocket
+    assert conflict is not None and conflict.obstacles >= 2
+    assert all(
+        m.obstacle < len(first["obstacles"]) for m in conflict.members if m.obstacle is not None
+    )
+    assert conflict.proof()[1] < 0
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+def test_both_wrappers_say_how_many_obstacles_close_the_pocket(ssa, tmp_path):
+    fast = ssa.compile(max_obstacles=8, cache_dir=tmp_path)
+    pocket = (
+        [[0.05, 0], [-0.05, 0], [0, 0.05], [0, -0.05]],
+        [[-0.02, 0], [0.02, 0], [0, -0.02], [0, 0.02]],
+    )
+    env = SafetyFilterWrapper(ClusteredDynamicEnv(), fast)
+    env.reset(seed=0)
+    env.unwrapped.world.robot[0] = [0.0, 0.0, 0.0, 0.0]
+    env.unwrapped.world.set_obstacles(0, *pocket)
+    env.step(np.zeros(2))
+    info = env.step(np.zeros(2))[4]
+    assert info["filter_status"] == "infeasible" and info["conflict"].obstacles >= 2
+    venv = SafetyFilterWrapper(ClusteredDynamicVectorEnv(2), fast)
+    venv.reset(seed=0)
+    venv.unwrapped.world.robot[0] = [0.0, 0.0, 0.0, 0.0]
+    venv.unwrapped.world.set_obstacles(0, *pocket)
+    venv.step(np.zeros((2, 2)))
+    vinfo = venv.step(np.zeros((2, 2)))[4]
+    assert vinfo["filter_status"][0] == 2
+    assert vinfo["conflict_obstacles"][0] == info["conflict"].obstacles
+    assert (vinfo["conflict_obstacles"] == -1).tolist() == (vinfo["filter_status"] != 2).tolist()
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")

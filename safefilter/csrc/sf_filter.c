@@ -61,6 +61,8 @@ static const double sf_q[SF_M * SF_M] = SF_Q;
 static const double sf_qchol[SF_M * SF_M] = SF_CHOL;
 #endif
 #define SF_OUT_U0 (6 + SF_ADAPTED)
+#define SF_CONF_WIDTH (3 + SF_MU)               /* id, multiplier, b, A: a conflicting row */
+#define SF_CONF_SIZE (1 + SF_L * SF_CONF_WIDTH) /* its count, then at most SF_L rows */
 #define SF_OUT_CLF (SF_OUT_U0 + SF_COST)
 
 /* What this library was built for; codegen.py refuses a library that reports otherwise. */
@@ -310,7 +312,7 @@ static int sf_qp(const double* q, const double* chol, const double* uref, int nr
  * the optimum once its certificate checks; -1 otherwise (infeasible start, unbounded,
  * out of steps, certificate failed). */
 static int sf_lp(int nr, double rows[][SF_L], const double* rhs, double* z, int* unique,
-                 int* steps) {
+                 int* steps, int* work_out, double* lam_out, int* nw_out) {
   const int d = SF_L;
   double c[SF_L] = {0.0};
   c[d - 1] = 1.0;
@@ -365,6 +367,8 @@ static int sf_lp(int nr, double rows[][SF_L], const double* rhs, double* z, int*
         if (vmax > SF_CERT_TOL * size || sqrt(station2) > SF_CERT_TOL * size ||
             fabs(gap) > SF_CERT_TOL * size || lmin < -SF_CERT_TOL * size)
           return -1;
+        *nw_out = nw; /* the optimum's tight rows and multipliers: a basic dual solution */
+        for (int j = 0; j < nw; ++j) { work_out[j] = work[j]; lam_out[j] = lam[j]; }
         return 1;
       }
       /* leave row drop, keep the others tight: A_W p = -e_drop, p = Q1^T y, R^T y = -e */
@@ -413,13 +417,15 @@ static int sf_lp(int nr, double rows[][SF_L], const double* rhs, double* z, int*
 
 /* Phase one: t* = min over u in U of max_i (S_i u - s_i) by sf_lp, from the hard set's
  * point nearest the box centre (sf_qp). Returns 1 with t*, u* (*unique: the only control
- * attaining t*); 0 when the hard rows
- * alone are inconsistent (Farkas-certified); -1 when a certificate fails. */
+ * attaining t*) and the conflict (qp.conflicting_rows: the optimum's tight rows with a
+ * positive multiplier, over [safety rows, hard rows], and their Farkas multipliers, *nc
+ * of them); 0 when the hard rows alone are inconsistent (Farkas-certified); -1 when a
+ * certificate fails. */
 static int sf_phase_one(int k, const double* sa, const double* sb, int nh, const double* ha,
                         const double* hb, double* tstar, double* uvert, int* unique,
-                        int* steps) {
+                        int* steps, int* crow, double* cy, int* nc) {
   double rows[SF_ROWS][SF_L];
-  double rhs[SF_ROWS], eye[SF_M * SF_M], centre[SF_M], u0[SF_M], z[SF_L];
+  double rhs[SF_ROWS], eye[SF_M * SF_M], centre[SF_M], u0[SF_M], z[SF_L], norm[SF_ROWS];
   int nr = k + nh, certified;
   for (int i = 0; i < SF_M * SF_M; ++i) eye[i] = (i % (SF_M + 1)) == 0;
   for (int i = 0; i < SF_M; ++i) /* the box centre; a finite side, or 0, if unbounded */
@@ -438,6 +444,7 @@ static int sf_phase_one(int k, const double* sa, const double* sb, int nh, const
     rows[i][SF_M] = i < k ? -1.0 : 0.0;
     rhs[i] = i < k ? sb[i] : hb[i - k];
     double nrm = sqrt(sf_dot(SF_L, rows[i], rows[i]));
+    norm[i] = nrm > 1e-300 ? nrm : 1.0;
     if (nrm > 1e-300) {
       double inv = 1.0 / nrm;
       for (int j = 0; j < SF_L; ++j) rows[i][j] *= inv;
@@ -446,9 +453,24 @@ static int sf_phase_one(int k, const double* sa, const double* sb, int nh, const
   }
   memcpy(z, u0, sizeof(double) * SF_M);
   z[SF_M] = t0;
-  if (sf_lp(nr, rows, rhs, z, unique, steps) < 0) return -1;
+  int work[SF_L], nw = 0;
+  double lam[SF_L], lsum = 0.0;
+  if (sf_lp(nr, rows, rhs, z, unique, steps, work, lam, &nw) < 0) return -1;
   *tstar = z[SF_M];
   memcpy(uvert, z, sizeof(double) * SF_M);
+  for (int j = 0; j < nw; ++j) lsum += lam[j];
+  int order[SF_L], n = 0;
+  for (int j = 0; j < nw; ++j)
+    if (lam[j] > 1e-12 * lsum) order[n++] = j;
+  for (int a = 1; a < n; ++a) /* by row, as qp.conflicting_rows sorts them */
+    for (int b = a; b > 0 && work[order[b]] < work[order[b - 1]]; --b) {
+      int t = order[b]; order[b] = order[b - 1]; order[b - 1] = t;
+    }
+  for (int j = 0; j < n; ++j) {
+    crow[j] = work[order[j]];
+    cy[j] = lam[order[j]] / norm[work[order[j]]];
+  }
+  *nc = n;
   return 1;
 }
 
@@ -523,19 +545,24 @@ static int sf_far(const double* uref) {
 
 /* One problem. o: SF_K slots of SF_NO numbers; mask: 1 for a slot in use; uref: SF_MU
  * numbers (unread with SF_COST); u: SF_M (the controls, then the relaxations s); phi and
- * active: SF_NS rows; clf: V, gamma(V) and delta of each CLF; *steps gets the solver
- * steps taken. */
+ * active: SF_NS rows; clf: V, gamma(V) and delta of each CLF; conf: where infeasible, the
+ * conflicting rows (SF_CONF_WIDTH numbers each after their count conf[0]: the row's id
+ * (a buffer row j < SF_NS, or SF_NS + its place among the hard rows), its Farkas
+ * multiplier, its b and its A over the controls), else conf[0] = 0; *steps gets the
+ * solver steps taken. */
 static int sf_one(const double* x, const double* o, const double* mask, const double* uref_in,
                   double* u, double* slack, double* phi, unsigned char* active, int* bad,
-                  int* steps, double* clf) {
+                  int* steps, double* clf, double* conf) {
   double lf[SF_NS + 1], lg[SF_NS * SF_M + 1], lo[SF_R + 1], ain[SF_R * SF_M + 1], up[SF_R + 1];
   double s[SF_M * SF_M], uref[SF_M], clfv[2 * SF_NC + 1];
   double a[SF_ROWS * SF_M], b[SF_ROWS], relaxed[SF_ROWS];
+  int rowid[SF_ROWS];
   casadi_int iw[SF_SZ_IW + 1];
   casadi_real w[SF_SZ_W + 1];
   *bad = -1;
   *slack = 0.0;
   *steps = 0;
+  conf[0] = 0.0;
   if (!sf_finite(SF_N, x) || (!SF_COST && !sf_finite(SF_MU, uref_in))) return SF_ERR_NONFINITE;
   for (int j = 0; j < SF_K; ++j)
     if (mask[j] != 0.0 && !sf_finite(SF_NO, o + j * SF_NO)) { *bad = j; return SF_ERR_NONFINITE; }
@@ -557,6 +584,7 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
     active[j] = on && (SF_SELECT_ALL || phi[j] >= 0.0);
     if (!active[j]) continue;
     for (int i = 0; i < SF_M; ++i) a[k * SF_M + i] = lg[j * SF_M + i];
+    rowid[k] = j;
     b[k++] = -lf[j] - SF_DECAY_OF(j) * phi[j];
   }
   int nh = 0;
@@ -610,8 +638,9 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
   if (rc == 0) {
     double tstar, uvert[SF_M];
     if (k == 0) return certified ? SF_ERR_EMPTY : SF_ERR_SOLVER;
-    int unique = 0;
-    int one = sf_phase_one(k, a, b, nh, ha, hb, &tstar, uvert, &unique, steps);
+    int unique = 0, crow[SF_L], nconf = 0;
+    double cy[SF_L];
+    int one = sf_phase_one(k, a, b, nh, ha, hb, &tstar, uvert, &unique, steps, crow, cy, &nconf);
     if (one < 0) return SF_ERR_SOLVER;
     if (one == 0) return SF_ERR_EMPTY;
     double ubig = 0.0, scale = 0.0;
@@ -644,6 +673,17 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
     if (tstar > SF_INFEASIBLE_TOL * scale) {
       status = SF_INFEASIBLE;
       *slack = tstar;
+#if SF_CONFLICT
+      conf[0] = nconf;
+      for (int j = 0; j < nconf; ++j) {
+        double* rec = conf + 1 + j * SF_CONF_WIDTH;
+        int r = crow[j];
+        rec[0] = r < k ? rowid[r] : SF_NS + (r - k);
+        rec[1] = cy[j];
+        rec[2] = b[r];
+        for (int l = 0; l < SF_MU; ++l) rec[3 + l] = a[r * SF_M + l];
+      }
+#endif
     }
   }
   for (int i = 0; i < SF_M; ++i) u[i] = fmin(fmax(u[i], sf_umin[i]), sf_umax[i]);
@@ -652,25 +692,25 @@ static int sf_one(const double* x, const double* o, const double* mask, const do
 }
 
 /* One problem in the caller's buffers: ctx = {x, O, u_ref, u, slack, phi, active, bad,
- * steps, clf} (every call passes its own, so filters loaded from one library never share
+ * steps, clf, conf} (every call passes its own, so filters loaded from one library never share
  * state); the first k obstacle slots are in use. */
 int sf_call(void** ctx, int k) {
   double mask[SF_K];
   for (int j = 0; j < SF_K; ++j) mask[j] = j < k;
   return sf_one(ctx[0], ctx[1], mask, ctx[2], ctx[3], ctx[4], ctx[5], ctx[6], ctx[7], ctx[8],
-                ctx[9]);
+                ctx[9], ctx[10]);
 }
 
 /* n problems, arrays stacked row by row; returns the first error's problem index or -1
  * (SF_FAR is not an error: the caller solves those problems exactly). */
 int sf_batch(int n, const double* x, const double* o, const double* mask, const double* uref,
              double* u, double* slack, double* phi, unsigned char* active, int* status,
-             int* bad, int* steps, double* clf) {
+             int* bad, int* steps, double* clf, double* conf) {
   int first_error = -1;
   for (int i = 0; i < n; ++i) {
     status[i] = sf_one(x + i * SF_N, o + i * SF_K * SF_NO, mask + i * SF_K, uref + i * SF_MU,
                        u + i * SF_M, slack + i, phi + i * SF_NS, active + i * SF_NS, bad + i,
-                       steps + i, clf + i * (3 * SF_NC + 1));
+                       steps + i, clf + i * (3 * SF_NC + 1), conf + i * SF_CONF_SIZE);
     if (status[i] < 0 && status[i] != SF_FAR && first_error < 0) first_error = i;
   }
   return first_error;

@@ -18,7 +18,7 @@
 
 static PyObject* sf_result_type = NULL;
 static PyObject* sf_names[3] = {NULL, NULL, NULL};
-static PyObject* sf_keys[8] = {NULL};
+static PyObject* sf_keys[9] = {NULL};
 
 static double sf_now(void) {
   struct timespec ts;
@@ -43,8 +43,9 @@ static PyObject* sf_py_setup(PyObject* self, PyObject* args) {
   (void)self;
   if (!PyArg_ParseTuple(args, "OOOO", &cls, &a, &b, &c)) return NULL;
   if (sf_result_type == NULL) {
-    const char* keys[8] = {"u", "status", "slack", "phi", "active", "solve_time", "rows", "clf"};
-    for (int i = 0; i < 8; ++i) sf_keys[i] = PyUnicode_InternFromString(keys[i]);
+    const char* keys[9] = {"u",          "status", "slack", "phi",      "active",
+                           "solve_time", "rows",   "clf",   "_conflict"};
+    for (int i = 0; i < 9; ++i) sf_keys[i] = PyUnicode_InternFromString(keys[i]);
     Py_INCREF(cls); Py_INCREF(a); Py_INCREF(b); Py_INCREF(c);
     sf_names[0] = a; sf_names[1] = b; sf_names[2] = c;
     sf_result_type = cls;
@@ -76,15 +77,15 @@ static PyObject* sf_py_solve(PyObject* self, PyObject* const* args, Py_ssize_t n
   if (!SF_COST) memcpy(uref, pu_in, sizeof uref);
   for (npy_intp j = 0; j < SF_K; ++j) mask[j] = j < k;
   for (npy_intp j = k * SF_NO; j < SF_K * SF_NO; ++j) o[j] = 0.0;
-  double u[SF_M], slack, phi[SF_NS], clf[3 * SF_NC + 1];
+  double u[SF_M], slack, phi[SF_NS], clf[3 * SF_NC + 1], conf[SF_CONF_SIZE];
   unsigned char active[SF_NS];
   int bad, steps, code;
   Py_BEGIN_ALLOW_THREADS
-  code = sf_one(x, o, mask, uref, u, &slack, phi, active, &bad, &steps, clf);
+  code = sf_one(x, o, mask, uref, u, &slack, phi, active, &bad, &steps, clf, conf);
   Py_END_ALLOW_THREADS
   if (code < 0) Py_RETURN_NONE; /* an error or the far field: the long way */
   npy_intp dm = SF_MU, dk = SF_P * k + SF_S, dc[2] = {3, SF_NC};
-  PyObject* pclf = NULL;
+  PyObject *pclf = NULL, *pconf = NULL;
   PyObject* pu = PyArray_SimpleNew(1, &dm, NPY_DOUBLE);
   PyObject* pphi = PyArray_SimpleNew(1, &dk, NPY_DOUBLE);
   PyObject* pact = PyArray_SimpleNew(1, &dk, NPY_BOOL);
@@ -92,6 +93,14 @@ static PyObject* sf_py_solve(PyObject* self, PyObject* const* args, Py_ssize_t n
   PyObject* dict = NULL;
   PyObject *pslack = NULL, *ptime = NULL;
   if (pu == NULL || pphi == NULL || pact == NULL) goto done;
+  if (conf[0] > 0) { /* infeasible: its conflicting rows, decoded when asked for */
+    npy_intp dconf[2] = {(npy_intp)conf[0], SF_CONF_WIDTH};
+    PyObject* arr = PyArray_SimpleNew(2, dconf, NPY_DOUBLE);
+    if (arr == NULL) goto done;
+    memcpy(PyArray_DATA((PyArrayObject*)arr), conf + 1, sizeof(double) * dconf[0] * dconf[1]);
+    pconf = Py_BuildValue("(Ni)", arr, SF_K);
+    if (pconf == NULL) goto done;
+  }
   if (SF_NC > 0) { /* rows V, gamma(V), delta; a column per CLF */
     pclf = PyArray_SimpleNew(2, dc, NPY_DOUBLE);
     if (pclf == NULL) goto done;
@@ -119,16 +128,18 @@ static PyObject* sf_py_solve(PyObject* self, PyObject* const* args, Py_ssize_t n
   pslack = PyFloat_FromDouble(slack);
   if (dict == NULL || pslack == NULL) { Py_CLEAR(res); goto done; }
   ptime = PyFloat_FromDouble(sf_now() - start);
-  PyObject* vals[8] = {pu, sf_names[code], pslack, pphi, pact, ptime, args[3], pclf};
-  for (int i = 0; i < (SF_NC > 0 ? 8 : 7); ++i)
+  PyObject* vals[9] = {pu, sf_names[code], pslack, pphi, pact, ptime, args[3], pclf, pconf};
+  for (int i = 0; i < 9; ++i) {
+    if ((i == 7 && SF_NC == 0) || (i == 8 && pconf == NULL)) continue;
     if (vals[i] == NULL || PyDict_SetItem(dict, sf_keys[i], vals[i]) != 0) {
       Py_CLEAR(res);
       break;
     }
+  }
 done:
   Py_XDECREF(pu); Py_XDECREF(pphi); Py_XDECREF(pact);
   Py_XDECREF(pslack); Py_XDECREF(ptime); Py_XDECREF(dict);
-  Py_XDECREF(pclf);
+  Py_XDECREF(pclf); Py_XDECREF(pconf);
   return res;
 }
 

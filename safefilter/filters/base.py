@@ -181,9 +181,14 @@ class SafetyFilter:
         self.decay = self.decays[0] if len(set(self.decays)) == 1 else None
         """The decay rate when every index has the same one (else None: see ``decays``)."""
         pos = {id(idx): p for p, idx in enumerate(self.indices)}
+        box = Constraints(
+            np.zeros((0, self.system.n_u)), np.zeros(0), self.system.u_min, self.system.u_max,
+            np.zeros((0, self.system.n_u)), np.zeros(0),
+        )  # fmt: skip
         self.rows = RowLayout(
             tuple((i.name, pos[id(i)]) for i in self.obstacle_indices),
             tuple((i.name, pos[id(i)], i.n_rows) for i in self.state_indices),
+            tuple(box.box_rows()),
         )
         self._obstacle_decay = np.array([self.decays[pos[id(i)]] for i in self.obstacle_indices])
         self._state_decay = np.array(
@@ -372,8 +377,6 @@ class SafetyFilter:
         c, phi, active = self._constraints(xa, oa)
         q, z_ref, cz = self._qp(xa, oa, ua, c)
         sol = project(q, z_ref, cz)
-        if sol.status == "infeasible":
-            log.debug("no safe control at x=%s: slack %.3g", xa, sol.slack)
         m = self.system.n_u
         clf = None
         if self.clfs:
@@ -381,7 +384,7 @@ class SafetyFilter:
             clf = np.array(
                 [[v[0] for v in values], [v[3] for v in values], sol.u[m:] / self._s_scale]
             )
-        return FilterResult(
+        result = FilterResult(
             u=sol.u[:m].copy() if self.clfs else sol.u,
             status=sol.status,
             slack=sol.slack,
@@ -391,6 +394,10 @@ class SafetyFilter:
             rows=self.rows,
             clf=clf,
         )
+        if sol.status == "infeasible":
+            log.debug("no safe control at x=%s: slack %.3g", xa, sol.slack)
+            object.__setattr__(result, "_conflict", self._conflict_of(c, oa.shape[0], active))
+        return result
 
     def _check_reference(self, u_ref: object) -> None:
         if self.cost is None and u_ref is None:
@@ -448,11 +455,16 @@ class SafetyFilter:
         meets every row the filter imposes there (its result is not "infeasible")."""
         xa, oa, _ = self.check_inputs(x, obstacles)
         c, _, active = self._constraints(xa, oa)
+        return self._conflict_of(c, oa.shape[0], active)
+
+    def _conflict_of(
+        self, c: Constraints, k_obstacles: int, active: NDArray[np.bool_]
+    ) -> Conflict | None:
         found = conflicting_rows(c)
         if found is None:
             return None
         rows, y = found
-        safety = [self.rows.labels(oa.shape[0])[i] for i in np.flatnonzero(active)]
+        safety = [self.rows.labels(k_obstacles)[i] for i in np.flatnonzero(active)]
         k, box = c.safety_b.size, c.box_rows()
         members: list[RowLabel | BoundLabel] = []
         for i in rows:
