@@ -230,6 +230,23 @@ void pf_layer1(int S, int B, int I, int H, const float *x, const float *w1, cons
         for (int b = 0; b < B; ++b) {
             const float *xb = xs + (int64_t)b * I;
             int k = 0;
+            for (; k + 4 * W <= H; k += 4 * W) { /* four chains at once: not latency-bound */
+                vn a0 = vload(bias + k), a1 = vload(bias + k + W);
+                vn a2 = vload(bias + k + 2 * W), a3 = vload(bias + k + 3 * W);
+                for (int i = 0; i < I; ++i) {
+                    const vn xi = vsplat(xb[i]);
+                    const float *wi = w + i * H + k;
+                    a0 = vfma(xi, vload(wi), a0);
+                    a1 = vfma(xi, vload(wi + W), a1);
+                    a2 = vfma(xi, vload(wi + 2 * W), a2);
+                    a3 = vfma(xi, vload(wi + 3 * W), a3);
+                }
+                float *out = hs + (int64_t)b * H + k;
+                vstore(out, vrelu(a0));
+                vstore(out + W, vrelu(a1));
+                vstore(out + 2 * W, vrelu(a2));
+                vstore(out + 3 * W, vrelu(a3));
+            }
             for (; k + W <= H; k += W) {
                 vn acc = vload(bias + k);
                 for (int i = 0; i < I; ++i) acc = vfma(vsplat(xb[i]), vload(w + i * H + k), acc);
