@@ -16,6 +16,9 @@ same matmul FLOPs per member as the single run's, over the stacked update's time
 printed beside this core's float32 peak, measured by a loop of independent AVX fused
 multiply-adds (the roofline's compute roof: the update's matmuls are compute-bound).
 
+The script re-starts itself with glibc's malloc on transparent huge pages
+(``rl.processes.HUGE_PAGES``), as the sweep's worker processes run.
+
 Run: python benchmarks/train_speed.py [--steps 3000] [--repeats 2] [--sizes 2 8 16]
 [--dtypes portable float32 bfloat16]
 """
@@ -304,6 +307,12 @@ def _measure(
 
 
 if __name__ == "__main__":
+    import os
+
+    from rl.processes import with_huge_pages
+
+    if sys.platform.startswith("linux") and "hugetlb" not in os.environ.get("GLIBC_TUNABLES", ""):
+        os.execve(sys.executable, [sys.executable, *sys.argv], with_huge_pages(dict(os.environ)))
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=3000, help="learning steps per row")
     parser.add_argument("--repeats", type=int, default=2, help="runs of each row")

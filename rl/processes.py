@@ -114,6 +114,42 @@ def _child(job: Callable[..., Any], args: tuple, parent: int, conn: Any) -> None
         conn.close()
 
 
+HUGE_PAGES = "glibc.malloc.hugetlb=1"
+"""glibc's tunable (2.35 and later; ignored by older ones and other libcs) that backs the
+heap its malloc grows with transparent huge pages where the kernel lends them on request
+(``madvise``). A population's working set (every member's weights, Adam's moments and
+activations, tens of MB) is read once per update, after the environment steps and the
+replay buffers' random reads have evicted it: with 4 KiB pages that costs some 10,000
+TLB misses per update. Measured on the 2-core AVX2 AMD EPYC (an update of a portable
+population of 8 after random reads of 8 replay buffers, median of 30): 53.5 ms, 49.2 with
+the tunable, 46.4 with no reads between updates. It changes where memory comes from,
+never a number."""
+
+
+def with_huge_pages(env: dict[str, str]) -> dict[str, str]:
+    """``env`` with :data:`HUGE_PAGES` added to ``GLIBC_TUNABLES`` (unless it sets that
+    tunable already): the environment the sweep's worker processes start in."""
+    tunables = env.get("GLIBC_TUNABLES", "")
+    if "glibc.malloc.hugetlb" in tunables:
+        return dict(env)
+    return {**env, "GLIBC_TUNABLES": f"{tunables}:{HUGE_PAGES}" if tunables else HUGE_PAGES}
+
+
+@contextlib.contextmanager
+def _workers_environment() -> Iterator[None]:
+    """``os.environ`` as :func:`with_huge_pages` has it while worker processes start (a
+    spawned process takes the parent's environment of that moment)."""
+    before = os.environ.get("GLIBC_TUNABLES")
+    os.environ.update(with_huge_pages(dict(os.environ)))
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("GLIBC_TUNABLES", None)
+        else:
+            os.environ["GLIBC_TUNABLES"] = before
+
+
 def run_all(
     job: Callable[..., Any],
     jobs: Sequence[tuple],
@@ -134,7 +170,8 @@ def run_all(
                 i, args = pending.pop(0)
                 recv, send = ctx.Pipe(duplex=False)
                 proc = ctx.Process(target=_child, args=(job, args, me, send), daemon=True)
-                proc.start()
+                with _workers_environment():
+                    proc.start()
                 send.close()
                 running[i] = (proc, recv)
             for i, (proc, recv) in list(running.items()):

@@ -16,6 +16,13 @@ def job_ok(value):
     return value * 2
 
 
+def job_env(name):
+    """A sweep job that reports one variable of its process's environment."""
+    import os
+
+    return os.environ.get(name)
+
+
 def job_raises(message):
     raise ValueError(message)
 

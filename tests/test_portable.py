@@ -226,3 +226,22 @@ def test_a_portable_member_resumes_exactly(tmp_path):
     ref = train(tmp_path / "ref", 4)
     train(tmp_path / "b", 2)
     assert train(tmp_path / "b", 4) == ref
+
+
+def test_the_avx512_kernels_compile(tmp_path):
+    """The AVX-512 branch of the kernels (16-lane vectors) is built here even where the
+    CPU cannot run it: it must compile, warning-free, at x86-64-v4."""
+    import shutil
+
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None or "x86_64" not in os.uname().machine:
+        pytest.skip("needs a C compiler for x86-64")
+    source = ROOT / "rl" / "csrc" / "portable.c"
+    flags = [f for f in portable.FLAGS if f != "-shared"]
+    for level in ("x86-64-v2", "x86-64-v3", "x86-64-v4"):
+        out = tmp_path / f"{level}.o"
+        command = [cc, f"-march={level}", *flags, "-Wall", "-Werror", "-c", str(source)]
+        proc = subprocess.run([*command, "-o", str(out)], capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
+        symbols = subprocess.run(["nm", str(out)], capture_output=True, text=True).stdout
+        assert "pf_forward" in symbols and "pf_backward" in symbols

@@ -10,11 +10,11 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from rl_helpers import job_killed, job_ok, job_raises, tiny
+from rl_helpers import job_env, job_killed, job_ok, job_raises, tiny
 
 from rl.config import StopRule
 from rl.experiments import main, sweep
-from rl.processes import run_all
+from rl.processes import run_all, with_huge_pages
 
 HERE = Path(__file__).parent
 
@@ -30,6 +30,20 @@ def test_a_failed_or_killed_run_fails_itself_only():
     assert outcomes[3].value == 8
     mixed = run_all(job_ok, [(i,) for i in range(5)], workers=2)
     assert [o.value for o in mixed] == [0, 2, 4, 6, 8]
+
+
+def test_workers_start_with_malloc_on_huge_pages(monkeypatch):
+    monkeypatch.delenv("GLIBC_TUNABLES", raising=False)
+    (outcome,) = run_all(job_env, [("GLIBC_TUNABLES",)], workers=1)
+    assert outcome.value == "glibc.malloc.hugetlb=1"
+    assert "GLIBC_TUNABLES" not in os.environ  # the sweep's own process as it was
+    mine = {"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}
+    assert (
+        with_huge_pages(mine)["GLIBC_TUNABLES"] == "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"
+    )
+    assert with_huge_pages({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}) == {
+        "GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"
+    }  # the user's choice stands
 
 
 @pytest.mark.slow
