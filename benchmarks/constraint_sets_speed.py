@@ -13,7 +13,10 @@ same machine state for both sides, one core each):
 
 Medians over ``--rounds`` rounds (each a median over the problems).
 
-    python benchmarks/constraint_sets_speed.py [--problems 2000] [--rounds 5]
+    python benchmarks/constraint_sets_speed.py [--problems 2000] [--rounds 5] [--baseline COMMIT]
+
+``--baseline`` times another commit's code in place of :data:`BASELINE` (any commit whose
+``safefilter`` builds the paper's SSA: the one before a change, to see what it cost).
 """
 
 from __future__ import annotations
@@ -144,7 +147,11 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--problems", type=int, default=2000)
     parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument(
+        "--baseline", default=BASELINE, help=f"the commit to compare (default {BASELINE})"
+    )
     a = parser.parse_args()
+    BASELINE = a.baseline
     if a.problems < 1 or a.rounds < 1:
         parser.error("--problems and --rounds must be positive")
     main(a.problems, a.rounds)

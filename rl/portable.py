@@ -232,9 +232,10 @@ def update(stack: StackedTD3, b: Batch, learn: list[int], due: list[int]) -> Non
     next_act = (next_act + noise).clamp(-1.0, 1.0)
     q_t = forward(nets["critic_target"].params, _pairs(b.next_obs, next_act, 2)).out
     y = torch.empty(s, batch, 1)
+    reward, terminated = b.reward.contiguous(), b.terminated.contiguous()  # held: C reads them
     library().pf_td_target(
-        s, batch, _p(b.reward.contiguous()), _p(b.terminated.contiguous()), _p(q_t),
-        cfg.discount, int(cfg.bootstrap_terminal), _p(y),
+        s, batch, _p(reward), _p(terminated), _p(q_t), cfg.discount,
+        int(cfg.bootstrap_terminal), _p(y),
     )  # fmt: skip
     # the critics: d/dq of each head's mean squared error
     critic = nets["critic"]

@@ -58,9 +58,10 @@ class RowLayout:
         return tuple(out)
 
     def decode_conflict(self, raw: tuple[NDArray[np.float64], int]) -> Conflict:
-        """The compiled filter's conflict (:func:`Conflict` rows as the C code reports
-        them: each row's id, multiplier, b and A; ids count the buffer rows of ``slots``
-        obstacle slots, then the hard rows) with its members named."""
+        """The compiled filter's conflict, its members named: ``raw`` is the C code's
+        rows (each row's id, multiplier, b and A over the controls; ids count the buffer
+        rows of ``slots`` obstacle slots per index, the state rows, then the hard rows)
+        and ``slots``."""
         table, slots = raw
         k_rows = len(self.obstacle_indices) * slots
         state = [(name, pos, i) for name, pos, r in self.state_indices for i in range(r)]

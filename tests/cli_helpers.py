@@ -13,6 +13,7 @@ COMMANDS = {
     "rl.experiments": "rl.experiments",
     "rl.verdicts": "rl.verdicts",
     "rl.stats": "rl.stats",
+    "rl.oracle": "rl.oracle",
 }
 """Each ``python -m NAME`` and the module whose ``main`` builds its parser."""
 

@@ -173,8 +173,10 @@ def test_runner_records_are_what_they_were_before_the_api_change(variant, name):
     """The runner's records now and with the code before the learner's action space and
     float32 observations (commit 2a858de, run from a snapshot of it on this machine: the
     fixture's numbers were written on another kind of CPU, whose matmuls round
-    otherwise): the same numbers, episode by episode."""
+    otherwise): the same numbers, episode by episode (but the fields the runner records
+    since, ``rl.records.ADDED_LATER``)."""
     from rl.provenance import REPO, rerun, snapshot
+    from rl.records import ADDED_LATER
 
     fixture = ROOT / "tests" / "data" / "records_before_env_api" / f"{name}-seed0.jsonl"
     header = json.loads(fixture.read_text().splitlines()[0])["header"]
@@ -182,7 +184,7 @@ def test_runner_records_are_what_they_were_before_the_api_change(variant, name):
 
     def records(code):
         got = rerun(code, header["config"], 4)
-        return [{k: v for k, v in r.items() if k != "wall_time"} for r in got]
+        return [{k: v for k, v in r.items() if k not in ("wall_time", *ADDED_LATER)} for r in got]
 
     now = records(REPO)
     assert now == records(snapshot(header["commit"]))

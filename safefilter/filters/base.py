@@ -380,7 +380,7 @@ class SafetyFilter:
         m = self.system.n_u
         clf = None
         if self.clfs:
-            values = [c.evaluate(xa) for c in self.clfs]
+            values = [lyapunov.evaluate(xa) for lyapunov in self.clfs]
             clf = np.array(
                 [[v[0] for v in values], [v[3] for v in values], sol.u[m:] / self._s_scale]
             )
