@@ -525,8 +525,8 @@ class CompiledFilter:
         u, slack = np.empty((n_prob, m + self._nc)), np.empty(n_prob)
         phi, active = np.empty((n_prob, self._rows)), np.empty((n_prob, self._rows), np.bool_)
         status, bad = np.empty(n_prob, np.int32), np.empty(n_prob, np.int32)
-        steps, clf = np.zeros(n_prob, np.int32), np.zeros((n_prob, 3 * self._nc + 1))
-        conf = np.zeros((n_prob, self._conf.size))
+        steps, clf = np.zeros(n_prob, np.int32), np.empty((n_prob, 3 * self._nc + 1))
+        conf = np.empty((n_prob, self._conf.size))  # the C code writes what is read
         buffers = (xa, oa, ma, ua, u, slack, phi, active, status, bad, steps, clf, conf)
         first = self._lib.sf_batch(n_prob, *(a.ctypes.data for a in buffers))
         if first >= 0:
