@@ -17,7 +17,9 @@ checks that a member's run is the same alone and among others, bit for bit. The 
 are not those of :meth:`rl.td3.TD3.update` (another kernel, another summation order): a
 population run is its own computation, and its records say ``"trainer": "population"``.
 
-Precision: ``"float32"`` (the default) or ``"bfloat16"``. In bfloat16 each network is
+Precision: ``"float32"`` (torch's kernels), ``"bfloat16"`` or ``"portable"`` (float32 in
+the toolkit's own kernels, the same bits on every x86-64 CPU: :mod:`rl.portable` does the
+whole update). In bfloat16 each network is
 one :func:`rl.fused.mlp` (its first and output layers in C, the hidden 256x256 layer a
 bfloat16 matmul (:func:`rl.fused.bmm16`) on a bfloat16 copy of that layer's weight that
 Adam and the target update write whenever they write the float32 master), and Adam with
