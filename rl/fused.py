@@ -29,6 +29,7 @@ import ctypes
 import functools
 import hashlib
 import platform
+from collections.abc import Mapping, Sequence
 from importlib import resources
 from typing import TYPE_CHECKING, Any
 
@@ -121,25 +122,39 @@ def bmm16(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.bmm(a.float(), b.float()).to(torch.bfloat16)
 
 
-@functools.cache
-def library() -> ctypes.CDLL:
-    """The compiled kernels (built once per kind of CPU into the compile cache)."""
-    body = resources.files("rl").joinpath("csrc/stacked.c").read_text()
-    fp = fingerprint("rl-stacked/1", {"cpu": _cpu()}, body)
-    source = f'{body}\nconst char *stacked_fingerprint(void) {{ return "{fp}"; }}\n'
+def build_kernels(
+    source: str, tag: str, key: dict[str, object], flags: tuple[str, ...],
+    signatures: Mapping[str, Sequence[Any]], what: str,
+) -> ctypes.CDLL:  # fmt: skip
+    """Build (or find in the compile cache) and load ``rl/csrc/<source>``, fingerprinted
+    by ``tag`` and ``key`` (what its bits depend on), each function of ``signatures``
+    typed; ``what`` names the precision that needs it, in the error a missing compiler
+    gives."""
+    body = resources.files("rl").joinpath(f"csrc/{source}").read_text()
+    fp = fingerprint(tag, key, body)
+    symbol = f"{source.removesuffix('.c')}_fingerprint"
+    src = f'{body}\nconst char *{symbol}(void) {{ return "{fp}"; }}\n'
     try:
-        path, _ = build_library(source, flags=CFLAGS)
+        path, _ = build_library(src, flags=flags)
     except CompilerNotFoundError as exc:
         raise CompilerNotFoundError(
-            "a bfloat16 population runs its kernels in C (rl/csrc/stacked.c) and no C "
+            f"a {what} population runs its kernels in C (rl/csrc/{source}) and no C "
             "compiler was found (looked for $CC, cc, gcc and clang on PATH): install one "
             "(e.g. `apt-get install gcc`) or set CC, or train in float32 (--dtype float32)."
         ) from exc
-    lib = open_library(path, "stacked_fingerprint", fp)
-    for name, args in _SIGNATURES.items():
+    lib = open_library(path, symbol, fp)
+    for name, args in signatures.items():
         fn = getattr(lib, name)
         fn.argtypes, fn.restype = args, None
     return lib
+
+
+@functools.cache
+def library() -> ctypes.CDLL:
+    """The compiled kernels (built once per kind of CPU into the compile cache)."""
+    return build_kernels(
+        "stacked.c", "rl-stacked/1", {"cpu": _cpu()}, CFLAGS, _SIGNATURES, "bfloat16"
+    )
 
 
 def _ptr(t: torch.Tensor | None) -> int | None:

@@ -27,16 +27,12 @@ from __future__ import annotations
 import ctypes
 import functools
 import os
-from importlib import resources
 from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
-from safefilter.cache import build_library, fingerprint, open_library
-from safefilter.errors import CompilerNotFoundError
-
-from .fused import _cpu
+from .fused import _cpu, build_kernels
 
 if TYPE_CHECKING:
     from .stacked import StackedTD3, _Net
@@ -72,21 +68,10 @@ def march() -> str:
 
 @functools.cache
 def _library(level: str) -> ctypes.CDLL:
-    body = resources.files("rl").joinpath("csrc/portable.c").read_text()
-    fp = fingerprint("rl-portable/1", {"cpu": _cpu(), "march": level}, body)
-    source = f'{body}\nconst char *portable_fingerprint(void) {{ return "{fp}"; }}\n'
-    try:
-        path, _ = build_library(source, flags=(f"-march={level}", *FLAGS))
-    except CompilerNotFoundError as exc:
-        raise CompilerNotFoundError(
-            "a portable population runs its kernels in C (rl/csrc/portable.c) and no C "
-            "compiler was found (looked for $CC, cc, gcc and clang on PATH): install one "
-            "(e.g. `apt-get install gcc`) or set CC, or train in float32 (--dtype float32)."
-        ) from exc
-    lib = open_library(path, "portable_fingerprint", fp)
-    for name, args in _SIGNATURES.items():
-        fn = getattr(lib, name)
-        fn.argtypes, fn.restype = args, None
+    lib = build_kernels(
+        "portable.c", "rl-portable/1", {"cpu": _cpu(), "march": level},
+        (f"-march={level}", *FLAGS), _SIGNATURES, "portable",
+    )  # fmt: skip
     lib.portable_level.restype = ctypes.c_char_p
     return lib
 
