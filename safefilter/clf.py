@@ -36,6 +36,12 @@ from .systems import ControlAffineSystem
 Rate = float | Callable[[ca.SX], ca.SX]
 
 
+def _foreign_symbols(expr: ca.SX, system: ControlAffineSystem) -> list[str]:
+    """The symbols of ``expr`` that are not the system's state, by name."""
+    state = {s.name() for s in ca.symvar(system.state)}
+    return sorted({s.name() for s in ca.symvar(expr)} - state)
+
+
 class CLF:
     """A control Lyapunov function ``V(x)`` the filter drives down, relaxed.
 
@@ -74,9 +80,7 @@ class CLF:
         v = ca.SX(V)
         if v.numel() != 1:
             raise IndexDefinitionError(f"{what}: V must be a scalar expression; got {v.shape}.")
-        extra = sorted(
-            {s.name() for s in ca.symvar(v)} - {s.name() for s in ca.symvar(system.state)}
-        )
+        extra = _foreign_symbols(v, system)
         if extra:
             raise IndexDefinitionError(
                 f"{what} uses symbols {extra} that are not the system state; write the target "
@@ -160,9 +164,7 @@ class QuadraticCost:
         f = ca.vec(f)
         if f.numel() != m:
             raise ConfigurationError(f"QuadraticCost: F must have {m} entries; got {f.numel()}.")
-        extra = sorted(
-            {s.name() for s in ca.symvar(f)} - {s.name() for s in ca.symvar(system.state)}
-        )
+        extra = _foreign_symbols(f, system)
         if extra:
             raise IndexDefinitionError(
                 f"QuadraticCost: F uses symbols {extra} that are not the system state."

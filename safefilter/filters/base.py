@@ -375,12 +375,12 @@ class SafetyFilter:
         self._check_reference(u_ref)
         xa, oa, ua = self.check_inputs(x, obstacles, u_ref)
         c, phi, active = self._constraints(xa, oa)
-        q, z_ref, cz = self._qp(xa, oa, ua, c)
+        values = [lyapunov.evaluate(xa) for lyapunov in self.clfs]
+        q, z_ref, cz = self._qp(xa, oa, ua, c, values)
         sol = project(q, z_ref, cz)
         m = self.system.n_u
         clf = None
         if self.clfs:
-            values = [lyapunov.evaluate(xa) for lyapunov in self.clfs]
             clf = np.array(
                 [[v[0] for v in values], [v[3] for v in values], sol.u[m:] / self._s_scale]
             )
@@ -414,9 +414,11 @@ class SafetyFilter:
         obstacles: NDArray[np.float64],
         u_ref: NDArray[np.float64] | None,
         c: Constraints,
+        values: list[tuple[float, float, NDArray[np.float64], float]] | None = None,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], Constraints]:
         """The QP the call solves: its metric, its reference and its rows, over ``u`` or,
-        with CLFs, over ``(u, s)`` (:mod:`safefilter.clf`)."""
+        with CLFs, over ``(u, s)`` (:mod:`safefilter.clf`; ``values``: each CLF's
+        ``evaluate(x)``, where the caller has them)."""
         if self.cost is not None:
             u_ref, q = self.cost.reference(x), self.cost.H / self.cost.scale
         else:
@@ -425,7 +427,7 @@ class SafetyFilter:
         if not self.clfs:
             return q, u_ref, c
         m, nc = self.system.n_u, len(self.clfs)
-        rows = [clf.evaluate(x) for clf in self.clfs]
+        rows = values if values is not None else [clf.evaluate(x) for clf in self.clfs]
         lg = np.array([r[2] for r in rows])
         rhs = np.array([-r[1] - r[3] for r in rows])
         pad = np.zeros((c.safety_b.size, nc))
