@@ -5,6 +5,7 @@ the members infeasible together and feasible with any one dropped, on every infe
 result of random crowded scenes, compiled and not."""
 
 import shutil
+from types import SimpleNamespace
 
 import casadi as ca
 import numpy as np
@@ -165,4 +166,4 @@ def test_ten_thousand_scenes_every_conflict_minimal_and_proved(paper_filter):
     assert len(bad) > 1000
     for i in bad:
         conflict = batch.conflict(int(i))
-        check(conflict, type("R", (), {"slack": batch.slack[i]})())
+        check(conflict, SimpleNamespace(slack=batch.slack[i]))  # check reads the slack

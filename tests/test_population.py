@@ -13,14 +13,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from rl_helpers import TINY_TD3, tiny
+from rl_helpers import TINY_TD3, all_weights, learner_batch, learners, tiny
 
 from rl.config import RunConfig, StopRule, TD3Config
 from rl.population import run_population
 from rl.records import load_checkpoint, run_lock, save_checkpoint
 from rl.runner import RunPaths, read_records, run
 from rl.stacked import StackedTD3
-from rl.td3 import TD3, Batch
 
 HERE = Path(__file__).parent
 MIX = ("SSA+RL", "RL", "LfD+SSA+RL", "RND+RL", "PSN+SSA+RL")
@@ -44,54 +43,34 @@ def train(tmp, cfgs, n=4, members=8):
 
 
 def _agents(n, hidden):
-    cfg = replace(TD3Config(), hidden=hidden)
-    agents, gens = [], []
-    for seed in range(n):
-        torch.manual_seed(seed)
-        agents.append(TD3(6, 2, cfg, action_scale=0.005))
-        gens.append(torch.Generator().manual_seed(seed))
-    return agents, gens
+    return learners(n, replace(TD3Config(), hidden=hidden))
 
 
-def _batch(seed, k):
-    g = torch.Generator().manual_seed(100 * seed + k)
-    return Batch(
-        torch.randn(64, 6, generator=g),
-        torch.rand(64, 2, generator=g) * 2 - 1,
-        torch.randn(64, 1, generator=g),
-        torch.randn(64, 6, generator=g),
-        (torch.rand(64, 1, generator=g) < 0.1).float(),
-    )
-
-
-def _weights(agent):
-    nets = (agent.actor, agent.critic, agent.actor_target, agent.critic_target)
-    return torch.cat([p.detach().flatten() for net in nets for p in net.parameters()])
-
-
-@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16", "portable"])
 @pytest.mark.parametrize("hidden", [32, 256])
 def test_a_stacked_learner_is_the_same_alone_and_among_others(dtype, hidden):
     alone, gens = _agents(1, hidden)
     crowd, crowd_gens = _agents(4, hidden)
     lone, many = StackedTD3(alone, gens, dtype), StackedTD3(crowd, crowd_gens, dtype)
     for k in range(5):  # members 1 and 3 skip some updates: their own step counts
-        lone.update([_batch(0, k)])
-        many.update([_batch(0, k), _batch(1, k) if k % 2 else None, _batch(2, k), None])
-    assert torch.equal(_weights(alone[0]), _weights(crowd[0]))
+        lone.update([learner_batch(0, k)])
+        many.update(
+            [learner_batch(0, k), learner_batch(1, k) if k % 2 else None, learner_batch(2, k), None]
+        )
+    assert torch.equal(all_weights(alone[0]), all_weights(crowd[0]))
     assert crowd[0].updates == 5 and crowd[1].updates == 2 and crowd[3].updates == 0
-    assert not torch.equal(_weights(crowd[0]), _weights(crowd[2]))  # they learned apart
+    assert not torch.equal(all_weights(crowd[0]), all_weights(crowd[2]))  # they learned apart
 
 
 def test_stacking_changes_no_weight_and_export_restores_the_optimisers():
     agents, gens = _agents(3, 32)
     for a in agents:  # a few plain steps first, so that the optimisers have state
-        a.update(_batch(0, 0))
-        a.update(_batch(0, 1))
-    before = [_weights(a).clone() for a in agents]
+        a.update(learner_batch(0, 0))
+        a.update(learner_batch(0, 1))
+    before = [all_weights(a).clone() for a in agents]
     states = [a.critic_opt.state_dict() for a in agents]
     stack = StackedTD3(agents, gens, "float32")
-    assert all(torch.equal(b, _weights(a)) for b, a in zip(before, agents, strict=True))
+    assert all(torch.equal(b, all_weights(a)) for b, a in zip(before, agents, strict=True))
     for slot, (a, want) in enumerate(zip(agents, states, strict=True)):
         stack.export(slot)
         got = a.critic_opt.state_dict()

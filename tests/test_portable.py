@@ -11,14 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from rl_helpers import TINY_TD3, tiny
+from rl_helpers import TINY_TD3, all_weights, learner_batch, learners, tiny
 
 from rl import portable
 from rl.config import RunConfig, StopRule
 from rl.population import run_population
 from rl.runner import RunPaths
 from rl.stacked import StackedTD3
-from rl.td3 import TD3, Batch
 
 HERE = Path(__file__).parent
 ROOT = HERE.parent
@@ -87,29 +86,7 @@ def test_tanh_and_the_normal_draws_are_close_to_the_librarys():
 
 
 def _agents(n, hidden=32, **td3):
-    cfg = replace(TINY_TD3, hidden=hidden, **td3)
-    agents, gens = [], []
-    for seed in range(n):
-        torch.manual_seed(seed)
-        agents.append(TD3(6, 2, cfg, action_scale=0.005))
-        gens.append(torch.Generator().manual_seed(seed))
-    return agents, gens
-
-
-def _batch(seed, k, n=64):
-    g = torch.Generator().manual_seed(100 * seed + k)
-    return Batch(
-        torch.randn(n, 6, generator=g),
-        torch.rand(n, 2, generator=g) * 2 - 1,
-        torch.randn(n, 1, generator=g),
-        torch.randn(n, 6, generator=g),
-        (torch.rand(n, 1, generator=g) < 0.1).float(),
-    )
-
-
-def _weights(agent):
-    nets = (agent.actor, agent.critic, agent.actor_target, agent.critic_target)
-    return torch.cat([p.detach().flatten() for net in nets for p in net.parameters()])
+    return learners(n, replace(TINY_TD3, hidden=hidden, **td3))
 
 
 def test_the_update_is_td3s():
@@ -118,38 +95,28 @@ def test_the_update_is_td3s():
     (a32, g32), (ap, gp) = _agents(2, policy_noise=0.0), _agents(2, policy_noise=0.0)
     f32, port = StackedTD3(a32, g32, "float32"), StackedTD3(ap, gp, "portable")
     for k in range(2):  # the second update is due: the actor and the targets move too
-        f32.update([_batch(0, k), _batch(1, k)])
-        port.update([_batch(0, k), _batch(1, k)])
+        f32.update([learner_batch(0, k), learner_batch(1, k)])
+        port.update([learner_batch(0, k), learner_batch(1, k)])
         for x, y in zip(a32, ap, strict=True):
-            before = _weights(x)
-            np.testing.assert_allclose(_weights(y), before, rtol=0, atol=2e-6)
-    moved = _weights(ap[0]) - _weights(_agents(1, policy_noise=0.0)[0][0])
+            before = all_weights(x)
+            np.testing.assert_allclose(all_weights(y), before, rtol=0, atol=2e-6)
+    moved = all_weights(ap[0]) - all_weights(_agents(1, policy_noise=0.0)[0][0])
     assert moved.abs().max() > 1e-4  # it learned
-
-
-def test_a_portable_member_is_the_same_alone_and_among_others():
-    alone, gens = _agents(1)
-    crowd, crowd_gens = _agents(4)
-    lone, many = StackedTD3(alone, gens, "portable"), StackedTD3(crowd, crowd_gens, "portable")
-    for k in range(5):
-        lone.update([_batch(0, k)])
-        many.update([_batch(0, k), _batch(1, k) if k % 2 else None, _batch(2, k), None])
-    assert torch.equal(_weights(alone[0]), _weights(crowd[0]))
-    assert not torch.equal(_weights(crowd[0]), _weights(crowd[2]))
 
 
 _LEVEL_SCRIPT = """
 import hashlib, sys, torch
 sys.path.insert(0, {tests!r})
-from test_portable import _agents, _batch, _weights
+from rl_helpers import TINY_TD3, all_weights, learner_batch, learners
+from dataclasses import replace
 from rl import portable
 from rl.stacked import StackedTD3
-agents, gens = _agents(2, hidden=40)
+agents, gens = learners(2, replace(TINY_TD3, hidden=40))
 stack = StackedTD3(agents, gens, "portable")
 for k in range(3):
-    stack.update([_batch(0, k, 24), _batch(1, k, 24)])
-act = agents[0].act(_batch(0, 9).obs[0].numpy().astype("float64"))
-blob = b"".join(_weights(a).numpy().tobytes() for a in agents) + act.tobytes()
+    stack.update([learner_batch(0, k, 24), learner_batch(1, k, 24)])
+act = agents[0].act(learner_batch(0, 9).obs[0].numpy().astype("float64"))
+blob = b"".join(all_weights(a).numpy().tobytes() for a in agents) + act.tobytes()
 print(portable.level(), hashlib.sha256(blob).hexdigest())
 """
 
