@@ -33,6 +33,7 @@ from .filters import (
     linear_barrier,
 )
 from .index import SafetyIndex
+from .predictive import Backup, PredictiveFilter, PredictiveResult
 from .qp import Constraints
 from .result import BoundLabel, Conflict, FilterResult, RowLabel, RowLayout
 from .state_index import StateIndex
@@ -44,6 +45,7 @@ __all__ = [
     "CBF",
     "CLF",
     "QuadraticCost",
+    "Backup",
     "BoundLabel",
     "CodegenError",
     "Conflict",
@@ -64,6 +66,8 @@ __all__ = [
     "NonFiniteInputError",
     "NotControlAffineError",
     "ObstacleModel",
+    "PredictiveFilter",
+    "PredictiveResult",
     "ProbabilisticShield",
     "RelativeDegreeError",
     "SafeFilterError",
