@@ -108,6 +108,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             u_ref=action,
             u_applied=result.u,
             filter_status=result.status,
+            one_step_status=getattr(result, "one_step_status", result.status),
+            plan=getattr(result, "plan", None),
             slack=result.slack,
             safety_intervened=safety,
             interventions=self.interventions,

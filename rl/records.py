@@ -493,7 +493,7 @@ def restore_lines(path: Path, state: dict[str, Any]) -> str:
     return f"{state['records_episodes']} episode line(s) written back from its checkpoint"
 
 
-ADDED_LATER = ("conflicts",)
+ADDED_LATER = ("conflicts", "one_step_infeasible_steps", "plans")
 """Fields the runner records since some runs were recorded: an episode recomputed by
 newer code (``--allow-mixed``) carries one its record lacks, and is the same episode."""
 

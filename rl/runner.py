@@ -71,6 +71,10 @@ class _EpisodeTally:
     infeasible: int = 0
     conflicts: Counter[int] = field(default_factory=Counter)
     """Infeasible steps by the number of obstacles in their conflict."""
+    plans: Counter[str] = field(default_factory=Counter)
+    """A predictive filter's steps by its plan ("kept", "modified", "backup", "none")."""
+    one_step_infeasible: int = 0
+    """A predictive filter's steps where its one-step filter had no safe control."""
     info: dict[str, Any] = field(default_factory=dict)
 
 
@@ -165,6 +169,9 @@ class Trainer(TrainerBase):
         ep.infeasible += info.get("filter_status") == "infeasible"
         if info.get("conflict") is not None:
             ep.conflicts[info["conflict"].obstacles] += 1
+        if info.get("plan") is not None:
+            ep.plans[info["plan"]] += 1
+            ep.one_step_infeasible += info["one_step_status"] == "infeasible"
         ep.min_distance = min(ep.min_distance, float(info["min_distance"]))
         ep.info = info
         self._obs = next_obs
@@ -176,7 +183,7 @@ class Trainer(TrainerBase):
         self.episode += 1
         self.total_steps += ep.steps
         outcome = "collision" if info["collision"] else "success" if info["success"] else "failure"
-        return {
+        record = {
             "episode": self.episode - 1,
             "outcome": outcome,
             "reward": ep.reward,
@@ -190,6 +197,10 @@ class Trainer(TrainerBase):
             "min_distance": ep.min_distance,
             "wall_time": time.perf_counter() - self._start,
         }
+        if ep.plans:  # a predictive filter's
+            record["one_step_infeasible_steps"] = ep.one_step_infeasible
+            record["plans"] = {k: ep.plans[k] for k in sorted(ep.plans)}
+        return record
 
     # -- checkpoints -----------------------------------------------------------------
     def state(self) -> dict[str, Any]:

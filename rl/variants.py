@@ -25,6 +25,7 @@ the environment's (+-0.04).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,6 +40,7 @@ from safefilter import (
     ControlAffineSystem,
     LinearCBF,
     ObstacleModel,
+    PredictiveFilter,
     ProbabilisticShield,
     SafetyIndex,
 )
@@ -63,6 +65,9 @@ class Variant:
     """Subtract ``||a_filter - a||^2`` from the learner's reward."""
     algo: str = "td3"
     """The learner: "td3" (every variant of Tables I and II) or "cpo"."""
+    sensing_range: float | None = None
+    """The environment's sensing range where it is not the paper's 0.18: the predictive
+    filter predicts the obstacles over its horizon, so it needs to see farther."""
 
 
 VARIANTS: dict[str, Variant] = {
@@ -97,9 +102,26 @@ CPO_MAIN = "CPO (omnisafe)"
 """Table III's main CPO row: CPO with the reference library's constants
 (``--cpo-preset omnisafe``); "CPO", with this project's, is its second."""
 
-ALL_VARIANTS: dict[str, Variant] = {**VARIANTS, **BASELINES}
+PREDICTIVE_RANGE = 0.3
+"""The predictive variants' sensing range: the obstacles that can reach the robot within
+the predictive filter's 10-step horizon at the speeds of the field."""
 
-FILTERS = ("ssa", "adapted_ssa", "cbf", "linear_cbf", "shield")
+PREDICTIVE: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant("Predictive SSA+RL", "predictive_ssa", sensing_range=PREDICTIVE_RANGE),
+        Variant(
+            "LfD+Predictive SSA+RL", "predictive_ssa", lfd=True, sensing_range=PREDICTIVE_RANGE
+        ),
+        Variant("SSA+RL (range 0.3)", "ssa", sensing_range=PREDICTIVE_RANGE),
+    )
+}
+"""The look-ahead filter (:class:`safefilter.PredictiveFilter` around SSA) behind the same
+TD3 loop, and SSA+RL sensing as far (so that a gain shown is the look-ahead's)."""
+
+ALL_VARIANTS: dict[str, Variant] = {**VARIANTS, **BASELINES, **PREDICTIVE}
+
+FILTERS = ("ssa", "adapted_ssa", "cbf", "linear_cbf", "shield", "predictive_ssa")
 
 
 def variant(name: str) -> Variant:
@@ -135,12 +157,13 @@ def make_filter(kind: str, model: str = "one_step", slots: int = 8, k: float = 1
     system = robot_system(model)
     obstacle = ObstacleModel.constant_velocity(2)
     index = SafetyIndex.distance(system, obstacle, d_min=0.12, k=k)
-    builders = {
+    builders: dict[str, Callable[[], Any]] = {
         "ssa": lambda: SSA(index, eta=0.5),
         "adapted_ssa": lambda: AdaptedSSA(index, eta=0.5, horizon=3),
         "cbf": lambda: CBF(index, gamma=0.5),
         "linear_cbf": lambda: LinearCBF(system, obstacle, d_min=0.12, k=1.0, gamma=0.5),
         "shield": lambda: ProbabilisticShield(index, d_min=0.12),
+        "predictive_ssa": lambda: predictive_ssa(index),
     }
     if kind not in builders:
         raise ValueError(f"unknown filter {kind!r}; choose one of {list(builders)}.")
@@ -153,11 +176,22 @@ def make_filter(kind: str, model: str = "one_step", slots: int = 8, k: float = 1
         return filt
 
 
+def predictive_ssa(index: SafetyIndex) -> PredictiveFilter:
+    """The paper's SSA looking 10 steps ahead: plans keep 0.03 (the collision distance)
+    from every obstacle, beyond the constant-velocity prediction's error for the field's
+    largest acceleration (2 * 2e-5 per axis and step)."""
+    return PredictiveFilter(
+        SSA(index, eta=0.5), horizon=10, keep_distance=0.03,
+        obstacle_acceleration=4e-5 * 2**0.5,
+    )  # fmt: skip
+
+
 def make_env(
     v: Variant, model: str = "one_step", slots: int = 8, max_steps: int = 1000, k: float = 1.0
 ) -> gym.Env:
     """The clustered dynamic environment, behind the variant's filter if it has one."""
-    env = gym.make("ClusteredDynamic-v0", max_episode_steps=max_steps)
+    extra: dict[str, Any] = {} if v.sensing_range is None else {"sensing_range": v.sensing_range}
+    env = gym.make("ClusteredDynamic-v0", max_episode_steps=max_steps, **extra)
     if v.filter is None:
         return env
     return envs.SafetyFilterWrapper(env, make_filter(v.filter, model, slots, k))
