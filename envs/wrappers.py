@@ -128,7 +128,9 @@ class SafetyFilterVectorWrapper(VectorWrapper):
     filter is called once per environment. ``info["filter_status"]`` holds codes
     0 passthrough, 1 projected, 2 infeasible, ``info["safety_intervened"]`` the step's
     safety interventions, ``info["conflict_obstacles"]`` how many obstacles each
-    infeasible step's conflict holds (-1 where the step is not infeasible); the counters
+    infeasible step's conflict holds (-1 where the step is not infeasible),
+    ``info["one_step_status"]`` the codes of a predictive filter's one-step filter (its 2:
+    no safe control; the filter's own codes elsewhere); the counters
     (as in :class:`SafetyFilterWrapper`) are per episode (N,) arrays.
     """
 
@@ -164,6 +166,7 @@ class SafetyFilterVectorWrapper(VectorWrapper):
         u, codes = action.copy(), np.zeros(n, dtype=np.int64)
         slack, safety = np.zeros(n), np.zeros(n, dtype=bool)
         sizes = np.full(n, -1, dtype=np.int64)
+        self._one_step = np.zeros(n, dtype=np.int64)  # a predictive filter's one-step codes
         live = np.flatnonzero(~self._ended)
         if not len(live):
             return u, codes, slack, safety, sizes
@@ -185,6 +188,7 @@ class SafetyFilterVectorWrapper(VectorWrapper):
             u[live], codes[live], slack[live] = res.u, res.status_code, res.slack
             safety[live] = res.safety_intervened
             sizes[live] = res.conflict_obstacles()
+            self._one_step[live] = getattr(res, "one_step_status_code", res.status_code)
             return u, codes, slack, safety, sizes
         for j, i in enumerate(live):
             r = self.filter(x[j], obs[j][mask[j]], action[i])
@@ -192,6 +196,7 @@ class SafetyFilterVectorWrapper(VectorWrapper):
             safety[i] = r.safety_intervened
             if r.conflict is not None:
                 sizes[i] = r.conflict.obstacles
+            self._one_step[i] = STATUS_CODES[getattr(r, "one_step_status", r.status)]
         return u, codes, slack, safety, sizes
 
     def step(self, actions: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray, dict[str, Any]]:
@@ -201,6 +206,7 @@ class SafetyFilterVectorWrapper(VectorWrapper):
         actions = _learner_action(self.env, actions, shape, "actions")
         u, codes, slack, safety, sizes = self._filter(actions)
         codes[self._ended] = 0  # these sub-environments reset now; their action is ignored
+        self._one_step[self._ended] = 0
         safety[self._ended] = False
         self.interventions[self._ended] = 0
         self.projections[self._ended] = 0
@@ -222,5 +228,6 @@ class SafetyFilterVectorWrapper(VectorWrapper):
             projections=self.projections.copy(),
             infeasible_steps=self.infeasible_steps.copy(),
             conflict_obstacles=sizes,
+            one_step_status=self._one_step,
         )
         return obs, reward, terminated, truncated, info

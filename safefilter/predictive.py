@@ -51,6 +51,12 @@ from .result import FilterResult
 
 Plan = Literal["kept", "modified", "backup", "none"]
 PLANS: tuple[Plan, ...] = ("kept", "modified", "backup", "none")
+_STATUS_OF = {
+    "kept": "passthrough",
+    "modified": "projected",
+    "backup": "projected",
+    "none": "infeasible",
+}
 BIG = 1e30
 """The margin of a row that is not constrained (or an obstacle slot that is empty)."""
 FAR = 1e3
@@ -450,6 +456,30 @@ class PredictiveFilter:
             binding=low.index(least) if least < BIG else None,
             one_step_status=one.status,
         )
+        return res
+
+    def _fast_result(
+        self,
+        one: FilterResult,
+        code: int,
+        j: int,
+        u: NDArray[np.float64],
+        out: NDArray,
+        elapsed: float,
+    ) -> PredictiveResult:
+        """The compiled call's result: ``out`` holds the smallest margin, the binding slot
+        (-1: none) and the margins, as ``pf_single`` writes them."""
+        plan: Plan = "kept" if code == 1 and one.status == "passthrough" else PLANS[code]
+        if u is not one.u:
+            u.setflags(write=False)
+        res = PredictiveResult.__new__(PredictiveResult)
+        d = res.__dict__
+        d.update(one.__dict__)  # phi, active, slack, rows, clf, a conflict
+        d["u"], d["solve_time"], d["plan"], d["one_step_status"] = u, elapsed, plan, one.status
+        d["status"] = _STATUS_OF[plan]
+        d["backup"] = None if code == 3 else self.backups[j].name
+        d["margin"] = float(out[0])
+        d["binding"] = None if out[1] < 0 else int(out[1])
         return res
 
     def compile(self, max_obstacles: int = 8, **options: Any) -> Any:

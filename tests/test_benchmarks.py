@@ -156,3 +156,13 @@ def test_joint_witness_runs(capsys):
     share = [float(r[2].split("(")[1].split("%")[0]) for r in rows[:3]]
     assert share[2] >= share[1] > 0
     assert "| cruise: headway + minimum speed | joint |" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+def test_predictive_speed_runs(capsys):
+    import predictive_speed
+
+    rows = predictive_speed.main(episodes=2, repeats=1, naive=10)
+    assert len(rows) == 5 and all(r[1] > 0 for r in rows)
+    out = capsys.readouterr().out
+    assert "batch and single calls agree: True" in out and "| predictive, compiled |" in out

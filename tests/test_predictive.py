@@ -194,3 +194,50 @@ def test_pickles_and_copies(tmp_path):
     cp = pf.compile(8, cache_dir=tmp_path)
     cp2 = pickle.loads(pickle.dumps(cp))
     np.testing.assert_array_equal(cp2(x, o, u).u, cp(x, o, u).u)
+
+
+def test_a_plan_that_holds_still_holds_one_step_later():
+    """The gatekeeper argument, checked: where a plan of N steps holds and the obstacles
+    move as predicted, its continuation (the backup's own control at the next state) holds
+    as a plan of N - 1 steps there."""
+    pf, shorter = predictive(horizon=8), predictive(horizon=7)
+    rng, checked = np.random.default_rng(4), 0
+    for _ in range(80):
+        x, o, u_ref = scene(rng)
+        res = pf(x, o, u_ref)
+        if res.plan == "none" or not len(o):
+            continue
+        j = [b.name for b in pf.backups].index(res.backup)
+        x1 = np.r_[x[:2] + x[2:] + res.u, x[2:] + res.u]
+        o1 = np.c_[o[:, :2] + o[:, 2:], o[:, 2:]]
+        plans, laws = shorter.plan_functions(len(o))
+        mask = np.ones(len(o))
+        u_next = np.asarray(laws(x1, o1.T, mask), dtype=float)[:, j]
+        margins = np.asarray(plans[j](x1, o1.T, mask, u_next), dtype=float)
+        assert margins.min() >= -1e-12, (res.plan, res.backup, margins)
+        checked += 1
+    assert checked > 40
+
+
+def test_the_vector_environment_filters_in_one_batch(tmp_path):
+    """Behind the vector wrapper, every environment's control and one-step status are
+    those of the single call at its state."""
+    import envs as environments
+
+    pf = predictive(horizon=6).compile(8, cache_dir=tmp_path)
+    venv = SafetyFilterWrapper(environments.ClusteredDynamicVectorEnv(4, sensing_range=0.3), pf)
+    _, info = venv.reset(seed=0)
+    codes = {"passthrough": 0, "projected": 1, "infeasible": 2}
+    rng = np.random.default_rng(5)
+    for _ in range(40):
+        before = info
+        actions = rng.uniform(-0.005, 0.005, (4, 2))
+        _, _, term, trunc, info = venv.step(actions)
+        for i in range(4):
+            obs = before["obstacles"][i][before["obstacles_mask"][i]][:8]
+            one = pf(before["robot_state"][i], obs, actions[i])
+            np.testing.assert_allclose(info["u_applied"][i], one.u, atol=1e-12)
+            assert info["one_step_status"][i] == codes[one.one_step_status]
+            assert info["filter_status"][i] == codes[one.status]
+        if (term | trunc).any():
+            break

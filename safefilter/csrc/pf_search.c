@@ -4,9 +4,9 @@
  *
  * Compiled together with (1) a block of #defines written by safefilter/predictive_codegen.py
  * and (2) CasADi-generated functions: pf_rows(x, o) -> (phi, base, lg) of one obstacle's
- * rows (PF_P of them; base = L_f phi + decay phi), pf_srows(x) -> the same for the PF_S
- * state rows, pf_xstep(x, u) -> the robot's next state, pf_ostep(o) -> an obstacle's,
- * pf_dist(x, o) -> their distance, pf_bounds(x) -> (lo, hi) of the control box, and
+ * rows (PF_P of them; base = L_f phi + decay phi) and its distance, pf_srows(x) -> the
+ * same for the PF_S state rows, pf_xstep(x, u) -> the robot's next state, pf_ostep(O) ->
+ * the obstacles' (every slot), pf_bounds(x) -> (lo, hi) of the control box, and
  * pf_law_<j>(x, O, mask) -> backup j's control (before clipping). Reentrant: every
  * scratch array is on the caller's stack.
  *
@@ -26,9 +26,6 @@
 
 #define PF_BIG 1e30
 #define PF_OBS (PF_K * PF_NO)
-#ifndef PF_SZ
-#define PF_SZ 8
-#endif
 
 typedef int (*pf_fn)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *, int);
 static pf_fn const pf_laws_list[PF_B] = {PF_LAW_LIST};
@@ -36,9 +33,9 @@ static const double pf_grid[PF_G * PF_M] = PF_GRID;
 
 const char *pf_fingerprint(void) { return PF_FINGERPRINT; }
 
-/* one call of a generated function: up to 4 inputs and 3 outputs */
-static void pf_call(pf_fn f, const double *a0, const double *a1, const double *a2,
-                    double *r0, double *r1, double *r2) {
+/* one call of a generated function: up to 3 inputs and 4 outputs */
+static void pf_call4(pf_fn f, const double *a0, const double *a1, const double *a2,
+                     double *r0, double *r1, double *r2, double *r3) {
   const casadi_real *arg[PF_SZ_ARG];
   casadi_real *res[PF_SZ_RES];
   casadi_int iw[PF_SZ_IW + 1];
@@ -49,20 +46,25 @@ static void pf_call(pf_fn f, const double *a0, const double *a1, const double *a
   res[0] = r0;
   res[1] = r1;
   res[2] = r2;
+  res[3] = r3;
   f(arg, res, iw, w, 0);
+}
+#define pf_call(f, a0, a1, a2, r0, r1, r2) pf_call4(f, a0, a1, a2, r0, r1, r2, 0)
+
+static void pf_clamp(const double *lo, const double *hi, double *u) {
+  for (int i = 0; i < PF_M; ++i) u[i] = u[i] < lo[i] ? lo[i] : (u[i] > hi[i] ? hi[i] : u[i]);
 }
 
 static void pf_clip(const double *x, double *u) {
   double lo[PF_M], hi[PF_M];
   pf_call(pf_bounds, x, 0, 0, lo, hi, 0);
-  for (int i = 0; i < PF_M; ++i) u[i] = u[i] < lo[i] ? lo[i] : (u[i] > hi[i] ? hi[i] : u[i]);
+  pf_clamp(lo, hi, u);
 }
 
 /* the margins at state x_k under backup control ub: distances into mg[0..K), rows into
  * the return value */
 static double pf_here(int k, const double *x, const double *o, const double *mask,
-                      const double *ub, double *mg) {
-  double lo[PF_M], hi[PF_M];
+                      const double *ub, const double *lo, const double *hi, double *mg) {
   double phi[PF_K * PF_P + PF_S + 1], base[PF_K * PF_P + PF_S + 1];
   double lg[(PF_K * PF_P + PF_S + 1) * PF_M];
   int n = 0;
@@ -72,13 +74,12 @@ static double pf_here(int k, const double *x, const double *o, const double *mas
 #endif
   for (int j = 0; j < PF_K; ++j) {
     if (mask[j] == 0.0) continue;
-#if PF_KEEP_ON
     double d;
-    pf_call(pf_dist, x, o + j * PF_NO, 0, &d, 0, 0);
+    pf_call4(pf_rows, x, o + j * PF_NO, 0, phi + n, base + n, lg + n * PF_M, &d);
+#if PF_KEEP_ON
     d = d - PF_KEEP - grow;
     if (d < mg[j]) mg[j] = d;
 #endif
-    pf_call(pf_rows, x, o + j * PF_NO, 0, phi + n, base + n, lg + n * PF_M);
     for (int p = 0; p < PF_P; ++p) {
       if (phi[n + p] > top) top = phi[n + p];
     }
@@ -100,7 +101,6 @@ static double pf_here(int k, const double *x, const double *o, const double *mas
     ++c;
   }
   (void)first_state;
-  pf_call(pf_bounds, x, 0, 0, lo, hi, 0);
   double best = -PF_BIG;
   for (int w = 0; w <= PF_G; ++w) {
     double u[PF_M];
@@ -126,17 +126,15 @@ static double pf_here(int k, const double *x, const double *o, const double *mas
 /* backup j's plan from u0: its smallest margin (early: stop at the first negative one) */
 static double pf_eval(int j, const double *x, const double *o, const double *mask,
                       const double *u0, double *mg, int early) {
-  double xs[PF_N], xn[PF_N], os[PF_OBS], ub[PF_M];
+  double xs[PF_N], xn[PF_N], os[PF_OBS], on[PF_OBS], ub[PF_M], lo[PF_M], hi[PF_M];
   for (int i = 0; i <= PF_K; ++i) mg[i] = PF_BIG;
   pf_call(pf_xstep, x, u0, 0, xs, 0, 0);
-  for (int s = 0; s < PF_K; ++s) {
-    if (mask[s] != 0.0) pf_call(pf_ostep, o + s * PF_NO, 0, 0, os + s * PF_NO, 0, 0);
-    else memset(os + s * PF_NO, 0, PF_NO * sizeof(double));
-  }
+  pf_call(pf_ostep, o, 0, 0, os, 0, 0);
   for (int k = 1; k <= PF_H; ++k) {
     pf_call(pf_laws_list[j], xs, os, mask, ub, 0, 0);
-    pf_clip(xs, ub);
-    double rows = pf_here(k, xs, os, mask, ub, mg);
+    pf_call(pf_bounds, xs, 0, 0, lo, hi, 0);
+    pf_clamp(lo, hi, ub);
+    double rows = pf_here(k, xs, os, mask, ub, lo, hi, mg);
     if (rows < mg[PF_K]) mg[PF_K] = rows;
     if (early) {
       for (int i = 0; i <= PF_K; ++i)
@@ -145,12 +143,8 @@ static double pf_eval(int j, const double *x, const double *o, const double *mas
     if (k == PF_H) break;
     pf_call(pf_xstep, xs, ub, 0, xn, 0, 0);
     memcpy(xs, xn, sizeof xs);
-    for (int s = 0; s < PF_K; ++s) {
-      if (mask[s] == 0.0) continue;
-      double on[PF_NO];
-      pf_call(pf_ostep, os + s * PF_NO, 0, 0, on, 0, 0);
-      memcpy(os + s * PF_NO, on, sizeof on);
-    }
+    pf_call(pf_ostep, os, 0, 0, on, 0, 0);
+    memcpy(os, on, sizeof os);
   }
   double low = mg[0];
   for (int i = 1; i <= PF_K; ++i) low = mg[i] < low ? mg[i] : low;
@@ -209,4 +203,27 @@ void pf_second_batch(int n, const int *which, const double *x, const double *o,
     found[r] = pf_second(x + i * PF_N, o + i * PF_OBS, mask + i * PF_K,
                          cands + r * n_cands * PF_M, n_cands, margins + r * (PF_K + 1));
   }
+}
+
+/* The single call: k obstacles as rows (k <= PF_K; the rest of the slots empty). out:
+ * [smallest margin, binding slot (-1: none), then the PF_K + 1 margins]. Returns the backup
+ * whose plan from u1 holds, else -1. */
+int pf_single(const double *x, const double *rows, int k, const double *u1, double *out) {
+  double o[PF_OBS], mask[PF_K];
+  memset(o, 0, sizeof o);
+  memcpy(o, rows, (size_t)k * PF_NO * sizeof(double));
+  for (int j = 0; j < PF_K; ++j) mask[j] = j < k ? 1.0 : 0.0;
+  double *mg = out + 2;
+  int found = pf_first(x, o, mask, u1, mg);
+  double low = mg[0], bind = -1.0, least = PF_BIG;
+  for (int i = 1; i <= PF_K; ++i) low = mg[i] < low ? mg[i] : low;
+  for (int j = 0; j < k; ++j) {
+    if (mg[j] < least) {
+      least = mg[j];
+      bind = j;
+    }
+  }
+  out[0] = low;
+  out[1] = bind;
+  return found;
 }
