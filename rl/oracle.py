@@ -177,19 +177,23 @@ def run_episodes(
     samples: int = 40,
     max_steps: int = 1000,
     progress: Callable[[str], None] | None = None,
+    sensing_range: float | None = None,
 ) -> Report:
     """Run ``policy`` behind ``filt`` on each seeded episode of ``ClusteredDynamic-v0``
     and query :func:`search` at each collision (from :data:`HORIZONS` steps before) and at
-    each episode's first state without a safe control."""
+    each episode's first state where the one-step filter (a predictive filter's own) has
+    no safe control; ``sensing_range`` replaces the environment's 0.18."""
     import gymnasium as gym
 
     import envs  # noqa: F401  (registers the environment)
     from envs.wrappers import SafetyFilterWrapper
 
     report, strips, steps = Report(), 0, 0
+    one_step = getattr(filt, "one_step", filt)  # the search's filter: a predictive one's own
     for seed in seeds:
+        extra = {} if sensing_range is None else {"sensing_range": sensing_range}
         env = SafetyFilterWrapper(
-            gym.make("ClusteredDynamic-v0", max_episode_steps=max_steps), filt
+            gym.make("ClusteredDynamic-v0", max_episode_steps=max_steps, **extra), filt
         )
         obs, info = env.reset(seed=seed)
         base: Any = env.unwrapped
@@ -201,7 +205,7 @@ def run_episodes(
             obs, _, terminated, truncated, info = env.step(policy(obs))
             steps += 1
             strips += in_strips(info["robot_state"], base.cfg)
-            if info["filter_status"] == "infeasible" and not queried_infeasible:
+            if info["one_step_status"] == "infeasible" and not queried_infeasible:
                 queried_infeasible = True  # past[-1] is the state it had no safe control at
                 report.infeasible_episodes += 1
                 for h in HORIZONS:
@@ -209,7 +213,7 @@ def run_episodes(
                         report.infeasible_queried[h] += 1
                         v = search(
                             past[-1 - h],
-                            filt,
+                            one_step,
                             "infeasible",
                             lookahead,
                             forbid_strips,
@@ -223,8 +227,9 @@ def run_episodes(
                     if h < len(past):
                         report.queried[h] += 1
                         v = search(
-                            past[-1 - h], filt, "collision", lookahead, forbid_strips, samples, seed
-                        )
+                            past[-1 - h], one_step, "collision", lookahead, forbid_strips,
+                            samples, seed,
+                        )  # fmt: skip
                         report.avoidable[h] += v.found is not None
             if terminated or truncated:
                 break
@@ -272,9 +277,12 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m rl.oracle", description=__doc__.split("\n\n")[0]
     )
     parser.add_argument(
-        "--filter", default="ssa", choices=("ssa", "cbf", "linear_cbf"),
-        help="the one-step filter in front of the policy (default: ssa)",
+        "--filter", default="ssa", choices=("ssa", "cbf", "linear_cbf", "predictive_ssa"),
+        help="the filter in front of the policy (default: ssa); the search's own filter is "
+        "always the one-step one (a predictive filter's)",
     )  # fmt: skip
+    parser.add_argument("--range", type=float, default=None, dest="sensing_range",
+                        help="the environment's sensing range (default: its 0.18)")  # fmt: skip
     parser.add_argument("--seeds", type=int, nargs=2, default=(0, 20), metavar=("FIRST", "END"),
                         help="episodes of seeds FIRST..END-1 (default: 0 20)")  # fmt: skip
     parser.add_argument("--lookahead", type=int, default=100, help="steps a plan must hold (100)")
@@ -284,10 +292,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.lookahead < 1 or args.samples < 0 or args.seeds[1] <= args.seeds[0]:
         parser.error("need --lookahead >= 1, --samples >= 0 and FIRST < END")
+    if args.sensing_range is not None and not args.sensing_range > 0:
+        parser.error("--range must be positive")
     filt = make_filter(args.filter)
     report = run_episodes(
         filt, goal_seeking_policy, range(*args.seeds), args.lookahead, args.forbid_strips,
         args.samples, progress=lambda s: print(s, flush=True),
+        sensing_range=args.sensing_range,
     )  # fmt: skip
     print()
     print(format_report(f"{args.filter} with the goal-seeking policy", report, args.forbid_strips))

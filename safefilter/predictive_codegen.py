@@ -227,7 +227,8 @@ class CompiledPredictive:
             or oa.ndim != 2
             or not oa.flags.c_contiguous
         ):
-            oa = np.ascontiguousarray(real(obstacles, "obstacles")).reshape(-1, self._n_o)
+            oa = np.ascontiguousarray(real(obstacles, "obstacles"))  # type: ignore[arg-type]
+            oa = oa.reshape(-1, self._n_o)
         k = oa.shape[0]
         out = np.empty(self._k + 3)
         u1 = one.u if one.u.flags.c_contiguous else np.ascontiguousarray(one.u)
