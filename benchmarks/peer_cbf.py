@@ -229,6 +229,10 @@ def compare_clf(n: int = 1000, repeats: int = 5, seed: int = 0) -> dict[str, flo
         for i in range(k):
             fast(x[i], None, None)
 
+    def ours_control() -> None:  # u and its status alone, as cbfpy's controller returns u
+        for i in range(k):
+            fast.control(x[i], None, None)
+
     return {
         "states": n,
         "compared": int(both.sum()),
@@ -241,6 +245,7 @@ def compare_clf(n: int = 1000, repeats: int = 5, seed: int = 0) -> dict[str, flo
         * _median_time(lambda: jax.block_until_ready(vmapped(x, z_des)), repeats)
         / n,
         "ours_single_us": 1e6 * _median_time(ours_single, repeats) / k,
+        "ours_control_us": 1e6 * _median_time(ours_control, repeats) / k,
         "ours_batch_us": 1e6 * _median_time(lambda: fast.batch(x, None, None, None), repeats) / n,
     }
 
@@ -329,6 +334,10 @@ def compare(name: str, n: int = 1000, repeats: int = 5, seed: int = 0) -> dict[s
         for i in range(k):
             fast(s["x"][i], obs_single[i], s["u"][i])
 
+    def ours_control() -> None:  # u and its status alone, as cbfpy's filter returns u
+        for i in range(k):
+            fast.control(s["x"][i], obs_single[i], s["u"][i])
+
     return {
         "states": n,
         "compared": int(both.sum()),
@@ -341,6 +350,7 @@ def compare(name: str, n: int = 1000, repeats: int = 5, seed: int = 0) -> dict[s
         * _median_time(lambda: jax.block_until_ready(vmapped(s["x"], s["u"], *args)), repeats)
         / n,
         "ours_single_us": 1e6 * _median_time(ours_single, repeats) / k,
+        "ours_control_us": 1e6 * _median_time(ours_control, repeats) / k,
         "ours_batch_us": 1e6
         * _median_time(lambda: fast.batch(s["x"], obstacles, mask, s["u"]), repeats)
         / n,
@@ -360,7 +370,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         "| example | states compared | max abs diff in u | relative to bound | "
         "cbfpy jit single (us) | cbfpy vmap (us/state) | ours compiled single (us) | "
-        "ours batch (us/state) |\n|---|---|---|---|---|---|---|---|"
+        "ours control() (us) | ours batch (us/state) | single, cbfpy / ours (call, control) "
+        "|\n|---|---|---|---|---|---|---|---|---|---|"
     )
     for name in ("joint limits", "point robot", "cruise control", "cruise control CLF-CBF"):
         if name.endswith("CLF-CBF"):
@@ -370,7 +381,9 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"| {name} | {r['compared']} of {r['states']} | {r['max_abs_diff']:.2g} | "
             f"{r['max_rel_diff']:.2g} | {r['peer_single_us']:.1f} | {r['peer_vmap_us']:.2f} | "
-            f"{r['ours_single_us']:.2f} | {r['ours_batch_us']:.3f} |",
+            f"{r['ours_single_us']:.2f} | {r['ours_control_us']:.2f} | "
+            f"{r['ours_batch_us']:.3f} | {r['peer_single_us'] / r['ours_single_us']:.0f}x, "
+            f"{r['peer_single_us'] / r['ours_control_us']:.0f}x |",
             flush=True,
         )
         print(

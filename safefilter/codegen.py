@@ -342,7 +342,9 @@ class CompiledFilter:
         self._ctx_address = ctypes.addressof(self._ctx)
         self._call = self._lib.sf_call
         self._lock = threading.Lock()
-        self._solve = _load_extension(path, fingerprint) if extension else None
+        module = _load_extension(path, fingerprint) if extension else None
+        self._solve = None if module is None else module.solve
+        self._control = None if module is None else module.control
         self.conflicts = True
         """Whether an infeasible result names its conflict (``compile(conflicts=...)``)."""
 
@@ -394,6 +396,20 @@ class CompiledFilter:
             if res is not None:
                 return res  # type: ignore[no-any-return]
         return self._call_ctypes(x, obstacles, u_ref)
+
+    def control(
+        self, x: ArrayLike, obstacles: ArrayLike | None, u_ref: ArrayLike | None
+    ) -> tuple[NDArray[np.float64], int]:
+        """The control and its status code alone (0 passthrough, 1 projected, 2
+        infeasible: an index of :data:`STATUSES`), without building the
+        :class:`FilterResult`: for control loops that need no more. The same ``u`` as the
+        call, and the same errors."""
+        if self._control is not None:
+            out = self._control(x, obstacles, u_ref)
+            if out is not None:
+                return out  # type: ignore[no-any-return]
+        res = self(x, obstacles, u_ref)
+        return res.u, STATUSES.index(res.status)
 
     def conflict(self, x: ArrayLike, obstacles: ArrayLike | None) -> Conflict | None:
         """Why no safe control exists at ``x``: the filter's own
@@ -572,7 +588,7 @@ _F64 = np.dtype(np.float64)
 
 
 def _load_extension(path: Path, fingerprint: str):  # type: ignore[no-untyped-def]
-    """The library's CPython entry point ``solve`` (already checked by its fingerprint)."""
+    """The library's CPython module, ``solve`` and ``control`` (checked by its fingerprint)."""
     name = _module_name(fingerprint)
     loader = importlib.machinery.ExtensionFileLoader(name, str(path))
     spec = importlib.util.spec_from_loader(name, loader)
@@ -581,7 +597,7 @@ def _load_extension(path: Path, fingerprint: str):  # type: ignore[no-untyped-de
     module = importlib.util.module_from_spec(spec)
     loader.exec_module(module)
     module.setup(FilterResult, *STATUSES)
-    return module.solve
+    return module
 
 
 def real(value: ArrayLike, name: str) -> NDArray[np.float64]:

@@ -201,3 +201,39 @@ def test_cpython_call_and_ctypes_call_agree(paper_index, tmp_path, monkeypatch):
         assert got.status == want.status and got.u[0] == pytest.approx(want.u[0])
     with pytest.raises(NonFiniteInputError):
         fast(np.r_[np.nan, x[1:]], obs, u_ref)
+
+
+def test_control_returns_the_calls_control_and_status(pair):
+    """``control`` (u and the status code alone) gives the call's u and status, on the
+    fast path and on the long one (lists, which only the long way takes), and the
+    call's errors."""
+    _, fast = pair
+    rng = np.random.default_rng(7)
+    codes = set()
+    for _ in range(200):
+        x, obs = random_scene(rng, int(rng.integers(0, SLOTS + 1)), spread=0.1)
+        u_ref = rng.uniform(-0.04, 0.04, 2)
+        res = fast(x, obs, u_ref)
+        u, code = fast.control(x, obs, u_ref)
+        np.testing.assert_array_equal(u, res.u)
+        assert ("passthrough", "projected", "infeasible")[code] == res.status
+        codes.add(code)
+        u2, code2 = fast.control(list(x), obs.tolist(), list(u_ref))  # the long way
+        np.testing.assert_array_equal(u2, res.u)
+        assert code2 == code
+    assert codes >= {0, 1}
+    with pytest.raises(InputShapeError):
+        fast.control(np.zeros(3), np.zeros((0, 4)), np.zeros(2))
+
+
+def test_control_of_a_clf_filter_with_a_cost():
+    from examples.cruise_control import tracking
+
+    fast = tracking().compile(1)
+    rng = np.random.default_rng(8)
+    for _ in range(50):
+        z = np.array([rng.uniform(0, 30), rng.uniform(0, 30), rng.uniform(5, 150)])
+        u, code = fast.control(z, None, None)
+        res = fast(z, None, None)
+        np.testing.assert_array_equal(u, res.u)
+        assert ("passthrough", "projected", "infeasible")[code] == res.status

@@ -143,7 +143,50 @@ done:
   return res;
 }
 
+/* control(x, obstacles, u_ref) -> (u, status code): the same solve, only u and the code
+ * (0 passthrough, 1 projected, 2 infeasible) back, for loops that need no more; None to
+ * take the long way, as solve's. */
+static PyObject* sf_py_control(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
+  (void)self;
+  if (nargs != 3) Py_RETURN_NONE;
+  const npy_intp *sx = NULL, *so = NULL, *su = NULL;
+  int has_o = !(SF_P == 0 && args[1] == Py_None);
+  const double* px = sf_array(args[0], 1, &sx);
+  const double* po = has_o ? sf_array(args[1], 2, &so) : NULL;
+  const double* pu_in = SF_COST ? NULL : sf_array(args[2], 1, &su);
+  if (px == NULL || (has_o && po == NULL) || (SF_COST ? args[2] != Py_None : pu_in == NULL))
+    Py_RETURN_NONE;
+  npy_intp k = has_o ? so[0] : 0;
+  if (sx[0] != SF_N || (!SF_COST && su[0] != SF_MU) || k > SF_K ||
+      (has_o && so[1] != SF_NO) || (SF_P == 0 && k > 0))
+    Py_RETURN_NONE;
+  double x[SF_N], o[SF_K * SF_NO + 1], mask[SF_K], uref[SF_MU];
+  memcpy(x, px, sizeof x);
+  if (k > 0) memcpy(o, po, sizeof(double) * (size_t)(k * SF_NO));
+  if (!SF_COST) memcpy(uref, pu_in, sizeof uref);
+  for (npy_intp j = 0; j < SF_K; ++j) mask[j] = j < k;
+  for (npy_intp j = k * SF_NO; j < SF_K * SF_NO; ++j) o[j] = 0.0;
+  double u[SF_M], slack, phi[SF_NS], clf[3 * SF_NC + 1], conf[SF_CONF_SIZE];
+  unsigned char active[SF_NS];
+  int bad, steps, code;
+  Py_BEGIN_ALLOW_THREADS
+  code = sf_one(x, o, mask, uref, u, &slack, phi, active, &bad, &steps, clf, conf);
+  Py_END_ALLOW_THREADS
+  if (code < 0) Py_RETURN_NONE;
+  npy_intp dm = SF_MU;
+  PyObject* pu = PyArray_SimpleNew(1, &dm, NPY_DOUBLE);
+  if (pu == NULL) return NULL;
+  memcpy(PyArray_DATA((PyArrayObject*)pu), u, sizeof(double) * SF_MU);
+  PyObject* pcode = PyLong_FromLong(code);
+  PyObject* out = pcode == NULL ? NULL : PyTuple_Pack(2, pu, pcode);
+  Py_DECREF(pu);
+  Py_XDECREF(pcode);
+  return out;
+}
+
 static PyMethodDef sf_methods[] = {
+    {"control", (PyCFunction)(void (*)(void))sf_py_control, METH_FASTCALL,
+     "control(x, obstacles, u_ref) -> (u, status code), or None to take the long way"},
     {"setup", sf_py_setup, METH_VARARGS, "setup(FilterResult, *status_names)"},
     {"solve", (PyCFunction)(void (*)(void))sf_py_solve, METH_FASTCALL,
      "solve(x, obstacles, u_ref, rows) -> FilterResult, or None to take the long way"},
