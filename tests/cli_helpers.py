@@ -14,6 +14,7 @@ COMMANDS = {
     "rl.verdicts": "rl.verdicts",
     "rl.stats": "rl.stats",
     "rl.oracle": "rl.oracle",
+    "rl.lookahead": "rl.lookahead",
 }
 """Each ``python -m NAME`` and the module whose ``main`` builds its parser."""
 
