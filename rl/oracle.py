@@ -191,7 +191,7 @@ def run_episodes(
     report, strips, steps = Report(), 0, 0
     one_step = getattr(filt, "one_step", filt)  # the search's filter: a predictive one's own
     for seed in seeds:
-        extra = {} if sensing_range is None else {"sensing_range": sensing_range}
+        extra: dict[str, Any] = {} if sensing_range is None else {"sensing_range": sensing_range}
         env = SafetyFilterWrapper(
             gym.make("ClusteredDynamic-v0", max_episode_steps=max_steps, **extra), filt
         )
