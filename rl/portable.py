@@ -27,7 +27,8 @@ from __future__ import annotations
 import ctypes
 import functools
 import os
-from typing import TYPE_CHECKING
+import weakref
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -120,7 +121,8 @@ def forward(params: list[torch.Tensor], x: torch.Tensor, squash: bool = False) -
     n, batch, n_in = c.x.shape
     h1w, h2w, n_out = c.w1.shape[2], c.w2.shape[2], c.w3t.shape[1]
     c.h1, c.h2 = torch.empty(n, batch, h1w), torch.empty(n, batch, h2w)
-    c.out, work = torch.empty(n, batch, n_out), torch.empty(h1w * (h2w + 8))
+    # the hidden layer's packed panels (one row reads its weights in place: no scratch)
+    c.out, work = torch.empty(n, batch, n_out), torch.empty(h1w * (h2w + 8) if batch > 1 else 1)
     library().pf_forward(
         n, batch, n_in, h1w, h2w, n_out, _p(c.x), _p(c.w1), _p(c.b1), _p(c.w2), _p(c.b2),
         _p(c.w3t), _p(c.b3), squash, _p(c.h1), _p(c.h2), _p(c.out), _p(work),
@@ -189,14 +191,39 @@ def smoothing_noise(
 
 
 # -- acting -------------------------------------------------------------------------------
+_VIEWS: weakref.WeakKeyDictionary[torch.nn.Module, tuple[list[Any], list[torch.Tensor]]] = (
+    weakref.WeakKeyDictionary()
+)
+"""Per actor (a copy of one is another key), its layers in the kernels' layout."""
+_NO_WORK = np.zeros(1, np.float32)
+
+
 def act(net: torch.nn.Sequential, obs: np.ndarray) -> np.ndarray:
-    """The policy ``tanh(net(obs))`` of one actor (its three ``nn.Linear`` layers)."""
+    """The policy ``tanh(net(obs))`` of one actor (its three ``nn.Linear`` layers): the
+    forward pass of :func:`forward` for one row, its C call made directly."""
     linears = [m for m in net if isinstance(m, torch.nn.Linear)]
-    params = []
-    for lin in linears:
-        params += [lin.weight.detach().t().contiguous()[None, None], lin.bias.detach()[None, None]]
-    x = torch.as_tensor(obs, dtype=torch.float32).reshape(1, 1, -1)
-    return forward(params, x, squash=True).out[0, 0].numpy().astype(np.float64)
+    owners = [p for lin in linears for p in (lin.weight, lin.bias)]
+    held = _VIEWS.get(net)
+    if held is None or not all(a is b for a, b in zip(held[0], owners, strict=True)):
+        w1, w2 = (lin.weight.detach().t().contiguous() for lin in linears[:2])
+        biases = [lin.bias.detach().contiguous() for lin in linears]
+        held = (owners, [w1, biases[0], w2, biases[1], biases[2]])
+        if all(lin.weight.t().is_contiguous() for lin in linears[:2]):
+            # a population member's weights are views of the stack's (in, out) rows, so
+            # these are views of them too, always current: kept (with the parameters they
+            # were made from, so a replaced parameter is noticed); a copy never is
+            _VIEWS[net] = held
+    w1, b1, w2, b2, b3 = held[1]
+    w3t = linears[2].weight.detach().contiguous()  # (out, in): the kernels' w3t layout
+    n_in, h1w, h2w, n_out = w1.shape[0], w1.shape[1], w2.shape[1], w3t.shape[0]
+    x = np.ascontiguousarray(obs, dtype=np.float32)
+    h1, h2, out = np.empty(h1w, np.float32), np.empty(h2w, np.float32), np.empty(n_out, np.float32)
+    library().pf_forward(
+        1, 1, n_in, h1w, h2w, n_out, x.ctypes.data, _p(w1), _p(b1), _p(w2), _p(b2),
+        _p(w3t), _p(b3), True, h1.ctypes.data, h2.ctypes.data, out.ctypes.data,
+        _NO_WORK.ctypes.data,  # one row reads the hidden weights in place: no scratch
+    )  # fmt: skip
+    return out.astype(np.float64)
 
 
 # -- one TD3 update of every member with a batch -----------------------------------------

@@ -152,6 +152,40 @@ static void gemm(int M, int N, int K, const float *a, int64_t ars, int64_t acs,
                  const float *b, int64_t brs, int64_t bcs, const float *bias, int mode,
                  const float *mask, float *c, float *restrict work) {
     const int whole = N - N % NR;
+    if (M == 1 && bcs == 1) { /* one row (acting): B read in place, the same chains */
+        int n0 = 0;
+        for (; n0 + 2 * NR <= whole; n0 += 2 * NR) { /* four chains at once */
+            vn acc[4];
+            for (int q = 0; q < 4; ++q) acc[q] = bias ? vload(bias + n0 + q * W) : (vn){0};
+            for (int p = 0; p < K; ++p) {
+                const vn ap = vsplat(a[p * acs]);
+                const float *row = b + p * brs + n0;
+                acc[0] = vfma(ap, vload(row), acc[0]);
+                acc[1] = vfma(ap, vload(row + W), acc[1]);
+                acc[2] = vfma(ap, vload(row + 2 * W), acc[2]);
+                acc[3] = vfma(ap, vload(row + 3 * W), acc[3]);
+            }
+            for (int q = 0; q < 4; ++q)
+                vstore(c + n0 + q * W, finish(acc[q], mode, mask ? mask + n0 + q * W : 0));
+        }
+        for (; n0 < whole; n0 += NR) { /* two chains: NR columns */
+            vn acc0 = bias ? vload(bias + n0) : (vn){0};
+            vn acc1 = bias ? vload(bias + n0 + W) : (vn){0};
+            for (int p = 0; p < K; ++p) {
+                const vn ap = vsplat(a[p * acs]);
+                acc0 = vfma(ap, vload(b + p * brs + n0), acc0);
+                acc1 = vfma(ap, vload(b + p * brs + n0 + W), acc1);
+            }
+            vstore(c + n0, finish(acc0, mode, mask ? mask + n0 : 0));
+            vstore(c + n0 + W, finish(acc1, mode, mask ? mask + n0 + W : 0));
+        }
+        for (int n = whole; n < N; ++n) {
+            float acc = bias ? bias[n] : 0.0f;
+            for (int p = 0; p < K; ++p) acc = fmaf(a[p * acs], b[p * brs + n], acc);
+            c[n] = finish1(acc, mode, mask ? mask + n : 0);
+        }
+        return;
+    }
     float *restrict panels = work, *restrict apk = work + (int64_t)K * whole;
     for (int n0 = 0; n0 < whole; n0 += NR) { /* B in panels of NR columns, read along B */
         float *bp = panels + (int64_t)n0 * K;
