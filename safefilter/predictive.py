@@ -422,43 +422,14 @@ class PredictiveFilter:
             return np.array(passed), refs.T
 
         code, j, u, mg = search(margins, backup_firsts, one.u, len(plans))
-        return self._result(one, code, j, u, mg, k, time.perf_counter() - start)
+        low = mg[:k]
+        bind = int(np.argmin(low)) if k and low.min() < BIG else -1
+        out = np.concatenate([[mg.min(), bind], mg])
+        return self._result(
+            one, code, j, np.array(u, dtype=float), out, time.perf_counter() - start
+        )
 
     def _result(
-        self,
-        one: FilterResult,
-        code: int,
-        j: int,
-        u: NDArray[np.float64],
-        mg: NDArray[np.float64],
-        k: int,
-        elapsed: float,
-    ) -> PredictiveResult:
-        plan: Plan = PLANS[code]
-        if code == 1 and one.status == "passthrough":
-            plan = "kept"
-        status = (
-            "passthrough" if plan == "kept" else "infeasible" if plan == "none" else "projected"
-        )
-        low = mg[:k].tolist()
-        least = min(low) if low else BIG
-        u_out = u.copy() if u is not one.u else u  # one.u is fresh and read-only already
-        u_out.setflags(write=False)
-        res = PredictiveResult.__new__(PredictiveResult)
-        res.__dict__.update(one.__dict__)  # phi, active, slack, rows, clf, a conflict
-        res.__dict__.update(
-            u=u_out,
-            status=status,
-            solve_time=elapsed,
-            plan=plan,
-            backup=None if code == 3 else self.backups[j].name,
-            margin=float(mg.min()),
-            binding=low.index(least) if least < BIG else None,
-            one_step_status=one.status,
-        )
-        return res
-
-    def _fast_result(
         self,
         one: FilterResult,
         code: int,
@@ -467,8 +438,8 @@ class PredictiveFilter:
         out: NDArray,
         elapsed: float,
     ) -> PredictiveResult:
-        """The compiled call's result: ``out`` holds the smallest margin, the binding slot
-        (-1: none) and the margins, as ``pf_single`` writes them."""
+        """The result: ``out`` holds the plan's smallest margin, the binding slot (-1:
+        none) and the margins, as the C code's ``pf_single`` writes them."""
         plan: Plan = "kept" if code == 1 and one.status == "passthrough" else PLANS[code]
         if u is not one.u:
             u.setflags(write=False)

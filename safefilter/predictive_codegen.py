@@ -236,7 +236,7 @@ class CompiledPredictive:
         code, u = 1, one.u
         if j < 0:
             code, j, u = self._second(xa, oa, k, one.u, out)
-        return self.filter._fast_result(one, code, j, u, out, time.perf_counter() - start)
+        return self.filter._result(one, code, j, u, out, time.perf_counter() - start)
 
     def _second(
         self, x: NDArray, obstacles: NDArray, k: int, u1: NDArray, out: NDArray

@@ -53,6 +53,38 @@ static PyObject* sf_py_setup(PyObject* self, PyObject* args) {
   Py_RETURN_NONE;
 }
 
+/* What solve and control share: read (x, obstacles, u_ref) if they take the fast path
+ * (exact C-contiguous float64 arrays of the compiled shapes) and run sf_one with the GIL
+ * released. Returns its code, or SF_LONG_WAY where the inputs are for the long way; *k:
+ * the obstacles passed. */
+#define SF_LONG_WAY (-100)
+static int sf_fast(PyObject* const* args, npy_intp* k_out, double* u, double* slack,
+                   double* phi, unsigned char* active, double* clf, double* conf) {
+  const npy_intp *sx = NULL, *so = NULL, *su = NULL;
+  int has_o = !(SF_P == 0 && args[1] == Py_None);
+  const double* px = sf_array(args[0], 1, &sx);
+  const double* po = has_o ? sf_array(args[1], 2, &so) : NULL;
+  const double* pu_in = SF_COST ? NULL : sf_array(args[2], 1, &su);
+  if (px == NULL || (has_o && po == NULL) || (SF_COST ? args[2] != Py_None : pu_in == NULL))
+    return SF_LONG_WAY;
+  npy_intp k = has_o ? so[0] : 0;
+  if (sx[0] != SF_N || (!SF_COST && su[0] != SF_MU) || k > SF_K ||
+      (has_o && so[1] != SF_NO) || (SF_P == 0 && k > 0))
+    return SF_LONG_WAY;
+  double x[SF_N], o[SF_K * SF_NO + 1], mask[SF_K], uref[SF_MU];
+  memcpy(x, px, sizeof x);
+  if (k > 0) memcpy(o, po, sizeof(double) * (size_t)(k * SF_NO));
+  if (!SF_COST) memcpy(uref, pu_in, sizeof uref);
+  for (npy_intp j = 0; j < SF_K; ++j) mask[j] = j < k;
+  for (npy_intp j = k * SF_NO; j < SF_K * SF_NO; ++j) o[j] = 0.0;
+  int bad, steps, code;
+  Py_BEGIN_ALLOW_THREADS
+  code = sf_one(x, o, mask, uref, u, slack, phi, active, &bad, &steps, clf, conf);
+  Py_END_ALLOW_THREADS
+  *k_out = k;
+  return code;
+}
+
 /* solve(x, obstacles, u_ref, rows): obstacles may be None when the filter has no
  * per-obstacle index (SF_P == 0), u_ref is None for a filter with a cost (SF_COST); rows
  * (the filter's RowLayout) goes into the result. */
@@ -60,29 +92,10 @@ static PyObject* sf_py_solve(PyObject* self, PyObject* const* args, Py_ssize_t n
   double start = sf_now();
   (void)self;
   if (nargs != 4 || sf_result_type == NULL) Py_RETURN_NONE;
-  const npy_intp *sx = NULL, *so = NULL, *su = NULL;
-  int has_o = !(SF_P == 0 && args[1] == Py_None);
-  const double* px = sf_array(args[0], 1, &sx);
-  const double* po = has_o ? sf_array(args[1], 2, &so) : NULL;
-  const double* pu_in = SF_COST ? NULL : sf_array(args[2], 1, &su);
-  if (px == NULL || (has_o && po == NULL) || (SF_COST ? args[2] != Py_None : pu_in == NULL))
-    Py_RETURN_NONE;
-  npy_intp k = has_o ? so[0] : 0;
-  if (sx[0] != SF_N || (!SF_COST && su[0] != SF_MU) || k > SF_K ||
-      (has_o && so[1] != SF_NO) || (SF_P == 0 && k > 0))
-    Py_RETURN_NONE;
-  double x[SF_N], o[SF_K * SF_NO + 1], mask[SF_K], uref[SF_MU];
-  memcpy(x, px, sizeof x);
-  if (k > 0) memcpy(o, po, sizeof(double) * (size_t)(k * SF_NO));
-  if (!SF_COST) memcpy(uref, pu_in, sizeof uref);
-  for (npy_intp j = 0; j < SF_K; ++j) mask[j] = j < k;
-  for (npy_intp j = k * SF_NO; j < SF_K * SF_NO; ++j) o[j] = 0.0;
   double u[SF_M], slack, phi[SF_NS], clf[3 * SF_NC + 1], conf[SF_CONF_SIZE];
   unsigned char active[SF_NS];
-  int bad, steps, code;
-  Py_BEGIN_ALLOW_THREADS
-  code = sf_one(x, o, mask, uref, u, &slack, phi, active, &bad, &steps, clf, conf);
-  Py_END_ALLOW_THREADS
+  npy_intp k = 0;
+  int code = sf_fast(args, &k, u, &slack, phi, active, clf, conf);
   if (code < 0) Py_RETURN_NONE; /* an error or the far field: the long way */
   npy_intp dm = SF_MU, dk = SF_P * k + SF_S, dc[2] = {3, SF_NC};
   PyObject *pclf = NULL, *pconf = NULL;
@@ -149,29 +162,10 @@ done:
 static PyObject* sf_py_control(PyObject* self, PyObject* const* args, Py_ssize_t nargs) {
   (void)self;
   if (nargs != 3) Py_RETURN_NONE;
-  const npy_intp *sx = NULL, *so = NULL, *su = NULL;
-  int has_o = !(SF_P == 0 && args[1] == Py_None);
-  const double* px = sf_array(args[0], 1, &sx);
-  const double* po = has_o ? sf_array(args[1], 2, &so) : NULL;
-  const double* pu_in = SF_COST ? NULL : sf_array(args[2], 1, &su);
-  if (px == NULL || (has_o && po == NULL) || (SF_COST ? args[2] != Py_None : pu_in == NULL))
-    Py_RETURN_NONE;
-  npy_intp k = has_o ? so[0] : 0;
-  if (sx[0] != SF_N || (!SF_COST && su[0] != SF_MU) || k > SF_K ||
-      (has_o && so[1] != SF_NO) || (SF_P == 0 && k > 0))
-    Py_RETURN_NONE;
-  double x[SF_N], o[SF_K * SF_NO + 1], mask[SF_K], uref[SF_MU];
-  memcpy(x, px, sizeof x);
-  if (k > 0) memcpy(o, po, sizeof(double) * (size_t)(k * SF_NO));
-  if (!SF_COST) memcpy(uref, pu_in, sizeof uref);
-  for (npy_intp j = 0; j < SF_K; ++j) mask[j] = j < k;
-  for (npy_intp j = k * SF_NO; j < SF_K * SF_NO; ++j) o[j] = 0.0;
   double u[SF_M], slack, phi[SF_NS], clf[3 * SF_NC + 1], conf[SF_CONF_SIZE];
   unsigned char active[SF_NS];
-  int bad, steps, code;
-  Py_BEGIN_ALLOW_THREADS
-  code = sf_one(x, o, mask, uref, u, &slack, phi, active, &bad, &steps, clf, conf);
-  Py_END_ALLOW_THREADS
+  npy_intp k = 0;
+  int code = sf_fast(args, &k, u, &slack, phi, active, clf, conf);
   if (code < 0) Py_RETURN_NONE;
   npy_intp dm = SF_MU;
   PyObject* pu = PyArray_SimpleNew(1, &dm, NPY_DOUBLE);
