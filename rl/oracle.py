@@ -30,9 +30,11 @@ from __future__ import annotations
 
 import argparse
 import copy
+import sys
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -168,6 +170,28 @@ class Report:
     """Share of the policy's steps spent in the strips."""
 
 
+def query(
+    report: Report,
+    past: Sequence[Snapshot],
+    filt: Any,
+    goal: str,
+    lookahead: int,
+    forbid_strips: bool,
+    samples: int,
+    seed: int,
+) -> None:
+    """Query :func:`search` from :data:`HORIZONS` steps before the last of ``past`` (the
+    state a collision came from, or that had no safe control) and count the answers in
+    ``report`` (``goal`` "collision": ``avoidable``; "infeasible": ``escapable``)."""
+    queried = report.queried if goal == "collision" else report.infeasible_queried
+    found = report.avoidable if goal == "collision" else report.escapable
+    for h in HORIZONS:
+        if h < len(past):
+            queried[h] += 1
+            v = search(past[-1 - h], filt, goal, lookahead, forbid_strips, samples, seed)
+            found[h] += v.found is not None
+
+
 def run_episodes(
     filt: Any,
     policy: Callable[[NDArray[np.float64]], NDArray[np.float64]],
@@ -208,29 +232,10 @@ def run_episodes(
             if info["one_step_status"] == "infeasible" and not queried_infeasible:
                 queried_infeasible = True  # past[-1] is the state it had no safe control at
                 report.infeasible_episodes += 1
-                for h in HORIZONS:
-                    if h < len(past):
-                        report.infeasible_queried[h] += 1
-                        v = search(
-                            past[-1 - h],
-                            one_step,
-                            "infeasible",
-                            lookahead,
-                            forbid_strips,
-                            samples,
-                            seed,
-                        )
-                        report.escapable[h] += v.found is not None
+                query(report, past, one_step, "infeasible", lookahead, forbid_strips, samples, seed)
             if info["collision"]:
                 report.collisions += 1
-                for h in HORIZONS:
-                    if h < len(past):
-                        report.queried[h] += 1
-                        v = search(
-                            past[-1 - h], one_step, "collision", lookahead, forbid_strips,
-                            samples, seed,
-                        )  # fmt: skip
-                        report.avoidable[h] += v.found is not None
+                query(report, past, one_step, "collision", lookahead, forbid_strips, samples, seed)
             if terminated or truncated:
                 break
         if progress is not None:
@@ -277,9 +282,18 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m rl.oracle", description=__doc__.split("\n\n")[0]
     )
     parser.add_argument(
-        "--filter", default="ssa", choices=("ssa", "cbf", "linear_cbf", "predictive_ssa"),
-        help="the filter in front of the policy (default: ssa); the search's own filter is "
-        "always the one-step one (a predictive filter's)",
+        "--filter", default=None, choices=("ssa", "cbf", "linear_cbf", "predictive_ssa"),
+        help="the filter in front of the reference policy (default: ssa); the search's own "
+        "filter is always the one-step one (a predictive filter's); with --records, the "
+        "search's filter (default: the run's own)",
+    )  # fmt: skip
+    parser.add_argument("--records", type=Path, nargs="+", default=None, metavar="RUN",
+                        help="query recorded training runs (records files) instead of the "
+                        "reference policy: each is replayed here and must match its "
+                        "record bit for bit (rl.oracle_runs)")  # fmt: skip
+    parser.add_argument(
+        "--episodes", type=int, default=None,
+        help="with --records: each run's first N episodes (default: all)",
     )  # fmt: skip
     parser.add_argument("--range", type=float, default=None, dest="sensing_range",
                         help="the environment's sensing range (default: its 0.18)")  # fmt: skip
@@ -294,15 +308,47 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("need --lookahead >= 1, --samples >= 0 and FIRST < END")
     if args.sensing_range is not None and not args.sensing_range > 0:
         parser.error("--range must be positive")
-    filt = make_filter(args.filter)
+    if args.episodes is not None and (args.records is None or args.episodes < 1):
+        parser.error("--episodes needs --records and a positive number")
+    if args.records is not None and args.sensing_range is not None:
+        parser.error("--range is a run's own with --records (its variant's)")
+    for path in args.records or ():
+        if not path.is_file():
+            parser.error(f"--records {path}: no such file (a run's records, RUN.jsonl)")
+    if args.records is not None:
+        return _query_runs(args)
+    filt = make_filter(args.filter or "ssa")
     report = run_episodes(
         filt, goal_seeking_policy, range(*args.seeds), args.lookahead, args.forbid_strips,
         args.samples, progress=lambda s: print(s, flush=True),
         sensing_range=args.sensing_range,
     )  # fmt: skip
     print()
-    print(format_report(f"{args.filter} with the goal-seeking policy", report, args.forbid_strips))
+    name = f"{args.filter or 'ssa'} with the goal-seeking policy"
+    print(format_report(name, report, args.forbid_strips))
     return 0
+
+
+def _query_runs(args: argparse.Namespace) -> int:
+    from .oracle_runs import ReplayError, query_run
+    from .variants import make_filter
+
+    filt = None if args.filter is None else make_filter(args.filter)
+    failed = 0
+    for path in args.records:
+        try:
+            report = query_run(
+                path, args.episodes, filt, args.lookahead, args.forbid_strips, args.samples,
+                progress=lambda s: print(s, flush=True),
+            )  # fmt: skip
+        except ReplayError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            failed += 1
+            continue
+        print()
+        print(format_report(str(path), report, args.forbid_strips))
+        print()
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
