@@ -171,7 +171,9 @@ def _jobs(
 ) -> list[tuple[Any, tuple, list[str]]]:  # fmt: skip
     """The sweep's jobs: (function, arguments, labels of its runs). A single-trainer run
     is a job of its own; population runs of one learner config and dtype are dealt round
-    the ``workers`` populations in the sweep's (seed-major) order."""
+    the ``workers`` populations in the sweep's (seed-major) order: as few populations as
+    ``members`` allows, but no fewer than the group's share of the workers (so a sweep's
+    last few runs do not leave cores idle)."""
     jobs: list[tuple[Any, tuple, list[str]]] = []
     groups: dict[tuple, list[tuple[RunConfig, RunPaths]]] = {}
     for cfg, paths in todo:
@@ -180,8 +182,9 @@ def _jobs(
         else:
             one = (cfg, stop, paths, checkpoint_seconds, allow_mixed)
             jobs.append((_one, one, [_label(cfg)]))
+    share = max(1, workers // max(1, len(groups)))
     for group in groups.values():
-        n = min(workers, math.ceil(len(group) / members))  # no population half empty
+        n = min(len(group), workers, max(share, math.ceil(len(group) / members)))
         for w in range(n):
             part = group[w::n]
             cfgs, where = [c for c, _ in part], [p for _, p in part]

@@ -307,3 +307,30 @@ def test_the_default_precision_is_the_cpus_and_a_run_keeps_its_own(tmp_path, mon
     header = {"header": {"config": older.to_dict(), "config_hash": older.config_hash()}}
     older_paths.records.write_text(json.dumps(header) + "\n")
     assert [c.dtype for c in configs()] == ["float32", "bfloat16"]
+
+
+@pytest.mark.parametrize(
+    ("runs", "workers", "sizes"),
+    [
+        (1, 2, [1]),
+        (6, 2, [3, 3]),
+        (16, 2, [8, 8]),
+        (30, 2, [15, 15]),
+        (6, 1, [6]),
+        (3, 4, [1, 1, 1]),
+    ],
+)
+def test_population_runs_are_spread_over_the_workers(tmp_path, runs, workers, sizes):
+    """A sweep's last few runs (fewer than a population) still use every worker; more runs
+    than ``members`` per worker queue inside the worker's population."""
+    from rl.experiments import _jobs
+
+    cfgs = [
+        replace(tiny("SSA+RL", seed=s), trainer="population", dtype="portable") for s in range(runs)
+    ]
+    todo = [(c, RunPaths.of(c, tmp_path, tmp_path / "ck")) for c in cfgs]
+    jobs = _jobs(todo, StopRule(min_episodes=1), workers, 8, 60.0)
+    assert [len(labels) for _, _, labels in jobs] == sizes
+    assert sorted(label for _, _, labels in jobs for label in labels) == sorted(
+        f"SSA+RL seed {s}" for s in range(runs)
+    )
