@@ -216,10 +216,16 @@ class PredictiveFilter:
         self.backups = tuple(default_backups() if backups is None else backups)
         if not self.backups or not all(isinstance(b, Backup) for b in self.backups):
             raise ConfigurationError(
-                f"backups must be a non-empty sequence of Backup; got {backups!r}."
+                f"backups must be a non-empty sequence of Backup; got {backups!r}. Make "
+                "them with Backup.brake(), Backup.flee(), Backup.heading(degrees) or "
+                "Backup.custom(name, function), or leave backups out for the defaults."
             )
         if len({b.name for b in self.backups}) != len(self.backups):
-            raise ConfigurationError("backups must have distinct names.")
+            names = [b.name for b in self.backups]
+            raise ConfigurationError(
+                f"backups must have distinct names (a result names the backup it used); "
+                f"got {names}."
+            )
         if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
             raise ConfigurationError(f"horizon must be an integer >= 1; got {horizon!r}.")
         if not dt > 0 or not math.isfinite(dt):

@@ -180,9 +180,9 @@ def test_clear_errors():
         PredictiveFilter(SSA(index).compile(2))
     with pytest.raises(ConfigurationError, match="per-obstacle"):
         PredictiveFilter(SSA(StateIndex(system, system.state[1])))
-    with pytest.raises(ConfigurationError, match="Backup"):
+    with pytest.raises(ConfigurationError, match=r"Backup\.brake\(\)"):  # names the fix
         PredictiveFilter(SSA(index), backups=["brake"])
-    with pytest.raises(ConfigurationError, match="distinct"):
+    with pytest.raises(ConfigurationError, match="distinct.*'brake', 'brake'"):
         PredictiveFilter(SSA(index), backups=[Backup.brake(), Backup.brake()])
 
 
