@@ -23,7 +23,8 @@ must leave within :data:`LEAVE` steps and not come back.
 ``python -m rl.oracle`` runs filtered episodes of a reference policy, keeps copies of
 the last states, and queries the search at every collision (from 0, 5, 10, 20 and 50
 steps before it) and at the first state of each episode where the one-step filter has no
-safe control; it prints the fractions found avoidable.
+safe control; it prints the fractions found avoidable. ``--records RUN.jsonl`` asks the
+same of recorded training runs, replayed bit for bit (:mod:`rl.oracle_runs`).
 """
 
 from __future__ import annotations
@@ -333,7 +334,8 @@ def _query_runs(args: argparse.Namespace) -> int:
     from .oracle_runs import ReplayError, query_run
     from .variants import make_filter
 
-    filt = None if args.filter is None else make_filter(args.filter)
+    named = None if args.filter is None else make_filter(args.filter)
+    filt = getattr(named, "one_step", named)  # the search's filter is a one-step one
     failed = 0
     for path in args.records:
         try:
