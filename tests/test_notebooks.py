@@ -1,6 +1,7 @@
 """The notebooks run top to bottom as stored (without outputs); a failing cell fails CI."""
 
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -16,6 +17,7 @@ def test_notebooks_exist():
         "ssa_vs_cbf.ipynb",
         "define_your_own_index.ipynb",
         "any_robot.ipynb",
+        "looking_ahead.ipynb",
     }
 
 
@@ -60,6 +62,13 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
         assert "leader at 11 m/s or more: proved" in text
         assert "leader at 5 m/s: infeasible from t =" in text
         assert "leader at 12 m/s: never infeasible" in text
+    elif path.stem == "looking_ahead":
+        assert images == 2, f"one episode behind each filter; drew {images}"
+        counts = {
+            name: int(re.search(rf"^{name}: (\d+) of 30 episodes", text, re.M).group(1))
+            for name in ("SSA", "predictive SSA")
+        }
+        assert counts["predictive SSA"] < counts["SSA"], counts  # the pocket is seen coming
     else:
         assert images == 1, f"the closed loop; drew {images}"
         assert "refuted" in text or "proved" in text
