@@ -57,6 +57,19 @@ def test_a_record_the_replay_does_not_match_is_refused(rl_run, tmp_path):
         query_run(forged, filt=make_filter("ssa"), lookahead=5, samples=0)
 
 
+def test_a_record_older_than_a_field_still_replays(rl_run, tmp_path):
+    """Records written before the runner counted conflicts lack the field: the same episode."""
+    path, _ = rl_run
+    lines = path.read_text().splitlines()
+    older = [lines[0]] + [
+        json.dumps({k: v for k, v in json.loads(x).items() if k != "conflicts"}) for x in lines[1:]
+    ]
+    assert all("conflicts" not in x for x in older[1:])
+    (tmp_path / "seed0.jsonl").write_text("\n".join(older) + "\n")
+    report = query_run(tmp_path / "seed0.jsonl", episodes=2, filt=make_filter("ssa"), samples=0)
+    assert report.episodes == 2
+
+
 def test_a_population_run_replays_as_a_population_of_one(tmp_path):
     cfg = dataclasses.replace(
         tiny("SSA+RL", seed=0, steps=400), trainer="population", dtype="portable"
