@@ -36,6 +36,7 @@ from .index import SafetyIndex
 from .predictive import Backup, PredictiveFilter, PredictiveResult
 from .qp import Constraints
 from .result import BoundLabel, Conflict, FilterResult, RowLabel, RowLayout
+from .rollout import Rollout
 from .state_index import StateIndex
 from .systems import ControlAffineSystem, ObstacleModel
 
@@ -68,6 +69,7 @@ __all__ = [
     "ObstacleModel",
     "PredictiveFilter",
     "PredictiveResult",
+    "Rollout",
     "ProbabilisticShield",
     "RelativeDegreeError",
     "SafeFilterError",

@@ -39,7 +39,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -48,6 +48,9 @@ from numpy.typing import ArrayLike, NDArray
 from .errors import ConfigurationError
 from .filters.base import SafetyFilter
 from .result import FilterResult
+
+if TYPE_CHECKING:
+    from .rollout import Rollout
 
 Plan = Literal["kept", "modified", "backup", "none"]
 PLANS: tuple[Plan, ...] = ("kept", "modified", "backup", "none")
@@ -171,6 +174,20 @@ class PredictiveResult(FilterResult):
         return self.status != "passthrough" and (bool(self.active.any()) or self.plan == "backup")
 
 
+@dataclass(frozen=True)
+class _Pieces:
+    x: ca.SX
+    o: ca.SX
+    mask: ca.SX
+    k: ca.SX
+    fx: ca.SX
+    gx: ca.SX
+    o_next: ca.SX
+    firsts: list[ca.SX]
+    here: list[ca.SX]
+    end: list[ca.SX]
+
+
 class PredictiveFilter:
     """The one-step filter, looking ahead: see the module docstring.
 
@@ -248,6 +265,7 @@ class PredictiveFilter:
         self.n_obstacle = one_step.n_obstacle
         self._box_check()
         self._plans: dict[int, tuple[tuple[ca.Function, ...], ca.Function]] = {}
+        self._stages: dict[int, ca.Function] = {}
 
     def _box_check(self) -> None:
         x = self.system.state
@@ -326,19 +344,15 @@ class PredictiveFilter:
             best = ca.fmax(best, worst)
         return best, top
 
-    def _build(self, slots: int) -> tuple[tuple[ca.Function, ...], ca.Function]:
-        sysm, filt = self.system, self.one_step
-        n, m, n_o, big_n = sysm.n_x, sysm.n_u, self.n_obstacle, self.horizon
-        obst = filt.obstacle
+    def _pieces(self, slots: int) -> _Pieces:
+        """The plans' symbolic parts for ``slots`` obstacle slots, at a state ``x`` (the
+        system's own symbols), obstacles ``O``, their ``mask`` and the step ``k``."""
+        sysm, obst = self.system, self.one_step.obstacle
         assert obst is not None
         o_dot = ca.Function("o_dot", [obst.state], [obst.state_dot])
-        pos_fn = obst.kinematics_fn
         x = sysm.state  # the system's own symbols: its expressions (position, ...) use them
-        o = ca.SX.sym("O", n_o, slots)
-        mask = ca.SX.sym("mask", slots)
-        run = ca.SX.sym("run", slots + 1)  # the margins so far: per slot, then feasibility
-        k = ca.SX.sym("k")
-        u_in = ca.SX.sym("u_in", m)
+        o = ca.SX.sym("O", self.n_obstacle, slots)
+        mask, k = ca.SX.sym("mask", slots), ca.SX.sym("k")
         firsts = [self._clip(x, b.law(self, x, o, mask)) for b in self.backups]
         grid = [self._clip(x, ca.SX(c)) for c in self._grid()]
         fx, gx = sysm.dynamics_fn(x)
@@ -350,27 +364,36 @@ class PredictiveFilter:
             if self.keep_distance is None:
                 dist.append(ca.SX(BIG))
                 continue
-            d = ca.norm_2(p - pos_fn(o[:, j])[0]) - self.keep_distance - grow
+            d = ca.norm_2(p - obst.kinematics_fn(o[:, j])[0]) - self.keep_distance - grow
             dist.append(ca.if_else(mask[j] > 0, d, BIG))
+        here, end = [], []
+        for u_b in firsts:
+            # the one-step filter has a safe control here: the backup's, or one of the grid's
+            feasible, top = self._feasibility(x, o, mask, [u_b, *grid], slots)
+            here.append(ca.vertcat(*dist, feasible))  # the margins at this state
+            clear = ca.vertcat(*dist, ca.fmin(feasible, -top))
+            end.append(here[-1] if self.terminal == "feasible" else clear)
+        return _Pieces(x, o, mask, k, fx, gx, o_next, firsts, here, end)
+
+    def _build(self, slots: int) -> tuple[tuple[ca.Function, ...], ca.Function]:
+        n, m, n_o, big_n = self.system.n_x, self.system.n_u, self.n_obstacle, self.horizon
+        pc = self._pieces(slots)
+        x, o, mask, k, fx, gx, o_next = pc.x, pc.o, pc.mask, pc.k, pc.fx, pc.gx, pc.o_next
+        run = ca.SX.sym("run", slots + 1)  # the margins so far: per slot, then feasibility
+        u_in = ca.SX.sym("u_in", m)
         acc = ca.vertcat(x, ca.vec(o), run)
         first = ca.Function(  # u0 from the state now: no check (the filter's own answer)
             "pf_first", [acc, u_in],
             [ca.vertcat(x + self.dt * (fx + gx @ u_in), ca.vec(o_next), run)],
         )  # fmt: skip
         plans = []
-        for j, u_b in enumerate(firsts):
-            # the one-step filter has a safe control here: the backup's, or one of the grid's
-            feasible, top = self._feasibility(x, o, mask, [u_b, *grid], slots)
-            here = ca.vertcat(*dist, feasible)  # the margins at this state
+        for j, u_b in enumerate(pc.firsts):
             x_next = x + self.dt * (fx + gx @ u_b)
             step = ca.Function(
                 f"pf_step_{j}", [acc, mask, k],
-                [ca.vertcat(x_next, ca.vec(o_next), ca.fmin(run, here))],
+                [ca.vertcat(x_next, ca.vec(o_next), ca.fmin(run, pc.here[j]))],
             )  # fmt: skip
-            end = (
-                here if self.terminal == "feasible" else ca.vertcat(*dist, ca.fmin(feasible, -top))
-            )
-            finish = ca.Function(f"pf_end_{j}", [acc, mask, k], [ca.fmin(run, end)])
+            finish = ca.Function(f"pf_end_{j}", [acc, mask, k], [ca.fmin(run, pc.end[j])])
             mx, mo, mm, mu = (
                 ca.MX.sym("x", n), ca.MX.sym("O", n_o, slots), ca.MX.sym("mask", slots),
                 ca.MX.sym("u0", m),
@@ -390,9 +413,24 @@ class PredictiveFilter:
                 )  # fmt: skip
             )
         laws = ca.Function(
-            "pf_laws_fn", [x, o, mask], [ca.horzcat(*firsts)], ["x", "O", "mask"], ["U"]
+            "pf_laws_fn", [x, o, mask], [ca.horzcat(*pc.firsts)], ["x", "O", "mask"], ["U"]
         )
         return tuple(plans), laws
+
+    def rollout(
+        self,
+        x: ArrayLike,
+        obstacles: ArrayLike | None,
+        u0: ArrayLike,
+        backup: str | int = 0,
+    ) -> Rollout:
+        """The plan that starts with ``u0`` and goes on with ``backup`` (its name or its
+        place in ``backups``), step by step: the predicted states and obstacles and the
+        margins at each step (:class:`Rollout`), to see where and why a plan fails.
+        ``rollout(x, obstacles, result.u, result.backup).margin`` is ``result.margin``."""
+        from .rollout import rollout
+
+        return rollout(self, x, obstacles, u0, backup)
 
     # -- the call ----------------------------------------------------------------------
     def __call__(
@@ -410,12 +448,8 @@ class PredictiveFilter:
         one = self.one_step.filter(x, obstacles, u_ref)  # checks the inputs, naming a bad one
         xa, oa, _ = self.one_step.check_inputs(x, obstacles)
         k = oa.shape[0]
-        slots = max(k, 1)
-        o = np.zeros((slots, self.n_obstacle))
-        o[:k] = oa
-        mask = np.zeros(slots)
-        mask[:k] = 1.0
-        plans, laws = self.plan_functions(slots)
+        o, mask = padded(oa, self.n_obstacle)
+        plans, laws = self.plan_functions(len(mask))
 
         def margins(j: int, u0: NDArray[np.float64]) -> NDArray[np.float64]:
             return np.asarray(plans[j](xa, o.T, mask, u0), dtype=np.float64).reshape(-1)
@@ -469,7 +503,16 @@ class PredictiveFilter:
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_plans"] = {}  # CasADi functions: rebuilt on the other side
+        state["_stages"] = {}
         return state
+
+
+def padded(obstacles: NDArray[np.float64], n_o: int) -> tuple[NDArray, NDArray]:
+    """The obstacles in ``max(K, 1)`` slots (an empty slot zeros) and the slots' mask."""
+    k = obstacles.shape[0]
+    o, mask = np.zeros((max(k, 1), n_o)), np.zeros(max(k, 1))
+    o[:k], mask[:k] = obstacles, 1.0
+    return o, mask
 
 
 def _law(fn: ca.Function, x: NDArray, o: NDArray, mask: NDArray) -> NDArray[np.float64]:

@@ -212,6 +212,13 @@ class CompiledPredictive:
     def __reduce__(self) -> tuple:
         return (_reattach, (self.filter, self.max_obstacles, self._cache_dir))
 
+    def rollout(
+        self, x: ArrayLike, obstacles: ArrayLike | None, u0: ArrayLike, backup: str | int = 0
+    ) -> Any:
+        """A plan step by step, for inspection: the uncompiled filter's
+        :meth:`~safefilter.predictive.PredictiveFilter.rollout` (in CasADi)."""
+        return self.filter.rollout(x, obstacles, u0, backup)
+
     def __call__(
         self, x: ArrayLike, obstacles: ArrayLike | None, u_ref: ArrayLike | None
     ) -> PredictiveResult:

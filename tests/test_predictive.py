@@ -241,3 +241,37 @@ def test_the_vector_environment_filters_in_one_batch(tmp_path):
             assert info["filter_status"][i] == codes[one.status]
         if (term | trunc).any():
             break
+
+
+def test_a_rollout_shows_the_plan_step_by_step():
+    """Its margins, minimised over the steps, are the plan function's; from a result's
+    control and backup it holds with the result's margin; its states follow the model."""
+    pf, rng = predictive(horizon=6), np.random.default_rng(5)
+    failed = 0
+    for _ in range(40):
+        x, o, u_ref = scene(rng)
+        res = pf(x, o, u_ref)
+        k, slots = len(o), max(len(o), 1)
+        padded, mask = np.zeros((slots, 4)), np.zeros(slots)
+        padded[:k], mask[:k] = o, 1.0
+        plans, _ = pf.plan_functions(slots)
+        for j, u0 in ((0, u_ref), (len(pf.backups) - 1, rng.uniform(-0.04, 0.04, 2))):
+            ro = pf.rollout(x, o, u0, pf.backups[j].name)
+            mg = np.asarray(plans[j](x, padded.T, mask, u0)).reshape(-1)
+            assert np.array_equal(ro.margins.min(axis=0), np.r_[mg[:k], mg[slots]])
+            assert ro.states.shape == (7, 4) and ro.controls.shape == (6, 2)
+            assert ro.obstacles.shape == (7, k, 4)
+            np.testing.assert_allclose(ro.states[1], np.r_[x[:2] + x[2:] + u0, x[2:] + u0])
+            np.testing.assert_allclose(ro.obstacles[-1, :, :2], o[:, :2] + 6 * o[:, 2:])
+            failed += not ro.holds
+            if not ro.holds:
+                step = ro.first_failure
+                assert ro.margins[step - 1].min() < 0 <= ro.margins[: step - 1].min(initial=1.0)
+        if res.plan != "none":
+            ro = pf.rollout(x, o, res.u, res.backup)
+            assert ro.holds and ro.first_failure is None and ro.margin == res.margin
+    assert failed  # some plans fail, and say where
+    with pytest.raises(ConfigurationError, match="not one of"):
+        pf.rollout(x, o, u_ref, "reverse")
+    compiled = pf.compile(8)
+    assert compiled.rollout(x, o, u_ref, 1).margin == pf.rollout(x, o, u_ref, 1).margin
