@@ -69,6 +69,7 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
             for name in ("SSA", "predictive SSA")
         }
         assert counts["predictive SSA"] < counts["SSA"], counts  # the pocket is seen coming
+        assert "2 steps before: SSA's answer, then braking: holds False" in text
     else:
         assert images == 1, f"the closed loop; drew {images}"
         assert "refuted" in text or "proved" in text
