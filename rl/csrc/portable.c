@@ -25,6 +25,7 @@
 
 #define LANES 16 /* the chains of a dot product, whatever the vector width */
 #define MR 6     /* rows of a matmul's output block */
+#define CHUNK 48 /* rows a forward pass takes through its three layers at a time (MR's multiple) */
 
 /* vn: the widest vector this build has (W floats); vfma(a, b, c) = a * b + c in every
  * lane, rounded once */
@@ -147,6 +148,50 @@ static inline void block(int M, int N, int K, int m0, int n0, const float *restr
     }
 }
 
+/* B's whole column blocks packed NR at a time, read along B: panel n0 / NR at n0 * K */
+static void pack_panels(int N, int K, const float *b, int64_t brs, int64_t bcs,
+                        float *restrict panels) {
+    const int whole = N - N % NR;
+    for (int n0 = 0; n0 < whole; n0 += NR) {
+        float *bp = panels + (int64_t)n0 * K;
+        if (bcs >= brs)
+            for (int j = 0; j < NR; ++j)
+                for (int p = 0; p < K; ++p) bp[p * NR + j] = b[p * brs + (n0 + j) * bcs];
+        else
+            for (int p = 0; p < K; ++p)
+                for (int j = 0; j < NR; ++j) bp[p * NR + j] = b[p * brs + (n0 + j) * bcs];
+    }
+}
+
+/* C = init + A B with B's panels already packed (pack_panels); the columns past the last
+ * whole block read B itself. apk: K * MR floats */
+static void gemm_packed(int M, int N, int K, const float *a, int64_t ars, int64_t acs,
+                        const float *panels, const float *b, int64_t brs, int64_t bcs,
+                        const float *bias, int mode, const float *mask, float *c,
+                        float *restrict apk) {
+    const int whole = N - N % NR;
+    for (int c0 = 0; c0 < whole; c0 += NC) /* NC columns at a time: their panels in L2 */
+        for (int m0 = 0; m0 < M; m0 += MR) {
+            const float *rows = a + m0 * ars;
+            int64_t ra = ars, pa = acs;
+            if (acs != 1 || m0 + MR > M) { /* A's MR rows packed, zeros past M */
+                for (int p = 0; p < K; ++p)
+                    for (int r = 0; r < MR; ++r)
+                        apk[p * MR + r] = m0 + r < M ? a[(m0 + r) * ars + p * acs] : 0.0f;
+                rows = apk, ra = 1, pa = MR;
+            }
+            for (int n0 = c0; n0 < whole && n0 < c0 + NC; n0 += NR)
+                block(M, N, K, m0, n0, rows, ra, pa, panels + (int64_t)n0 * K, bias, mode, mask, c);
+        }
+    for (int n = whole; n < N; ++n) /* columns past the last whole block: the same chains */
+        for (int m = 0; m < M; ++m) {
+            float acc = bias ? bias[n] : 0.0f;
+            for (int p = 0; p < K; ++p) acc = fmaf(a[m * ars + p * acs], b[p * brs + n * bcs], acc);
+            const int64_t at = (int64_t)m * N + n;
+            c[at] = finish1(acc, mode, mask ? mask + at : 0);
+        }
+}
+
 /* work: K * N + K * MR floats */
 static void gemm(int M, int N, int K, const float *a, int64_t ars, int64_t acs,
                  const float *b, int64_t brs, int64_t bcs, const float *bias, int mode,
@@ -186,36 +231,9 @@ static void gemm(int M, int N, int K, const float *a, int64_t ars, int64_t acs,
         }
         return;
     }
-    float *restrict panels = work, *restrict apk = work + (int64_t)K * whole;
-    for (int n0 = 0; n0 < whole; n0 += NR) { /* B in panels of NR columns, read along B */
-        float *bp = panels + (int64_t)n0 * K;
-        if (bcs >= brs)
-            for (int j = 0; j < NR; ++j)
-                for (int p = 0; p < K; ++p) bp[p * NR + j] = b[p * brs + (n0 + j) * bcs];
-        else
-            for (int p = 0; p < K; ++p)
-                for (int j = 0; j < NR; ++j) bp[p * NR + j] = b[p * brs + (n0 + j) * bcs];
-    }
-    for (int c0 = 0; c0 < whole; c0 += NC) /* NC columns at a time: their panels in L2 */
-        for (int m0 = 0; m0 < M; m0 += MR) {
-            const float *rows = a + m0 * ars;
-            int64_t ra = ars, pa = acs;
-            if (acs != 1 || m0 + MR > M) { /* A's MR rows packed, zeros past M */
-                for (int p = 0; p < K; ++p)
-                    for (int r = 0; r < MR; ++r)
-                        apk[p * MR + r] = m0 + r < M ? a[(m0 + r) * ars + p * acs] : 0.0f;
-                rows = apk, ra = 1, pa = MR;
-            }
-            for (int n0 = c0; n0 < whole && n0 < c0 + NC; n0 += NR)
-                block(M, N, K, m0, n0, rows, ra, pa, panels + (int64_t)n0 * K, bias, mode, mask, c);
-        }
-    for (int n = whole; n < N; ++n) /* columns past the last whole block: the same chains */
-        for (int m = 0; m < M; ++m) {
-            float acc = bias ? bias[n] : 0.0f;
-            for (int p = 0; p < K; ++p) acc = fmaf(a[m * ars + p * acs], b[p * brs + n * bcs], acc);
-            const int64_t at = (int64_t)m * N + n;
-            c[at] = finish1(acc, mode, mask ? mask + at : 0);
-        }
+    pack_panels(N, K, b, brs, bcs, work);
+    gemm_packed(M, N, K, a, ars, acs, work, b, brs, bcs, bias, mode, mask, c,
+                work + (int64_t)K * whole);
 }
 
 /* h2 = relu(h1 @ w2 + b2), per slot; panel: scratch of H * (N + MR) floats */
@@ -389,9 +407,25 @@ void pf_forward(int S, int B, int I, int H1, int H2, int N, const float *x, cons
                 const float *b3, int squash, float *h1, float *h2, float *out, float *work) {
     for (int64_t s = 0; s < S; ++s) {
         float *h1s = h1 + s * B * H1, *h2s = h2 + s * B * H2;
-        pf_layer1(1, B, I, H1, x + s * B * I, w1 + s * I * H1, b1 + s * H1, h1s);
-        pf_hidden(1, B, H1, H2, h1s, w2 + s * H1 * H2, b2 + s * H2, h2s, work);
-        pf_output(1, B, H2, N, h2s, w3t + s * N * H2, b3 + s * N, squash, out + s * B * N);
+        const float *w2s = w2 + s * H1 * H2;
+        if (B == 1) { /* acting: one row reads the hidden weights in place */
+            pf_layer1(1, B, I, H1, x + s * B * I, w1 + s * I * H1, b1 + s * H1, h1s);
+            pf_hidden(1, B, H1, H2, h1s, w2s, b2 + s * H2, h2s, work);
+            pf_output(1, B, H2, N, h2s, w3t + s * N * H2, b3 + s * N, squash, out + s * B * N);
+            continue;
+        }
+        /* the rows in chunks, each through all three layers while its activations are in
+         * cache; the hidden weights packed once per slot (the same sums, in the same order) */
+        pack_panels(H2, H1, w2s, H2, 1, work);
+        for (int r0 = 0; r0 < B; r0 += CHUNK) {
+            const int rows = B - r0 < CHUNK ? B - r0 : CHUNK;
+            float *h1r = h1s + (int64_t)r0 * H1, *h2r = h2s + (int64_t)r0 * H2;
+            pf_layer1(1, rows, I, H1, x + (s * B + r0) * I, w1 + s * I * H1, b1 + s * H1, h1r);
+            gemm_packed(rows, H2, H1, h1r, H1, 1, work, w2s, H2, 1, b2 + s * H2, RELU, 0, h2r,
+                        work + (int64_t)H1 * (H2 - H2 % NR));
+            pf_output(1, rows, H2, N, h2r, w3t + s * N * H2, b3 + s * N, squash,
+                      out + (s * B + r0) * N);
+        }
     }
 }
 
