@@ -23,6 +23,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .oracle import HORIZONS, Report, Snapshot, in_strips, query
 
 
@@ -53,9 +55,7 @@ def query_run(
     import torch
 
     from .config import RunConfig
-    from .population import Population
-    from .records import read_records, same_episode
-    from .runner import Trainer
+    from .records import read_records
     from .variants import variant
 
     header, recorded = read_records(records)
@@ -68,8 +68,34 @@ def query_run(
     cfg = RunConfig.from_dict(header["config"])
     if variant(cfg.variant).algo != "td3":
         raise ReplayError(f"{records}: CPO runs are not replayed by the oracle (TD3 runs only).")
+    threads = torch.get_num_threads()
+    flushing = bool(np.float64(5e-324) * np.float64(1.0) == 0.0)
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)  # as the sweep's workers run
+    try:
+        return _replay(records, header, recorded, n, cfg, filt, lookahead, forbid_strips,
+                       samples, progress)  # fmt: skip
+    finally:  # the process's own floating-point mode and threads back
+        torch.set_flush_denormal(flushing)
+        torch.set_num_threads(threads)
+
+
+def _replay(
+    records: Path,
+    header: dict[str, Any],
+    recorded: list[dict[str, Any]],
+    n: int,
+    cfg: Any,
+    filt: Any,
+    lookahead: int,
+    forbid_strips: bool,
+    samples: int,
+    progress: Callable[[str], None] | None,
+) -> Report:
+    from .population import Population
+    from .records import same_episode
+    from .runner import Trainer
+
     population = getattr(cfg, "trainer", "single") == "population"
     trainer = Trainer(cfg)
     pop = None

@@ -5,7 +5,9 @@ long enough for, and a record that the replay does not match is refused."""
 import dataclasses
 import json
 
+import numpy as np
 import pytest
+import torch
 from rl_helpers import tiny
 
 from rl.config import StopRule
@@ -29,7 +31,11 @@ def rl_run(tmp_path_factory):
 
 def test_collisions_of_a_run_are_queried_from_each_horizon(rl_run):
     path, records = rl_run
+    threads = torch.get_num_threads()
     report = query_run(path, filt=make_filter("ssa"), lookahead=20, samples=2)
+    # it replays as the sweep's workers run (subnormals flushed, one thread), then gives
+    # the process its own mode back
+    assert np.float64(5e-324) * np.float64(1.0) != 0.0 and torch.get_num_threads() == threads
     assert report.episodes == 3 and report.collisions == 1
     assert records[2]["steps"] > max(HORIZONS)
     assert all(report.queried[h] == 1 for h in HORIZONS)
