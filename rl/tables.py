@@ -30,7 +30,7 @@ import numpy as np
 from .config import CPOSettings, StopRule, threshold_episode
 from .records import RecordsError, read_records
 from .runner import ABLATION_TAGS
-from .variants import BASELINES, CPO_MAIN, VARIANTS
+from .variants import BASELINES, CPO_MAIN, PREDICTIVE, VARIANTS
 
 PAPER_TABLE1 = {  # success %, failure %, collision %, reward
     "RL": (2.0, 66.3, 31.7, -118.6),
@@ -347,7 +347,8 @@ def write_tables(
     if efficiency is None:
         efficiency = any(len(r) > safety_episodes for rows in eff.values() for _, r in rows)
     parts = []
-    md1, csv1 = table1(_only(runs, VARIANTS), safety_episodes)
+    table_rows = {**VARIANTS, **PREDICTIVE}  # the paper's variants, then the look-ahead's
+    md1, csv1 = table1(_only(runs, table_rows), safety_episodes)
     parts.append((
         "table1",
         f"Table I (first {safety_episodes} training episodes per run; mean over seeds "
@@ -356,7 +357,7 @@ def write_tables(
         csv1,
     ))  # fmt: skip
     if efficiency:
-        md2, csv2 = table2(_only(eff, VARIANTS), cap, efficiency_seeds)
+        md2, csv2 = table2(_only(eff, table_rows), cap, efficiency_seeds)
         parts.append((
             "table2",
             f"Table II (episodes and environment steps until the last-20 mean reward "

@@ -334,3 +334,17 @@ def test_population_runs_are_spread_over_the_workers(tmp_path, runs, workers, si
     assert sorted(label for _, _, labels in jobs for label in labels) == sorted(
         f"SSA+RL seed {s}" for s in range(runs)
     )
+
+
+def test_table_one_has_the_look_ahead_rows(tmp_path):
+    """Runs of a predictive variant get their Table I row beside the paper's variants."""
+    shutil.copytree(DATA, tmp_path / "results")
+    records = tmp_path / "results" / "records"
+    shutil.copytree(records / "ssa-rl", records / "predictive-ssa-rl")
+    for path in (records / "predictive-ssa-rl").glob("*.jsonl"):
+        lines = path.read_text().splitlines()
+        head = json.loads(lines[0])
+        head["header"]["config"]["variant"] = "Predictive SSA+RL"
+        path.write_text("\n".join([json.dumps(head), *lines[1:]]) + "\n")
+    text = write_tables(tmp_path / "results", cap=60, safety_episodes=50)
+    assert "| Predictive SSA+RL | 3/3 |" in text and "| SSA+RL | 3/3 |" in text
