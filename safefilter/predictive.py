@@ -507,10 +507,14 @@ class PredictiveFilter:
         return state
 
 
-def padded(obstacles: NDArray[np.float64], n_o: int) -> tuple[NDArray, NDArray]:
-    """The obstacles in ``max(K, 1)`` slots (an empty slot zeros) and the slots' mask."""
+def padded(
+    obstacles: NDArray[np.float64], n_o: int, slots: int | None = None
+) -> tuple[NDArray, NDArray]:
+    """The obstacles in ``slots`` slots (default ``max(K, 1)``; an empty slot zeros) and the
+    slots' mask."""
     k = obstacles.shape[0]
-    o, mask = np.zeros((max(k, 1), n_o)), np.zeros(max(k, 1))
+    n = max(k, 1) if slots is None else slots
+    o, mask = np.zeros((n, n_o)), np.zeros(n)
     o[:k], mask[:k] = obstacles, 1.0
     return o, mask
 

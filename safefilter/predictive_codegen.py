@@ -33,7 +33,7 @@ from .codegen import (
     real,
 )
 from .errors import CodegenError, InputShapeError
-from .predictive import BIG, PLANS, PredictiveResult
+from .predictive import BIG, PLANS, PredictiveResult, padded
 
 if TYPE_CHECKING:
     from .predictive import PredictiveFilter
@@ -251,8 +251,7 @@ class CompiledPredictive:
         """The search's second part (no plan from u1): the backups' first controls, through
         the one-step filter and as they are. Fills ``out`` as ``pf_single`` does."""
         b, slots = self._b, self._k
-        o, mask = np.zeros((slots, self._n_o)), np.zeros(slots)
-        o[:k], mask[:k] = obstacles, 1.0
+        o, mask = padded(obstacles[:k], self._n_o, slots)
         laws = np.empty((b, self._m))
         self._lib.pf_laws(x.ctypes.data, o.ctypes.data, mask.ctypes.data, laws.ctypes.data)
         passed = self.one_step.batch(
