@@ -95,6 +95,30 @@ static float dot(const float *restrict a, const float *restrict b, int n) {
     return s;
 }
 
+/* four dots at once, out[q] = dot(a[q], b[q], n) with the same chains and sums: enough
+ * independent chains to keep both FMA units busy (one dot alone waits on its latency) */
+static void dot4(const float *const a[4], const float *const b[4], int n, float out[4]) {
+    vn acc[4][LANES / W];
+    for (int q = 0; q < 4; ++q)
+        for (int v = 0; v < LANES / W; ++v) acc[q][v] = (vn){0};
+    const int whole = n - n % LANES;
+    for (int k = 0; k < whole; k += LANES)
+#pragma GCC unroll 4
+        for (int q = 0; q < 4; ++q)
+#pragma GCC unroll 4
+            for (int v = 0; v < LANES / W; ++v)
+                acc[q][v] = vfma(vload(a[q] + k + v * W), vload(b[q] + k + v * W), acc[q][v]);
+    for (int q = 0; q < 4; ++q) {
+        float t[LANES];
+        for (int v = 0; v < LANES / W; ++v) vstore(t + v * W, acc[q][v]);
+        for (int w = LANES / 2; w > 0; w /= 2)
+            for (int j = 0; j < w; ++j) t[j] += t[j + w];
+        float s = t[0];
+        for (int k = whole; k < n; ++k) s = fmaf(a[q][k], b[q][k], s);
+        out[q] = s;
+    }
+}
+
 /* ---- the matmul: C (M x N) = init + sum_p A(m, p) B(p, n), p ascending ----------------
  * A(m, p) = a[m * ars + p * acs]; B(p, n) = b[p * brs + n * bcs]; init: bias[n] (or 0);
  * then relu (mode RELU) or the mask of another matrix (mode MASK: C = 0 where mask(m, n)
@@ -122,16 +146,17 @@ static float finish1(float acc, int mode, const float *mask_at) {
     } while (0)
 
 /* the MR x NR block at (m0, n0) from A's rows (A(m0 + r, p) = apk[r * ra + p * pa]) and
- * B's packed panel (bp[p * NR + j]), rows past M not stored */
+ * B's columns n0.. (B(p, n0 + j) = bp[p * bps + j]: a packed panel, bps = NR, or B's rows
+ * in place), rows past M not stored */
 static inline void block(int M, int N, int K, int m0, int n0, const float *restrict apk,
-                         int64_t ra, int64_t pa, const float *restrict bp, const float *bias,
-                         int mode, const float *mask, float *c) {
+                         int64_t ra, int64_t pa, const float *restrict bp, int64_t bps,
+                         const float *bias, int mode, const float *mask, float *c) {
     const vn i0 = bias ? vload(bias + n0) : (vn){0}, i1 = bias ? vload(bias + n0 + W) : (vn){0};
     vn x0 = i0, x1 = i0, x2 = i0, x3 = i0, x4 = i0, x5 = i0;
     vn y0 = i1, y1 = i1, y2 = i1, y3 = i1, y4 = i1, y5 = i1;
 #pragma GCC unroll 4
     for (int p = 0; p < K; ++p) {
-        const vn b0 = vload(bp + p * NR), b1 = vload(bp + p * NR + W);
+        const vn b0 = vload(bp + p * bps), b1 = vload(bp + p * bps + W);
         const float *ap = apk + p * pa;
         ROW(0);
         ROW(1);
@@ -148,23 +173,55 @@ static inline void block(int M, int N, int K, int m0, int n0, const float *restr
     }
 }
 
-/* B's whole column blocks packed NR at a time, read along B: panel n0 / NR at n0 * K */
+#if defined(__AVX2__)
+/* the 8 x 8 block at src (rows ss floats apart) transposed into dst (rows ds apart) */
+static inline void transpose8(const float *src, int64_t ss, float *dst, int64_t ds) {
+    __m256 r[8], t[8];
+    for (int i = 0; i < 8; ++i) r[i] = _mm256_loadu_ps(src + i * ss);
+    for (int i = 0; i < 8; i += 2) {
+        t[i] = _mm256_unpacklo_ps(r[i], r[i + 1]);
+        t[i + 1] = _mm256_unpackhi_ps(r[i], r[i + 1]);
+    }
+    for (int i = 0; i < 8; i += 4) {
+        r[i] = _mm256_shuffle_ps(t[i], t[i + 2], 0x44);
+        r[i + 1] = _mm256_shuffle_ps(t[i], t[i + 2], 0xee);
+        r[i + 2] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0x44);
+        r[i + 3] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0xee);
+    }
+    for (int i = 0; i < 4; ++i) {
+        _mm256_storeu_ps(dst + i * ds, _mm256_permute2f128_ps(r[i], r[i + 4], 0x20));
+        _mm256_storeu_ps(dst + (i + 4) * ds, _mm256_permute2f128_ps(r[i], r[i + 4], 0x31));
+    }
+}
+#endif
+
+/* B's whole column blocks packed NR at a time (copies: no arithmetic): panel n0 / NR at
+ * n0 * K. B's rows copied whole where they are contiguous (bcs = 1); a transposed B
+ * (brs = 1) 8 x 8 blocks at a time where the build has AVX2 */
 static void pack_panels(int N, int K, const float *b, int64_t brs, int64_t bcs,
                         float *restrict panels) {
     const int whole = N - N % NR;
     for (int n0 = 0; n0 < whole; n0 += NR) {
         float *bp = panels + (int64_t)n0 * K;
-        if (bcs >= brs)
-            for (int j = 0; j < NR; ++j)
-                for (int p = 0; p < K; ++p) bp[p * NR + j] = b[p * brs + (n0 + j) * bcs];
-        else
-            for (int p = 0; p < K; ++p)
-                for (int j = 0; j < NR; ++j) bp[p * NR + j] = b[p * brs + (n0 + j) * bcs];
+        if (bcs == 1) {
+            for (int p = 0; p < K; ++p) memcpy(bp + p * NR, b + p * brs + n0, sizeof(float) * NR);
+            continue;
+        }
+        int p0 = 0;
+#if defined(__AVX2__)
+        if (brs == 1)
+            for (; p0 + 8 <= K; p0 += 8)
+                for (int j = 0; j < NR; j += 8)
+                    transpose8(b + (int64_t)(n0 + j) * bcs + p0, bcs, bp + p0 * NR + j, NR);
+#endif
+        for (int j = 0; j < NR; ++j)
+            for (int p = p0; p < K; ++p) bp[p * NR + j] = b[p * brs + (n0 + j) * bcs];
     }
 }
 
-/* C = init + A B with B's panels already packed (pack_panels); the columns past the last
- * whole block read B itself. apk: K * MR floats */
+/* C = init + A B with B's panels already packed (pack_panels), or B's rows read in place
+ * where panels is NULL (bcs = 1); the columns past the last whole block read B itself.
+ * apk: K * MR floats */
 static void gemm_packed(int M, int N, int K, const float *a, int64_t ars, int64_t acs,
                         const float *panels, const float *b, int64_t brs, int64_t bcs,
                         const float *bias, int mode, const float *mask, float *c,
@@ -175,13 +232,18 @@ static void gemm_packed(int M, int N, int K, const float *a, int64_t ars, int64_
             const float *rows = a + m0 * ars;
             int64_t ra = ars, pa = acs;
             if (acs != 1 || m0 + MR > M) { /* A's MR rows packed, zeros past M */
-                for (int p = 0; p < K; ++p)
-                    for (int r = 0; r < MR; ++r)
-                        apk[p * MR + r] = m0 + r < M ? a[(m0 + r) * ars + p * acs] : 0.0f;
+                if (ars == 1 && m0 + MR <= M) /* a transposed A: each p's MR rows adjacent */
+                    for (int p = 0; p < K; ++p)
+                        memcpy(apk + p * MR, a + m0 + p * acs, sizeof(float) * MR);
+                else
+                    for (int p = 0; p < K; ++p)
+                        for (int r = 0; r < MR; ++r)
+                            apk[p * MR + r] = m0 + r < M ? a[(m0 + r) * ars + p * acs] : 0.0f;
                 rows = apk, ra = 1, pa = MR;
             }
             for (int n0 = c0; n0 < whole && n0 < c0 + NC; n0 += NR)
-                block(M, N, K, m0, n0, rows, ra, pa, panels + (int64_t)n0 * K, bias, mode, mask, c);
+                block(M, N, K, m0, n0, rows, ra, pa, panels ? panels + (int64_t)n0 * K : b + n0,
+                      panels ? NR : brs, bias, mode, mask, c);
         }
     for (int n = whole; n < N; ++n) /* columns past the last whole block: the same chains */
         for (int m = 0; m < M; ++m) {
@@ -229,6 +291,10 @@ static void gemm(int M, int N, int K, const float *a, int64_t ars, int64_t acs,
             for (int p = 0; p < K; ++p) acc = fmaf(a[p * acs], b[p * brs + n], acc);
             c[n] = finish1(acc, mode, mask ? mask + n : 0);
         }
+        return;
+    }
+    if (M < 2 * MR && bcs == 1) { /* few rows: B read in place costs less than packing it */
+        gemm_packed(M, N, K, a, ars, acs, 0, b, brs, bcs, bias, mode, mask, c, work);
         return;
     }
     pack_panels(N, K, b, brs, bcs, work);
@@ -317,10 +383,18 @@ void pf_layer1(int S, int B, int I, int H, const float *x, const float *w1, cons
 void pf_layer1_back_input(int S, int B, int I, int H, const float *gz1, const float *w1,
                           float *gx) {
     for (int s = 0; s < S; ++s)
-        for (int b = 0; b < B; ++b)
-            for (int i = 0; i < I; ++i)
-                gx[((int64_t)s * B + b) * I + i] =
-                    dot(gz1 + ((int64_t)s * B + b) * H, w1 + ((int64_t)s * I + i) * H, H);
+        for (int b = 0; b < B; ++b) {
+            const float *row = gz1 + ((int64_t)s * B + b) * H, *w = w1 + (int64_t)s * I * H;
+            float *out = gx + ((int64_t)s * B + b) * I;
+            int i = 0;
+            for (; i + 4 <= I; i += 4) {
+                const float *const as[4] = {row, row, row, row};
+                const float *const bs[4] = {w + i * H, w + (i + 1) * H, w + (i + 2) * H,
+                                            w + (i + 3) * H};
+                dot4(as, bs, H, out + i);
+            }
+            for (; i < I; ++i) out[i] = dot(row, w + i * H, H);
+        }
 }
 
 /* ---- tanh, from the double operations alone ---------------------------------------- */
@@ -347,12 +421,28 @@ static float tanh_f(float x) {
 void pf_output(int S, int B, int H, int N, const float *h2, const float *w3t, const float *b3,
                int squash, float *q) {
     for (int s = 0; s < S; ++s)
-        for (int b = 0; b < B; ++b)
-            for (int n = 0; n < N; ++n) {
-                const int64_t row = (int64_t)s * B + b;
-                const float v = b3[s * N + n] + dot(h2 + row * H, w3t + ((int64_t)s * N + n) * H, H);
-                q[row * N + n] = squash ? tanh_f(v) : v;
+        for (int n = 0; n < N; ++n) {
+            const float *w = w3t + ((int64_t)s * N + n) * H, bias = b3[s * N + n];
+            const int64_t row0 = (int64_t)s * B;
+            int b = 0;
+            for (; b + 4 <= B; b += 4) { /* four rows' dots at once */
+                const int64_t r = row0 + b;
+                const float *const as[4] = {h2 + r * H, h2 + (r + 1) * H, h2 + (r + 2) * H,
+                                            h2 + (r + 3) * H};
+                const float *const ws[4] = {w, w, w, w};
+                float d[4];
+                dot4(as, ws, H, d);
+                for (int j = 0; j < 4; ++j) {
+                    const float v = bias + d[j];
+                    q[(r + j) * N + n] = squash ? tanh_f(v) : v;
+                }
             }
+            for (; b < B; ++b) {
+                const int64_t r = row0 + b;
+                const float v = bias + dot(h2 + r * H, w, H);
+                q[r * N + n] = squash ? tanh_f(v) : v;
+            }
+        }
 }
 
 /* gz2 = (h2 > 0) * (g @ w3^T), n ascending; with gw3t: gw3t[n, :] = sum_b g[b, n] h2[b, :]
@@ -534,14 +624,20 @@ void pf_adam(int n, const int *restrict slots, const float *restrict step_size,
         const float a = step_size[r], c = bc2_sqrt[r];
         float *pr = p + off, *mr = m + off, *vr = v + off;
         const float *gr = g + off;
+        if (target && lerp[r]) { /* the target moves in the same pass */
+            float *restrict tr = target + off;
+            for (int64_t k = 0; k < row_len; ++k) {
+                mr[k] = mr[k] * beta1 + (1.0f - beta1) * gr[k];
+                vr[k] = vr[k] * beta2 + (1.0f - beta2) * gr[k] * gr[k];
+                pr[k] -= a * mr[k] / (sqrtf(vr[k]) / c + eps);
+                tr[k] += tau * (pr[k] - tr[k]);
+            }
+            continue;
+        }
         for (int64_t k = 0; k < row_len; ++k) {
             mr[k] = mr[k] * beta1 + (1.0f - beta1) * gr[k];
             vr[k] = vr[k] * beta2 + (1.0f - beta2) * gr[k] * gr[k];
             pr[k] -= a * mr[k] / (sqrtf(vr[k]) / c + eps);
-        }
-        if (target && lerp[r]) {
-            float *tr = target + off;
-            for (int64_t k = 0; k < row_len; ++k) tr[k] += tau * (pr[k] - tr[k]);
         }
     }
 }
