@@ -77,6 +77,17 @@ const char *portable_level(void) { /* what this build multiplies with */
 #endif
 }
 
+/* a dot's LANES chains added pairwise, then its tail k = whole.. n - 1 in order */
+static float dot_sum(const vn *acc, const float *a, const float *b, int whole, int n) {
+    float t[LANES];
+    for (int v = 0; v < LANES / W; ++v) vstore(t + v * W, acc[v]);
+    for (int w = LANES / 2; w > 0; w /= 2)
+        for (int j = 0; j < w; ++j) t[j] += t[j + w];
+    float s = t[0];
+    for (int k = whole; k < n; ++k) s = fmaf(a[k], b[k], s);
+    return s;
+}
+
 /* sum_k a[k] * b[k]: LANES chains over k = j, j + LANES, ..., added pairwise, then the
  * tail in order: the same bits whatever the vector width */
 static float dot(const float *restrict a, const float *restrict b, int n) {
@@ -86,13 +97,7 @@ static float dot(const float *restrict a, const float *restrict b, int n) {
     for (int k = 0; k < whole; k += LANES)
         for (int v = 0; v < LANES / W; ++v)
             acc[v] = vfma(vload(a + k + v * W), vload(b + k + v * W), acc[v]);
-    float t[LANES];
-    for (int v = 0; v < LANES / W; ++v) vstore(t + v * W, acc[v]);
-    for (int w = LANES / 2; w > 0; w /= 2)
-        for (int j = 0; j < w; ++j) t[j] += t[j + w];
-    float s = t[0];
-    for (int k = whole; k < n; ++k) s = fmaf(a[k], b[k], s);
-    return s;
+    return dot_sum(acc, a, b, whole, n);
 }
 
 /* four dots at once, out[q] = dot(a[q], b[q], n) with the same chains and sums: enough
@@ -108,15 +113,7 @@ static void dot4(const float *const a[4], const float *const b[4], int n, float 
 #pragma GCC unroll 4
             for (int v = 0; v < LANES / W; ++v)
                 acc[q][v] = vfma(vload(a[q] + k + v * W), vload(b[q] + k + v * W), acc[q][v]);
-    for (int q = 0; q < 4; ++q) {
-        float t[LANES];
-        for (int v = 0; v < LANES / W; ++v) vstore(t + v * W, acc[q][v]);
-        for (int w = LANES / 2; w > 0; w /= 2)
-            for (int j = 0; j < w; ++j) t[j] += t[j + w];
-        float s = t[0];
-        for (int k = whole; k < n; ++k) s = fmaf(a[q][k], b[q][k], s);
-        out[q] = s;
-    }
+    for (int q = 0; q < 4; ++q) out[q] = dot_sum(acc[q], a[q], b[q], whole, n);
 }
 
 /* ---- the matmul: C (M x N) = init + sum_p A(m, p) B(p, n), p ascending ----------------
