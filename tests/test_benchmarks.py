@@ -42,6 +42,20 @@ def test_train_speed_runs(capsys):
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
 @pytest.mark.slow
+def test_portable_update_runs(capsys, monkeypatch):
+    import portable_update
+
+    monkeypatch.setattr(portable_update, "WARMUP", 300)
+    portable_update.main(members=2, updates=2)
+    out = capsys.readouterr().out
+    assert "float32 autograd on the same stack" in out
+    rows = [line for line in out.splitlines() if line.startswith("| pf_")]
+    assert {r.split(" | ")[0] for r in rows} >= {"| pf_forward", "| pf_backward", "| pf_adam"}
+    assert all(float(r.split(" | ")[2]) > 0 for r in rows if "pf_forward" in r)
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+@pytest.mark.slow
 def test_certify_speed_runs(capsys):
     import certify_speed
 
