@@ -621,20 +621,12 @@ void pf_adam(int n, const int *restrict slots, const float *restrict step_size,
         const float a = step_size[r], c = bc2_sqrt[r];
         float *pr = p + off, *mr = m + off, *vr = v + off;
         const float *gr = g + off;
-        if (target && lerp[r]) { /* the target moves in the same pass */
-            float *restrict tr = target + off;
-            for (int64_t k = 0; k < row_len; ++k) {
-                mr[k] = mr[k] * beta1 + (1.0f - beta1) * gr[k];
-                vr[k] = vr[k] * beta2 + (1.0f - beta2) * gr[k] * gr[k];
-                pr[k] -= a * mr[k] / (sqrtf(vr[k]) / c + eps);
-                tr[k] += tau * (pr[k] - tr[k]);
-            }
-            continue;
-        }
+        float *restrict tr = target && lerp[r] ? target + off : 0; /* moved in the same pass */
         for (int64_t k = 0; k < row_len; ++k) {
             mr[k] = mr[k] * beta1 + (1.0f - beta1) * gr[k];
             vr[k] = vr[k] * beta2 + (1.0f - beta2) * gr[k] * gr[k];
             pr[k] -= a * mr[k] / (sqrtf(vr[k]) / c + eps);
+            if (tr) tr[k] += tau * (pr[k] - tr[k]);
         }
     }
 }
