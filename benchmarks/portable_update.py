@@ -85,10 +85,18 @@ def median_ms(stack: StackedTD3, batches: list[Any], updates: int) -> float:
 
 
 def main(members: int = 8, updates: int = 40) -> None:
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)
     keep_freed_memory()
-    torch.set_flush_denormal(True)  # as the sweep's workers run
-    updates += updates % 2
+    torch.set_flush_denormal(True)  # as the sweep's workers run; undone below
+    try:
+        _measure(members, updates + updates % 2)
+    finally:
+        torch.set_flush_denormal(False)
+        torch.set_num_threads(threads)
+
+
+def _measure(members: int, updates: int) -> None:
     pop = population(members)
     stack = pop.stack
     assert stack is not None

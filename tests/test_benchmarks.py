@@ -4,6 +4,7 @@ import shutil
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -47,6 +48,7 @@ def test_portable_update_runs(capsys, monkeypatch):
 
     monkeypatch.setattr(portable_update, "WARMUP", 300)
     portable_update.main(members=2, updates=2)
+    assert np.float64(5e-324) * np.float64(1.0) != 0.0  # the process's subnormals given back
     out = capsys.readouterr().out
     assert "float32 autograd on the same stack" in out
     rows = [line for line in out.splitlines() if line.startswith("| pf_")]
