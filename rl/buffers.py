@@ -47,8 +47,11 @@ class ReplayBuffer:
         return rng.integers(0, self.size, size=n)
 
     def take(self, idx: np.ndarray, device: torch.device) -> Batch:
-        def t(a: np.ndarray) -> torch.Tensor:
-            return torch.as_tensor(a[idx], device=device)
+        on_cpu = torch.device(device).type == "cpu"
+
+        def t(a: np.ndarray) -> torch.Tensor:  # np.take: a[idx] without fancy indexing's cost
+            rows = np.take(a, idx, axis=0)
+            return torch.from_numpy(rows) if on_cpu else torch.as_tensor(rows, device=device)
 
         return Batch(t(self.obs), t(self.act), t(self.reward), t(self.next_obs), t(self.terminated))
 
