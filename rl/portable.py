@@ -40,7 +40,7 @@ if TYPE_CHECKING:
     from .td3 import Batch
 
 _P, _I, _F, _L = ctypes.c_void_p, ctypes.c_int, ctypes.c_float, ctypes.c_int64
-_SIGNATURES = {
+_SIGNATURES: dict[str, list[Any]] = {
     "pf_layer1": [_I, _I, _I, _I, _P, _P, _P, _P],
     "pf_hidden": [_I, _I, _I, _I, _P, _P, _P, _P, _P],
     "pf_output": [_I, _I, _I, _I, _P, _P, _P, _I, _P],
@@ -54,6 +54,7 @@ _SIGNATURES = {
     "pf_normal": [_L, _P, _P],
     "pf_td_target": [_I, _I, _P, _P, _P, _F, _I, _P],
     "pf_forward": [*[_I] * 6, *[_P] * 7, _I, *[_P] * 4],
+    "pf_forward_work": [_I, _I, _I],
     "pf_backward": [*[_I] * 6, *[_P] * 15],
     "pf_adam": [_I, _P, _P, _P, _P, _L, _P, _P, _P, _P, _F, _F, _F, _P, _F],
 }
@@ -74,6 +75,7 @@ def _library(level: str) -> ctypes.CDLL:
         (f"-march={level}", *FLAGS), _SIGNATURES, "portable",
     )  # fmt: skip
     lib.portable_level.restype = ctypes.c_char_p
+    lib.pf_forward_work.restype = ctypes.c_int64
     return lib
 
 
@@ -113,19 +115,25 @@ class Cache:
         self.h1 = self.h2 = self.out = torch.empty(0)
 
 
-def forward(params: list[torch.Tensor], x: torch.Tensor, squash: bool = False) -> Cache:
+def forward(
+    params: list[torch.Tensor], x: torch.Tensor, squash: bool = False, keep: bool = True
+) -> Cache:
     """The stacked MLP of ``params`` (six ``(slots, heads, ...)`` tensors, weights
     ``(in, out)``; ``heads`` folded into the rows of ``x``, ``(slots * heads, B, in)``) on
-    ``x``; ``cache.out`` is its output (tanh of it where ``squash``)."""
+    ``x``; ``cache.out`` is its output (tanh of it where ``squash``). ``keep=False``: the
+    hidden activations are not kept (a forward that no backward follows; the same output)."""
     c = Cache(x.contiguous(), params, squash)
     n, batch, n_in = c.x.shape
     h1w, h2w, n_out = c.w1.shape[2], c.w2.shape[2], c.w3t.shape[1]
-    c.h1, c.h2 = torch.empty(n, batch, h1w), torch.empty(n, batch, h2w)
-    # the hidden layer's packed panels (one row reads its weights in place: no scratch)
-    c.out, work = torch.empty(n, batch, n_out), torch.empty(h1w * (h2w + 8) if batch > 1 else 1)
-    library().pf_forward(
+    lib = library()
+    if keep:
+        c.h1, c.h2 = torch.empty(n, batch, h1w), torch.empty(n, batch, h2w)
+    c.out = torch.empty(n, batch, n_out)
+    work = torch.empty(lib.pf_forward_work(h1w, h2w, int(keep)))
+    lib.pf_forward(
         n, batch, n_in, h1w, h2w, n_out, _p(c.x), _p(c.w1), _p(c.b1), _p(c.w2), _p(c.b2),
-        _p(c.w3t), _p(c.b3), squash, _p(c.h1), _p(c.h2), _p(c.out), _p(work),
+        _p(c.w3t), _p(c.b3), squash, _p(c.h1) if keep else None, _p(c.h2) if keep else None,
+        _p(c.out), _p(work),
     )  # fmt: skip
     return c
 
@@ -191,9 +199,53 @@ def smoothing_noise(
 
 
 # -- acting -------------------------------------------------------------------------------
-_VIEWS: weakref.WeakKeyDictionary[torch.nn.Module, tuple[list[Any], list[torch.Tensor]]] = (
-    weakref.WeakKeyDictionary()
-)
+class _Acting:
+    """One actor's three layers as the kernels read them, and the buffers of a call.
+
+    A population member's weights are transposed views of the stack's ``(in, out)`` rows,
+    so the kernels' ``(in, out)`` layout of its first two layers is a view as well, always
+    current; only its output layer is copied, at every call (the kernels read it
+    ``(out, in)``). Another actor's weights (a PSN copy) are laid out once and held while
+    its parameters are the same tensors, unchanged (by torch's version counter).
+    """
+
+    def __init__(self, linears: list[torch.nn.Linear], obs_dim: int) -> None:
+        self.owners = [p for lin in linears for p in (lin.weight, lin.bias)]
+        self.versions = [p._version for p in self.owners]
+        w1, w2 = (lin.weight.detach().t() for lin in linears[:2])
+        self.live = w1.is_contiguous() and w2.is_contiguous()
+        self.w1, self.w2 = w1.contiguous(), w2.contiguous()
+        b1, b2, b3 = (lin.bias.detach().contiguous() for lin in linears)
+        w3 = linears[2].weight.detach()
+        self.w3 = w3.numpy()  # (out, in): the kernels' layout, a view of the parameter
+        self.w3t = np.ascontiguousarray(self.w3)
+        n_in, h1w, h2w, n_out = self.w1.shape[0], self.w1.shape[1], self.w2.shape[1], w3.shape[0]
+        if n_in != obs_dim:
+            raise ValueError(f"the actor takes {n_in} inputs; got an observation of {obs_dim}.")
+        self.x = np.empty(n_in, np.float32)
+        self.out = np.empty(n_out, np.float32)
+        h1, h2 = np.empty(h1w, np.float32), np.empty(h2w, np.float32)
+        self.held = (b1, b2, b3, h1, h2)  # what the pointers below point into
+        self.args = (
+            1, 1, n_in, h1w, h2w, n_out, self.x.ctypes.data, _p(self.w1), _p(b1),
+            _p(self.w2), _p(b2), self.w3t.ctypes.data, _p(b3), True, h1.ctypes.data,
+            h2.ctypes.data, self.out.ctypes.data,
+            _NO_WORK.ctypes.data,  # one row reads the hidden weights in place: no scratch
+        )  # fmt: skip
+
+    def current(self, linears: list[torch.nn.Linear]) -> bool:
+        """Whether these are still ``linears``' parameters, as they were laid out (read
+        from the modules' parameter dicts: ``Module.__getattr__`` costs more than the C
+        call)."""
+        owners = self.owners
+        for k, lin in enumerate(linears):
+            held = lin._parameters
+            if held["weight"] is not owners[2 * k] or held["bias"] is not owners[2 * k + 1]:
+                return False
+        return self.live or [p._version for p in owners] == self.versions
+
+
+_ACTING: weakref.WeakKeyDictionary[torch.nn.Module, _Acting] = weakref.WeakKeyDictionary()
 """Per actor (a copy of one is another key), its layers in the kernels' layout."""
 _NO_WORK = np.zeros(1, np.float32)
 
@@ -202,28 +254,14 @@ def act(net: torch.nn.Sequential, obs: np.ndarray) -> np.ndarray:
     """The policy ``tanh(net(obs))`` of one actor (its three ``nn.Linear`` layers): the
     forward pass of :func:`forward` for one row, its C call made directly."""
     linears = [m for m in net if isinstance(m, torch.nn.Linear)]
-    owners = [p for lin in linears for p in (lin.weight, lin.bias)]
-    held = _VIEWS.get(net)
-    if held is None or not all(a is b for a, b in zip(held[0], owners, strict=True)):
-        w1, w2 = (lin.weight.detach().t().contiguous() for lin in linears[:2])
-        biases = [lin.bias.detach().contiguous() for lin in linears]
-        held = (owners, [w1, biases[0], w2, biases[1], biases[2]])
-        if all(lin.weight.t().is_contiguous() for lin in linears[:2]):
-            # a population member's weights are views of the stack's (in, out) rows, so
-            # these are views of them too, always current: kept (with the parameters they
-            # were made from, so a replaced parameter is noticed); a copy never is
-            _VIEWS[net] = held
-    w1, b1, w2, b2, b3 = held[1]
-    w3t = linears[2].weight.detach().contiguous()  # (out, in): the kernels' w3t layout
-    n_in, h1w, h2w, n_out = w1.shape[0], w1.shape[1], w2.shape[1], w3t.shape[0]
-    x = np.ascontiguousarray(obs, dtype=np.float32)
-    h1, h2, out = np.empty(h1w, np.float32), np.empty(h2w, np.float32), np.empty(n_out, np.float32)
-    library().pf_forward(
-        1, 1, n_in, h1w, h2w, n_out, x.ctypes.data, _p(w1), _p(b1), _p(w2), _p(b2),
-        _p(w3t), _p(b3), True, h1.ctypes.data, h2.ctypes.data, out.ctypes.data,
-        _NO_WORK.ctypes.data,  # one row reads the hidden weights in place: no scratch
-    )  # fmt: skip
-    return out.astype(np.float64)
+    held = _ACTING.get(net)
+    if held is None or not held.current(linears):
+        held = _ACTING[net] = _Acting(linears, int(np.size(obs)))
+    np.copyto(held.x, np.ravel(obs))  # float32, rounded to nearest as a cast is
+    if held.live:
+        np.copyto(held.w3t, held.w3)  # the stack's output layer, as it is now
+    library().pf_forward(*held.args)
+    return held.out.astype(np.float64)
 
 
 # -- one TD3 update of every member with a batch -----------------------------------------
@@ -240,9 +278,9 @@ def update(stack: StackedTD3, b: Batch, learn: list[int], due: list[int]) -> Non
         if cfg.absolute_target_noise:
             std, clip = std / stack.agents[i].action_scale, clip / stack.agents[i].action_scale
         noise[i] = smoothing_noise(tuple(b.act.shape[1:]), std, clip, stack.generators[i])
-    next_act = forward(nets["actor_target"].params, b.next_obs, squash=True).out
+    next_act = forward(nets["actor_target"].params, b.next_obs, squash=True, keep=False).out
     next_act = (next_act + noise).clamp(-1.0, 1.0)
-    q_t = forward(nets["critic_target"].params, _pairs(b.next_obs, next_act, 2)).out
+    q_t = forward(nets["critic_target"].params, _pairs(b.next_obs, next_act, 2), keep=False).out
     y = torch.empty(s, batch, 1)
     reward, terminated = b.reward.contiguous(), b.terminated.contiguous()  # held: C reads them
     library().pf_td_target(

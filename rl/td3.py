@@ -102,15 +102,15 @@ class TD3:
             *self.actor_target.parameters(),
         ]
 
-    @torch.no_grad()
     def act(self, obs: np.ndarray, actor: nn.Module | None = None) -> np.ndarray:
         """The (normalised) action of ``actor`` (default: the learner's) at ``obs``."""
-        if self.portable:
+        if self.portable:  # no autograd to switch off: torch computes nothing here
             from .portable import act
 
             return act((actor or self.actor).net, obs)  # type: ignore[union-attr, arg-type]
-        x = torch.as_tensor(obs, dtype=torch.float32, device=self.device).reshape(1, -1)
-        return (actor or self.actor)(x)[0].cpu().numpy().astype(np.float64)
+        with torch.no_grad():
+            x = torch.as_tensor(obs, dtype=torch.float32, device=self.device).reshape(1, -1)
+            return (actor or self.actor)(x)[0].cpu().numpy().astype(np.float64)
 
     @torch.no_grad()
     def td_target(self, b: Batch) -> torch.Tensor:

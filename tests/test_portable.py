@@ -60,6 +60,46 @@ def test_forward_and_backward_are_the_mlps(squash, sizes):
         np.testing.assert_allclose(got.reshape(want.shape), want, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("sizes", [(8, 256, 256, 1), (6, 37, 21, 2)])
+def test_a_forward_that_drops_its_activations_has_the_same_output(sizes):
+    slots, heads, batch = 3, 2, 101  # not a multiple of the rows a chunk takes
+    params = _params(slots, heads, sizes, seed=4)
+    x = torch.randn(slots * heads, batch, sizes[0], generator=torch.Generator().manual_seed(5))
+    for squash in (False, True):
+        kept = portable.forward(params, x, squash)
+        dropped = portable.forward(params, x, squash, keep=False)
+        assert torch.equal(kept.out, dropped.out)
+        assert kept.h1.shape == (slots * heads, batch, sizes[1]) and dropped.h1.numel() == 0
+
+
+def test_acting_follows_the_members_weights_and_a_copys_changes():
+    """A member acts with what the stack has learned so far, exactly as the stack's own
+    forward computes it for that row; a copy's weights changed in place are noticed."""
+    agents, gens = _agents(2)
+    stack = StackedTD3(agents, gens, "portable")
+    agents[0].portable = True  # as a portable member's Trainer sets it
+    obs = learner_batch(0, 7).obs[:1]
+
+    def own_forward():
+        params = [t[:1] for t in stack.nets["actor"].params]
+        return portable.forward(params, obs.unsqueeze(0), squash=True).out[0, 0].double()
+
+    before = agents[0].act(obs[0].numpy().astype("float64"))
+    assert torch.equal(torch.from_numpy(before), own_forward())
+    for k in range(2):
+        stack.update([learner_batch(0, k), learner_batch(1, k)])
+    after = agents[0].act(obs[0].numpy().astype("float64"))
+    assert torch.equal(torch.from_numpy(after), own_forward()) and not np.array_equal(after, before)
+    copy = torch.nn.Sequential(*(torch.nn.Linear(a, b) for a, b in ((6, 32), (32, 32), (32, 2))))
+    copy.insert(1, torch.nn.ReLU())
+    copy.insert(3, torch.nn.ReLU())
+    for _ in range(2):  # the second time, a weight its layout copied has changed in place
+        with torch.no_grad():
+            want = torch.tanh(copy(obs[0])).double().numpy()
+            np.testing.assert_allclose(portable.act(copy, obs[0].numpy()), want, rtol=1e-5)
+            copy[0].weight.mul_(-1.0)
+
+
 def test_a_relu_at_zero_passes_no_gradient():
     params = _params(1, 1, (2, 16, 16, 1), seed=0)
     params[1].fill_(-10.0)  # every first-layer unit off

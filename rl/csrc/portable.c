@@ -335,45 +335,15 @@ void pf_colsum(int S, int B, int N, const float *g, float *out) {
     }
 }
 
-/* h1 = relu(b1 + sum_i x_i w1[i, :]), i ascending */
+/* h1 = relu(b1 + sum_i x_i w1[i, :]), i ascending: a matmul of K = I, w1's rows read in
+ * place (the register block's 12 chains keep both FMA units busy; a row at a time waits
+ * on the FMA latency) */
 void pf_layer1(int S, int B, int I, int H, const float *x, const float *w1, const float *b1,
                float *h1) {
-    for (int s = 0; s < S; ++s) {
-        const float *xs = x + (int64_t)s * B * I, *w = w1 + (int64_t)s * I * H;
-        const float *bias = b1 + (int64_t)s * H;
-        float *hs = h1 + (int64_t)s * B * H;
-        for (int b = 0; b < B; ++b) {
-            const float *xb = xs + (int64_t)b * I;
-            int k = 0;
-            for (; k + 4 * W <= H; k += 4 * W) { /* four chains at once: not latency-bound */
-                vn a0 = vload(bias + k), a1 = vload(bias + k + W);
-                vn a2 = vload(bias + k + 2 * W), a3 = vload(bias + k + 3 * W);
-                for (int i = 0; i < I; ++i) {
-                    const vn xi = vsplat(xb[i]);
-                    const float *wi = w + i * H + k;
-                    a0 = vfma(xi, vload(wi), a0);
-                    a1 = vfma(xi, vload(wi + W), a1);
-                    a2 = vfma(xi, vload(wi + 2 * W), a2);
-                    a3 = vfma(xi, vload(wi + 3 * W), a3);
-                }
-                float *out = hs + (int64_t)b * H + k;
-                vstore(out, vrelu(a0));
-                vstore(out + W, vrelu(a1));
-                vstore(out + 2 * W, vrelu(a2));
-                vstore(out + 3 * W, vrelu(a3));
-            }
-            for (; k + W <= H; k += W) {
-                vn acc = vload(bias + k);
-                for (int i = 0; i < I; ++i) acc = vfma(vsplat(xb[i]), vload(w + i * H + k), acc);
-                vstore(hs + (int64_t)b * H + k, vrelu(acc));
-            }
-            for (; k < H; ++k) {
-                float acc = bias[k];
-                for (int i = 0; i < I; ++i) acc = fmaf(xb[i], w[i * H + k], acc);
-                hs[(int64_t)b * H + k] = acc > 0.0f ? acc : 0.0f;
-            }
-        }
-    }
+    float apk[I * MR]; /* a last partial row block, packed */
+    for (int s = 0; s < S; ++s)
+        gemm_packed(B, H, I, x + (int64_t)s * B * I, I, 1, 0, w1 + (int64_t)s * I * H, H, 1,
+                    b1 + (int64_t)s * H, RELU, 0, h1 + (int64_t)s * B * H, apk);
 }
 
 /* gx[b, i] = dot(gz1[b, :], w1[i, :]): the gradient to the network's input */
@@ -487,13 +457,23 @@ void pf_tanh_back(int64_t n, const float *a, const float *g, float *out) {
 
 /* ---- a whole network, slot by slot (each slot's activations stay in the caches) ---- */
 
+/* the scratch pf_forward needs: the hidden weights' panels, and where the activations are
+ * not kept, one chunk of each */
+int64_t pf_forward_work(int H1, int H2, int keep) {
+    return (int64_t)H1 * (H2 + 8) + (keep ? 0 : (int64_t)CHUNK * (H1 + H2));
+}
+
 /* out = the MLP on x (tanh of its output where squash), keeping h1 and h2 for the
- * backward; work: H1 * (H2 + 8) floats */
+ * backward, or where h1 is NULL only a chunk of them at a time (a target network's
+ * forward: nothing reads them after, and 2 * B * H floats a slot are not written out);
+ * work: pf_forward_work floats */
 void pf_forward(int S, int B, int I, int H1, int H2, int N, const float *x, const float *w1,
                 const float *b1, const float *w2, const float *b2, const float *w3t,
                 const float *b3, int squash, float *h1, float *h2, float *out, float *work) {
+    const int keep = h1 != 0;
+    float *chunk1 = work + pf_forward_work(H1, H2, 1), *chunk2 = chunk1 + (int64_t)CHUNK * H1;
     for (int64_t s = 0; s < S; ++s) {
-        float *h1s = h1 + s * B * H1, *h2s = h2 + s * B * H2;
+        float *h1s = keep ? h1 + s * B * H1 : chunk1, *h2s = keep ? h2 + s * B * H2 : chunk2;
         const float *w2s = w2 + s * H1 * H2;
         if (B == 1) { /* acting: one row reads the hidden weights in place */
             pf_layer1(1, B, I, H1, x + s * B * I, w1 + s * I * H1, b1 + s * H1, h1s);
@@ -506,7 +486,8 @@ void pf_forward(int S, int B, int I, int H1, int H2, int N, const float *x, cons
         pack_panels(H2, H1, w2s, H2, 1, work);
         for (int r0 = 0; r0 < B; r0 += CHUNK) {
             const int rows = B - r0 < CHUNK ? B - r0 : CHUNK;
-            float *h1r = h1s + (int64_t)r0 * H1, *h2r = h2s + (int64_t)r0 * H2;
+            float *h1r = keep ? h1s + (int64_t)r0 * H1 : chunk1;
+            float *h2r = keep ? h2s + (int64_t)r0 * H2 : chunk2;
             pf_layer1(1, rows, I, H1, x + (s * B + r0) * I, w1 + s * I * H1, b1 + s * H1, h1r);
             gemm_packed(rows, H2, H1, h1r, H1, 1, work, w2s, H2, 1, b2 + s * H2, RELU, 0, h2r,
                         work + (int64_t)H1 * (H2 - H2 % NR));
