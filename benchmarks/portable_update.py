@@ -44,12 +44,13 @@ class Timed:
     def __getattr__(self, name: str) -> Any:
         fn = getattr(self.lib, name)
 
-        def timed(*args: Any) -> None:
+        def timed(*args: Any) -> Any:
             start = time.perf_counter()
-            fn(*args)
+            out = fn(*args)
             self.total[(name, args[0] if isinstance(args[0], int) else 0)] += (
                 time.perf_counter() - start
             )
+            return out
 
         return timed
 
