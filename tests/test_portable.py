@@ -125,6 +125,35 @@ def test_tanh_and_the_normal_draws_are_close_to_the_librarys():
     assert noise.abs().max() == 0.5 and (noise.abs() == 0.5).sum() > 0
 
 
+def test_eight_at_a_time_is_one_at_a_time():
+    """tanh and the normal draws run eight lanes at once where they can and one at a time
+    for the rest: the same bits either way (else a number would depend on its position)."""
+    x = torch.cat([torch.linspace(-12, 12, 40_000), torch.randn(16_000) * 3]).view(1, -1, 1)
+    layers = [torch.ones(1, 1, 1, 1), torch.zeros(1, 1, 1) + 20]
+    layers += [torch.ones(1, 1, 1, 1), torch.zeros(1, 1, 1), torch.ones(1, 1, 1, 1)]
+    layers.append(torch.zeros(1, 1, 1) - 20)  # the output: x (rounded twice), then tanh
+    eights = portable.forward(layers, x, squash=True).out.flatten()
+    slots = x.numel() // 7  # seven rows a slot: every one takes the one-at-a-time tail
+    singles = portable.forward(
+        [t.expand(slots, *t.shape[1:]) for t in layers], x.view(slots, 7, 1), squash=True
+    ).out.flatten()  # fmt: skip
+    assert torch.equal(eights, singles)
+    n = 4_000
+    bits = torch.randint(
+        0, 1 << 24, (2 * n,), generator=torch.Generator().manual_seed(6), dtype=torch.int32
+    )
+    lib, all_at_once, one = portable.library(), torch.empty(n), torch.empty(n)
+    lib.pf_normal(n, bits.data_ptr(), all_at_once.data_ptr())
+    for k in range(n):
+        lib.pf_normal(1, bits.data_ptr() + 8 * k, one.data_ptr() + 4 * k)
+    assert torch.equal(all_at_once, one)
+    noise, noise_one = torch.empty(n), torch.empty(n)
+    lib.pf_normal_noise(n, bits.data_ptr(), 0.2, 0.5, noise.data_ptr())
+    for k in range(n):
+        lib.pf_normal_noise(1, bits.data_ptr() + 8 * k, 0.2, 0.5, noise_one.data_ptr() + 4 * k)
+    assert torch.equal(noise, noise_one)
+
+
 def _agents(n, hidden=32, **td3):
     return learners(n, replace(TINY_TD3, hidden=hidden, **td3))
 
