@@ -52,8 +52,9 @@ def test_portable_update_runs(capsys, monkeypatch):
     out = capsys.readouterr().out
     assert "float32 autograd on the same stack" in out
     rows = [line for line in out.splitlines() if line.startswith("| pf_")]
-    assert {r.split(" | ")[0] for r in rows} >= {"| pf_forward", "| pf_backward", "| pf_adam"}
-    assert all(float(r.split(" | ")[2]) > 0 for r in rows if "pf_forward" in r)
+    steps = {"| pf_targets", "| pf_critic_grads", "| pf_actor_grads", "| pf_adam"}
+    assert {r.split(" | ")[0] for r in rows} >= steps
+    assert all(float(r.split(" | ")[2]) > 0 for r in rows if "_grads" in r)
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")

@@ -726,3 +726,146 @@ void pf_adam(int n, const int *restrict slots, const float *restrict step_size,
         }
     }
 }
+
+/* ---- a TD3 step, member by member ---------------------------------------------------
+ * Each member's forward passes and their backward run one after the other while its
+ * activations are in cache (scratch reused by every member), instead of every member's
+ * forward, then every member's backward. Networks: six pointers each (w1, b1, w2, b2,
+ * w3t, b3), stacked (S, heads, ...) as pf_forward reads them; the critic's two heads. The
+ * same kernels, the same sums: the bits of the stacked calls. */
+typedef struct {
+    const float *w1, *b1, *w2, *b2, *w3t, *b3;
+} net_t;
+
+typedef struct { /* one stacked network's sizes */
+    int I, H1, H2, N;
+} dims_t;
+
+static net_t head_of(const net_t *net, dims_t d, int64_t k) { /* slot-head k's rows */
+    return (net_t){net->w1 + k * d.I * d.H1, net->b1 + k * d.H1, net->w2 + k * d.H1 * d.H2,
+                   net->b2 + k * d.H2, net->w3t + k * d.N * d.H2, net->b3 + k * d.N};
+}
+
+static void forward_one(net_t w, dims_t d, int B, const float *x, int squash, float *h1,
+                        float *h2, float *out, float *work) {
+    pf_forward(1, B, d.I, d.H1, d.H2, d.N, x, w.w1, w.b1, w.w2, w.b2, w.w3t, w.b3, squash, h1,
+               h2, out, work);
+}
+
+typedef struct { /* where one slot-head's gradients go (gw3t as the kernels lay it) */
+    float *gw1, *gb1, *gw2, *gb2, *gw3t, *gb3;
+} grads_t;
+
+static void backward_one(net_t w, dims_t d, int B, const float *x, const float *h1,
+                         const float *h2, const float *g, grads_t *gr, int64_t k, float *gx,
+                         float *work) {
+    float *p[6] = {0};
+    if (gr)
+        p[0] = gr->gw1 + k * d.I * d.H1, p[1] = gr->gb1 + k * d.H1,
+        p[2] = gr->gw2 + k * d.H1 * d.H2, p[3] = gr->gb2 + k * d.H2,
+        p[4] = gr->gw3t + k * d.N * d.H2, p[5] = gr->gb3 + k * d.N;
+    pf_backward(1, B, d.I, d.H1, d.H2, d.N, x, w.w1, w.w2, w.w3t, h1, h2, g, p[0], p[1], p[2],
+                p[3], p[4], p[5], gx, work);
+}
+
+/* rows [a_b, c_b]: the critic's input */
+static void pairs(int B, int O, int A, const float *a, const float *c, float *out) {
+    for (int b = 0; b < B; ++b) {
+        memcpy(out + (int64_t)b * (O + A), a + (int64_t)b * O, sizeof(float) * O);
+        memcpy(out + (int64_t)b * (O + A) + O, c + (int64_t)b * A, sizeof(float) * A);
+    }
+}
+
+/* the three steps' scratch: the kernels' (pf_backward's or pf_forward's), then two
+ * networks' activations, then the rows between the networks (inputs, outputs, gradients) */
+static int64_t kernel_work(int B, int H1, int H2) {
+    const int64_t k = B > H2 ? B : H2, n = H1 > H2 ? H1 : H2;
+    const int64_t back = k * (n + 8) + (int64_t)B * (H1 + H2);
+    const int64_t fwd = (int64_t)H1 * (H2 + 8) + (int64_t)CHUNK * (H1 + H2);
+    return back > fwd ? back : fwd;
+}
+
+int64_t pf_step_work(int B, int O, int A, int H1, int H2) {
+    return kernel_work(B, H1, H2) + 2 * (int64_t)B * (H1 + H2) + (int64_t)B * (2 * (O + A) + 3 * A + 2);
+}
+
+static float *activations(float *work, int B, int H1, int H2) { return work + kernel_work(B, H1, H2); }
+
+static float *rows_of(float *work, int B, int H1, int H2) {
+    return activations(work, B, H1, H2) + 2 * (int64_t)B * (H1 + H2);
+}
+
+#define NET(p) (net_t){(p)[0], (p)[1], (p)[2], (p)[3], (p)[4], (p)[5]}
+
+/* y = r + discount * go_on * min(Q1', Q2')(s', clamp(pi'(s') + noise, -1, 1)) for the
+ * listed slots (pf_td_target's sum); noise (S, B, A) drawn by the caller */
+void pf_targets(int n, const int *slots, int B, int O, int A, int H1, int H2,
+                const float *next_obs, const float *noise, const float *reward,
+                const float *terminated, float discount, int bootstrap_all,
+                const float *const *actor_t, const float *const *critic_t, float *y,
+                float *work) {
+    const net_t at = NET(actor_t), ct = NET(critic_t);
+    const dims_t da = {O, H1, H2, A}, dc = {O + A, H1, H2, 1};
+    float *act = rows_of(work, B, H1, H2), *sa = act + (int64_t)B * A, *q = sa + (int64_t)B * (O + A);
+    for (int r = 0; r < n; ++r) {
+        const int64_t s = slots[r];
+        forward_one(head_of(&at, da, s), da, B, next_obs + s * B * O, 1, 0, 0, act, work);
+        for (int64_t k = 0; k < (int64_t)B * A; ++k) {
+            const float v = act[k] + noise[s * B * A + k];
+            act[k] = v < -1.0f ? -1.0f : v > 1.0f ? 1.0f : v;
+        }
+        pairs(B, O, A, next_obs + s * B * O, act, sa);
+        for (int h = 0; h < 2; ++h)
+            forward_one(head_of(&ct, dc, 2 * s + h), dc, B, sa, 0, 0, 0, q + h * B, work);
+        pf_td_target(1, B, reward + s * B, terminated + s * B, q, discount, bootstrap_all, y + s * B);
+    }
+}
+
+/* the critic's gradients (both heads) of its mean squared error to y, for the listed
+ * slots: g = (Q - y) * scale, scale = 2 / B */
+void pf_critic_grads(int n, const int *slots, int B, int O, int A, int H1, int H2,
+                     const float *obs, const float *act, const float *y, float scale,
+                     const float *const *critic, float *const *grads, float *work) {
+    const net_t c = NET(critic);
+    const dims_t dc = {O + A, H1, H2, 1};
+    grads_t gr = {grads[0], grads[1], grads[2], grads[3], grads[4], grads[5]};
+    float *h1 = activations(work, B, H1, H2), *h2 = h1 + (int64_t)B * H1;
+    float *sa = rows_of(work, B, H1, H2), *q = sa + (int64_t)B * (O + A), *g = q + B;
+    for (int r = 0; r < n; ++r) {
+        const int64_t s = slots[r];
+        pairs(B, O, A, obs + s * B * O, act + s * B * A, sa);
+        for (int h = 0; h < 2; ++h) {
+            const net_t w = head_of(&c, dc, 2 * s + h);
+            forward_one(w, dc, B, sa, 0, h1, h2, q, work);
+            for (int b = 0; b < B; ++b) g[b] = (q[b] - y[s * B + b]) * scale;
+            backward_one(w, dc, B, sa, h1, h2, g, &gr, 2 * s + h, 0, work);
+        }
+    }
+}
+
+/* the actor's gradients of -mean Q1(s, pi(s)) through the critic's first head, for the
+ * listed slots: the gradient to Q1 is scale = -1 / B */
+void pf_actor_grads(int n, const int *slots, int B, int O, int A, int H1, int H2,
+                    const float *obs, float scale, const float *const *actor,
+                    const float *const *critic, float *const *grads, float *work) {
+    const net_t ac = NET(actor), c = NET(critic);
+    const dims_t da = {O, H1, H2, A}, dc = {O + A, H1, H2, 1};
+    grads_t gr = {grads[0], grads[1], grads[2], grads[3], grads[4], grads[5]};
+    float *ah1 = activations(work, B, H1, H2), *ah2 = ah1 + (int64_t)B * H1;
+    float *qh1 = ah2 + (int64_t)B * H2, *qh2 = qh1 + (int64_t)B * H1;
+    float *sa = rows_of(work, B, H1, H2), *a = sa + (int64_t)B * (O + A), *q = a + (int64_t)B * A;
+    float *g = q + B, *gx = g + B, *ga = gx + (int64_t)B * (O + A);
+    for (int r = 0; r < n; ++r) {
+        const int64_t s = slots[r];
+        const net_t w = head_of(&ac, da, s), q1 = head_of(&c, dc, 2 * s);
+        forward_one(w, da, B, obs + s * B * O, 1, ah1, ah2, a, work);
+        pairs(B, O, A, obs + s * B * O, a, sa);
+        forward_one(q1, dc, B, sa, 0, qh1, qh2, q, work);
+        for (int b = 0; b < B; ++b) g[b] = scale;
+        backward_one(q1, dc, B, sa, qh1, qh2, g, 0, 0, gx, work);
+        for (int b = 0; b < B; ++b) /* the gradient to the action, then through tanh */
+            memcpy(ga + (int64_t)b * A, gx + (int64_t)b * (O + A) + O, sizeof(float) * A);
+        pf_tanh_back((int64_t)B * A, a, ga, ga);
+        backward_one(w, da, B, obs + s * B * O, ah1, ah2, ga, &gr, s, 0, work);
+    }
+}
