@@ -101,7 +101,9 @@ class Population:
         their warm-up; returns the slots whose episode ended (``end_episode`` is theirs
         to call)."""
         assert self.stack is not None, "an empty population has nothing to step"
-        ended = [t.env_step() for t in self.trainers]
+        learners = [i for i, t in enumerate(self.trainers) if t.acts_with_learner]
+        policy = self.stack.act(learners, [self.trainers[i].observation for i in learners])
+        ended = [t.env_step(policy.get(i)) for i, t in enumerate(self.trainers)]
         self.stack.update([t.batch() for t in self.trainers])
         return [i for i, end in enumerate(ended) if end]
 

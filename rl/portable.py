@@ -30,6 +30,7 @@ import ctypes
 import functools
 import os
 import weakref
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -267,6 +268,33 @@ def act(net: torch.nn.Sequential, obs: np.ndarray) -> np.ndarray:
         np.copyto(held.w3t, held.w3)  # the stack's output layer, as it is now
     library().pf_forward(*held.args)
     return held.out.astype(np.float64)
+
+
+def act_stacked(
+    params: list[torch.Tensor], slots: list[int], obs: Sequence[np.ndarray]
+) -> list[np.ndarray]:
+    """:func:`act` for the listed slots of a stacked actor (``params`` as
+    :func:`forward` takes them, one head) at once: each slot's row by the one-row kernels
+    of :func:`act`, so the same bits; one C call where the slots are the first ones."""
+    w1, b1, w2, b2, w3, b3 = (t.detach() for t in params)
+    n_in, h1w, h2w, n_out = w1.shape[-2], w1.shape[-1], w2.shape[-1], w3.shape[-1]
+    n = len(slots)
+    x = torch.from_numpy(np.asarray(obs, dtype=np.float32).reshape(n, 1, n_in))
+    w3t = w3.transpose(-1, -2).contiguous()  # (slots, 1, out, in): the kernels' layout
+    h1, h2, out = torch.empty(n, h1w), torch.empty(n, h2w), torch.empty(n, n_out)
+    lib = library()
+    runs = [(0, slots[0], n)] if slots == list(range(slots[0], slots[0] + n)) else [
+        (k, s, 1) for k, s in enumerate(slots)
+    ]  # fmt: skip
+    for k, s, count in runs:  # k: the first row of x and out; s: its slot
+        ptrs = [t.data_ptr() + t.stride(0) * t.element_size() * s for t in (w1, b1, w2, b2)]
+        lib.pf_forward(
+            count, 1, n_in, h1w, h2w, n_out, _p(x[k]), *ptrs,
+            w3t.data_ptr() + w3t.stride(0) * 4 * s, b3.data_ptr() + b3.stride(0) * 4 * s, True,
+            _p(h1[k]), _p(h2[k]), _p(out[k]),
+            _NO_WORK.ctypes.data,  # one row reads the hidden weights in place: no scratch
+        )  # fmt: skip
+    return list(out.double().numpy())
 
 
 # -- one TD3 update of every member with a batch -----------------------------------------

@@ -143,11 +143,23 @@ class Trainer(TrainerBase):
         )
         self._ep = _EpisodeTally(min_distance=float(info["min_distance"]))
 
-    def env_step(self) -> bool:
+    @property
+    def observation(self) -> np.ndarray:
+        """What the policy acts on at the next step."""
+        return self._obs
+
+    @property
+    def acts_with_learner(self) -> bool:
+        """Whether the next step's action is the learner's actor's (not PSN's copy)."""
+        return self._actor is None
+
+    def env_step(self, policy: np.ndarray | None = None) -> bool:
         """Act (with exploration noise), step the environment, store the transition;
-        returns whether the episode ended. The update of the step comes after this."""
+        returns whether the episode ended. The update of the step comes after this.
+        ``policy``: the learner's action at :attr:`observation`, where the caller has
+        computed it (a population, for every member at once)."""
         v, ep = self.variant, self._ep
-        a = self.agent.act(self._obs, self._actor)
+        a = self.agent.act(self._obs, self._actor) if policy is None else policy
         if not v.psn:
             noise = self.rng.normal(0.0, self.cfg.td3.exploration_noise, ACT_DIM)
             a = np.clip(a + noise, -1.0, 1.0)

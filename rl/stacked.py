@@ -33,6 +33,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 from torch.optim.adam import adam as adam_step
@@ -188,6 +189,16 @@ class StackedTD3:
                         "exp_avg": _row(net.exp_avg[j], slot, h).clone(),  # type: ignore[index]
                         "exp_avg_sq": _row(net.exp_avg_sq[j], slot, h).clone(),  # type: ignore[index]
                     }
+
+    # -- acting -------------------------------------------------------------------------
+    def act(self, slots: Sequence[int], obs: Sequence[np.ndarray]) -> dict[int, np.ndarray]:
+        """The actions of the listed members' actors at ``obs``, by slot, computed for all
+        of them in one call where the precision allows it (portable: the same bits as each
+        member's own :meth:`rl.td3.TD3.act`); an empty dict where each member acts alone."""
+        if not self.portable or not slots:
+            return {}
+        out = portable.act_stacked(self.nets["actor"].params, list(slots), obs)
+        return dict(zip(slots, out, strict=True))
 
     # -- one update of every member with a batch ----------------------------------------
     def update(self, batches: Sequence[Batch | None]) -> None:

@@ -125,6 +125,22 @@ def test_tanh_and_the_normal_draws_are_close_to_the_librarys():
     assert noise.abs().max() == 0.5 and (noise.abs() == 0.5).sum() > 0
 
 
+def test_a_population_acts_for_every_member_as_each_would_alone():
+    agents, gens = _agents(3)
+    stack = StackedTD3(agents, gens, "portable")
+    for a in agents:
+        a.portable = True
+    for k in range(2):
+        stack.update([learner_batch(i, k) for i in range(3)])
+    obs = [learner_batch(i, 5).obs[0].numpy().astype("float64") for i in range(3)]
+    alone = [a.act(o) for a, o in zip(agents, obs, strict=True)]
+    for slots in ([0, 1, 2], [1, 2], [0, 2], [2]):  # the first slots in one call, or not
+        together = stack.act(slots, [obs[i] for i in slots])
+        assert sorted(together) == slots
+        assert all(np.array_equal(together[i], alone[i]) for i in slots)
+    assert StackedTD3(*_agents(2), "float32").act([0, 1], obs[:2]) == {}  # each acts alone
+
+
 def test_eight_at_a_time_is_one_at_a_time():
     """tanh and the normal draws run eight lanes at once where they can and one at a time
     for the rest: the same bits either way (else a number would depend on its position)."""
