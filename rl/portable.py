@@ -195,13 +195,17 @@ def standard_normal(shape: tuple[int, ...], generator: torch.Generator | None) -
 
 
 def smoothing_noise(
-    shape: tuple[int, ...], std: float, clip: float, generator: torch.Generator
-) -> torch.Tensor:
-    """TD3's target-smoothing noise, ``clamp(std * N(0, 1), -clip, clip)``."""
+    shape: tuple[int, ...], std: float, clip: float, generator: torch.Generator,
+    out: torch.Tensor | None = None,
+) -> torch.Tensor:  # fmt: skip
+    """TD3's target-smoothing noise, ``clamp(std * N(0, 1), -clip, clip)`` (written into
+    ``out``, contiguous, where given)."""
     n = int(np.prod(shape))
-    out, bits = torch.empty(n), _bits(n, generator)
+    out = torch.empty(shape) if out is None else out
+    assert out.is_contiguous() and out.numel() == n
+    bits = _bits(n, generator)  # held through the call: C reads it
     library().pf_normal_noise(n, _p(bits), std, clip, _p(out))
-    return out.view(shape)
+    return out
 
 
 # -- acting -------------------------------------------------------------------------------
@@ -316,7 +320,7 @@ def update(stack: StackedTD3, b: Batch, learn: list[int], due: list[int]) -> Non
         std, clip = cfg.policy_noise, cfg.noise_clip
         if cfg.absolute_target_noise:
             std, clip = std / stack.agents[i].action_scale, clip / stack.agents[i].action_scale
-        noise[i] = smoothing_noise(tuple(act.shape[1:]), std, clip, stack.generators[i])
+        smoothing_noise((batch, n_act), std, clip, stack.generators[i], out=noise[i])
     y = torch.empty(s, batch, 1)
     rows = np.array(learn, dtype=np.int32)
     next_obs, reward, terminated = (t.contiguous() for t in (b.next_obs, b.reward, b.terminated))
@@ -386,11 +390,12 @@ def _adam(
     step_size = (lr / (1.0 - beta1**t)).astype(np.float32)
     bc2_sqrt = np.sqrt(1.0 - beta2**t).astype(np.float32)
     lerp = np.array([i in due for i in slots], dtype=np.int32)
-    for j, p in enumerate(net.params):
-        library().pf_adam(
-            len(slots), _p(rows), _p(step_size), _p(bc2_sqrt), _p(lerp), p[0].numel(),
-            _p(p.data), _p(grads[j]), _p(net.exp_avg[j]), _p(net.exp_avg_sq[j]), beta1,
-            beta2, 1e-8, _p(target.params[j].data), stack.cfg.tau,
+    lib, tau, shared = library(), stack.cfg.tau, (_p(rows), _p(step_size), _p(bc2_sqrt), _p(lerp))
+    state = zip(net.params, grads, net.exp_avg, net.exp_avg_sq, target.params, strict=True)
+    for p, g, m, v, tp in state:
+        lib.pf_adam(
+            len(slots), *shared, p.numel() // p.shape[0], p.data_ptr(), g.data_ptr(),
+            m.data_ptr(), v.data_ptr(), beta1, beta2, 1e-8, tp.data_ptr(), tau,
         )  # fmt: skip
     for i in slots:
         net.steps[i] += 1
