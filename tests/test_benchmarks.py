@@ -183,3 +183,15 @@ def test_predictive_speed_runs(capsys):
     assert len(rows) == 5 and all(r[1] > 0 for r in rows)
     out = capsys.readouterr().out
     assert "batch and single calls agree: True" in out and "| predictive, compiled |" in out
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
+@pytest.mark.slow
+def test_cli_speed_runs(capsys):
+    import cli_speed
+
+    rates = cli_speed.main(episodes=1, repeats=1, seeds=2, max_episode_steps=20)
+    assert rates["single"] > 0 and rates["population"] > 0
+    out = capsys.readouterr().out
+    assert "--trainer single: 40 steps in" in out  # two runs of one 20-step episode
+    assert "| population (P=2, the CPU's default precision) |" in out

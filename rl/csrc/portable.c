@@ -83,8 +83,8 @@ static float dot_sum(const vn *acc, const float *a, const float *b, int whole, i
     float s;
 #if W == 8 || W == 16
 #if W == 16
-    const __m256 v = _mm256_add_ps(_mm512_castps512_ps256(acc[0]),
-                                   _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(acc[0]), 1)));
+    const __m256 high = _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(acc[0]), 1));
+    const __m256 v = _mm256_add_ps(_mm512_castps512_ps256(acc[0]), high);
 #else
     const __m256 v = _mm256_add_ps(acc[0], acc[1]);
 #endif
@@ -402,9 +402,9 @@ static float tanh_f(float x) {
 
 /* tanh_f of eight numbers at once, by the same double operations lane by lane (each one
  * IEEE-rounded, so the same bits): the Taylor series' chain of divisions waits on their
- * latency, and eight chains share it (3.6x faster than one at a time). nearbyint is the round-to-nearest of adding and
- * subtracting 1.5 * 2^52 (exact below 2^51); ldexp by n is a product with 2^n, built
- * from its bits (exact: |n| <= 28) */
+ * latency, and eight chains share it (3.6x faster than one at a time). nearbyint is the
+ * round-to-nearest of adding and subtracting 1.5 * 2^52 (exact below 2^51); ldexp by n is
+ * a product with 2^n, built from its bits (exact: |n| <= 28) */
 typedef double vd8 __attribute__((vector_size(64)));
 typedef int64_t vl8 __attribute__((vector_size(64)));
 static void tanh8(const float x[8], float out[8]) {
@@ -786,10 +786,13 @@ static int64_t kernel_work(int B, int H1, int H2) {
 }
 
 int64_t pf_step_work(int B, int O, int A, int H1, int H2) {
-    return kernel_work(B, H1, H2) + 2 * (int64_t)B * (H1 + H2) + (int64_t)B * (2 * (O + A) + 3 * A + 2);
+    const int64_t rows = (int64_t)B * (2 * (O + A) + 2 * A + 2); /* the actor step's */
+    return kernel_work(B, H1, H2) + 2 * (int64_t)B * (H1 + H2) + rows;
 }
 
-static float *activations(float *work, int B, int H1, int H2) { return work + kernel_work(B, H1, H2); }
+static float *activations(float *work, int B, int H1, int H2) {
+    return work + kernel_work(B, H1, H2);
+}
 
 static float *rows_of(float *work, int B, int H1, int H2) {
     return activations(work, B, H1, H2) + 2 * (int64_t)B * (H1 + H2);
@@ -806,7 +809,8 @@ void pf_targets(int n, const int *slots, int B, int O, int A, int H1, int H2,
                 float *work) {
     const net_t at = NET(actor_t), ct = NET(critic_t);
     const dims_t da = {O, H1, H2, A}, dc = {O + A, H1, H2, 1};
-    float *act = rows_of(work, B, H1, H2), *sa = act + (int64_t)B * A, *q = sa + (int64_t)B * (O + A);
+    float *act = rows_of(work, B, H1, H2), *sa = act + (int64_t)B * A;
+    float *q = sa + (int64_t)B * (O + A);
     for (int r = 0; r < n; ++r) {
         const int64_t s = slots[r];
         forward_one(head_of(&at, da, s), da, B, next_obs + s * B * O, 1, 0, 0, act, work);
@@ -817,7 +821,8 @@ void pf_targets(int n, const int *slots, int B, int O, int A, int H1, int H2,
         pairs(B, O, A, next_obs + s * B * O, act, sa);
         for (int h = 0; h < 2; ++h)
             forward_one(head_of(&ct, dc, 2 * s + h), dc, B, sa, 0, 0, 0, q + h * B, work);
-        pf_td_target(1, B, reward + s * B, terminated + s * B, q, discount, bootstrap_all, y + s * B);
+        pf_td_target(1, B, reward + s * B, terminated + s * B, q, discount, bootstrap_all,
+                     y + s * B);
     }
 }
 
@@ -853,8 +858,8 @@ void pf_actor_grads(int n, const int *slots, int B, int O, int A, int H1, int H2
     grads_t gr = {grads[0], grads[1], grads[2], grads[3], grads[4], grads[5]};
     float *ah1 = activations(work, B, H1, H2), *ah2 = ah1 + (int64_t)B * H1;
     float *qh1 = ah2 + (int64_t)B * H2, *qh2 = qh1 + (int64_t)B * H1;
-    float *sa = rows_of(work, B, H1, H2), *a = sa + (int64_t)B * (O + A), *q = a + (int64_t)B * A;
-    float *g = q + B, *gx = g + B, *ga = gx + (int64_t)B * (O + A);
+    float *sa = rows_of(work, B, H1, H2), *a = sa + (int64_t)B * (O + A);
+    float *q = a + (int64_t)B * A, *g = q + B, *gx = g + B, *ga = gx + (int64_t)B * (O + A);
     for (int r = 0; r < n; ++r) {
         const int64_t s = slots[r];
         const net_t w = head_of(&ac, da, s), q1 = head_of(&c, dc, 2 * s);
