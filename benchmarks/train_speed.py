@@ -14,7 +14,10 @@ take it. The population (``rl.population``) trains P SSA+RL runs (seeds 0..P-1) 
 process on one core; its rate counts every member's steps, and its update's rate (the
 same matmul FLOPs per member as the single run's, over the stacked update's time) is
 printed beside this core's float32 peak, measured by a loop of independent AVX fused
-multiply-adds (the roofline's compute roof: the update's matmuls are compute-bound).
+multiply-adds (the roofline's compute roof: the update's matmuls are compute-bound) after
+every row, as the rows are interleaved: the median of those (a shared machine's speed
+moves by a fifth from minute to minute; a peak taken once, at the end, set rows timed in
+one minute against the core's speed in another).
 
 The script re-starts itself with glibc's malloc on transparent huge pages
 (``rl.processes.HUGE_PAGES``), as the sweep's worker processes run.
@@ -250,10 +253,13 @@ def _measure(
     pops = [(p, d) for p in sizes for d in dtypes]
     runs: dict[str, list[dict[str, float]]] = {"ours": [], "sb3": []}
     runs |= {f"pop{p}-{d}": [] for p, d in pops}
+    peaks: list[float] = []  # the core's peak beside every row, as the machine was then
     for r in range(repeats):  # interleaved, so drift of the machine hits every row
         runs["ours"].append(ours(steps, seed=r))
+        peaks.append(fma_peak_gflops(0.1))
         for p, d in pops:  # a population's steps are P times as many: as long a run
             runs[f"pop{p}-{d}"].append(population(p, d, max(1, steps // p), seed=r))
+            peaks.append(fma_peak_gflops(0.1))
         try:
             runs["sb3"].append(sb3(steps, seed=r))
         except ImportError:
@@ -287,11 +293,16 @@ def _measure(
           + f", the rest (policy, buffers, Python) {100 * rest:.1f}%")  # fmt: skip
     mflop, gflops = (float(np.median([x[k] for x in runs["ours"]]))
                      for k in ("update_mflop", "update_gflops"))  # fmt: skip
-    peak = fma_peak_gflops()
+    peak = float(np.median(peaks))
     print(f"The single run's update: {mflop:.0f} MFLOP of matmuls (torch's FlopCounterMode), "
           f"done at {gflops:.1f} GFLOP/s; a lone 256x256 by 256x256 float32 matmul runs at "
           f"{matmul_gflops():.1f} GFLOP/s on this core")  # fmt: skip
-    roof = f"{peak:.1f} GFLOP/s (measured: 8-lane FMAs, 12 chains)" if peak else "not measured"
+    roof = (
+        f"{peak:.1f} GFLOP/s (measured after every row: 8-lane FMAs, 12 chains; the median "
+        f"of {len(peaks)}, {min(peaks):.1f} to {max(peaks):.1f})"
+        if peak
+        else "not measured"
+    )
     print(f"\nRoofline: this core's float32 peak is {roof}; the update's matmuls are "
           "compute-bound (256x256 weights, batch 256)\n")  # fmt: skip
     print("| update | ms per stacked update | GFLOP/s | of the peak |")
