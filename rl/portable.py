@@ -44,14 +44,6 @@ if TYPE_CHECKING:
 
 _P, _I, _F, _L = ctypes.c_void_p, ctypes.c_int, ctypes.c_float, ctypes.c_int64
 _SIGNATURES: dict[str, list[Any]] = {
-    "pf_layer1": [_I, _I, _I, _I, _P, _P, _P, _P],
-    "pf_hidden": [_I, _I, _I, _I, _P, _P, _P, _P, _P],
-    "pf_output": [_I, _I, _I, _I, _P, _P, _P, _I, _P],
-    "pf_output_back": [_I, _I, _I, _I, _P, _P, _P, _P, _P, _P],
-    "pf_hidden_back_input": [_I, _I, _I, _I, _P, _P, _P, _P, _P],
-    "pf_weight_grad": [_I, _I, _I, _I, _P, _P, _P, _P],
-    "pf_colsum": [_I, _I, _I, _P, _P],
-    "pf_layer1_back_input": [_I, _I, _I, _I, _P, _P, _P],
     "pf_tanh_back": [_L, _P, _P, _P],
     "pf_normal_noise": [_L, _P, _F, _F, _P],
     "pf_normal": [_L, _P, _P],
@@ -174,10 +166,6 @@ def backward(
     if grads is not None:
         grads[4] = grads[4].transpose(1, 2).contiguous()  # (n, h2w, n_out), as w3 is stored
     return grads, gx
-
-
-def _heads(params: list[torch.Tensor], head: int | None) -> list[torch.Tensor]:
-    return params if head is None else [t[:, head : head + 1] for t in params]
 
 
 # -- the draws ----------------------------------------------------------------------------

@@ -420,15 +420,10 @@ static void tanh8(const float x[8], float out[8]) {
         term = term * r / (double)k;
         sum += term;
     }
-    vl8 bits;
-    memcpy(&bits, &big, sizeof bits);
-    const vl8 pow_bits = (bits - (vl8){0} - (int64_t)0x4338000000000000LL + 1023) << 52;
-    vd8 pow2;
-    memcpy(&pow2, &pow_bits, sizeof pow2);
+    /* vector casts reinterpret the bits: big's low bits are n, plus 1.5 * 2^52's */
+    const vd8 pow2 = (vd8)(((vl8)big - 0x4338000000000000LL + 1023) << 52);
     const vl8 at_zero = (vl8)(n == 0.0), scaled = (vl8)((sum + 1.0) * pow2 - 1.0);
-    vd8 e;
-    const vl8 e_bits = ((vl8)sum & at_zero) | (scaled & ~at_zero);
-    memcpy(&e, &e_bits, sizeof e);
+    const vd8 e = (vd8)(((vl8)sum & at_zero) | (scaled & ~at_zero));
     const vd8 t = e / (e + 2.0);
     for (int j = 0; j < 8; ++j)
         out[j] = fabs(xd[j]) > 9.5 ? (x[j] > 0 ? 1.0f : -1.0f) : (float)(x[j] < 0 ? -t[j] : t[j]);
@@ -627,15 +622,11 @@ static void normal_8(const int32_t *bits, double out[8]) {
         f[j] = (u & 0x3fffffu) * (quarter_turn / 4194304.0);
     }
     /* log u1: u1 = m 2^e, m in [0.5, 1) */
-    vl8 ub;
-    memcpy(&ub, &u1, sizeof ub);
-    vl8 e = ((ub >> 52) & 0x7ff) - 1022, mb = (ub & 0xfffffffffffffLL) | (0x3feLL << 52);
-    vd8 m;
-    memcpy(&m, &mb, sizeof m);
+    const vl8 ub = (vl8)u1; /* vector casts reinterpret the bits */
+    vl8 e = ((ub >> 52) & 0x7ff) - 1022;
+    vd8 m = (vd8)((ub & 0xfffffffffffffLL) | (0x3feLL << 52));
     const vl8 low = (vl8)(m < sqrt_half);
-    vd8 m2 = m * 2.0;
-    vl8 pick = ((vl8)m2 & low) | ((vl8)m & ~low);
-    memcpy(&m, &pick, sizeof m);
+    m = (vd8)(((vl8)(m * 2.0) & low) | ((vl8)m & ~low));
     e += low; /* low is -1 where m was doubled */
     const vd8 sr = (m - 1.0) / (m + 1.0), s2 = sr * sr;
     vd8 term = sr, sum = sr;
@@ -860,13 +851,13 @@ void pf_actor_grads(int n, const int *slots, int B, int O, int A, int H1, int H2
     float *qh1 = ah2 + (int64_t)B * H2, *qh2 = qh1 + (int64_t)B * H1;
     float *sa = rows_of(work, B, H1, H2), *a = sa + (int64_t)B * (O + A);
     float *q = a + (int64_t)B * A, *g = q + B, *gx = g + B, *ga = gx + (int64_t)B * (O + A);
+    for (int b = 0; b < B; ++b) g[b] = scale;
     for (int r = 0; r < n; ++r) {
         const int64_t s = slots[r];
         const net_t w = head_of(&ac, da, s), q1 = head_of(&c, dc, 2 * s);
         forward_one(w, da, B, obs + s * B * O, 1, ah1, ah2, a, work);
         pairs(B, O, A, obs + s * B * O, a, sa);
         forward_one(q1, dc, B, sa, 0, qh1, qh2, q, work);
-        for (int b = 0; b < B; ++b) g[b] = scale;
         backward_one(q1, dc, B, sa, qh1, qh2, g, 0, 0, gx, work);
         for (int b = 0; b < B; ++b) /* the gradient to the action, then through tanh */
             memcpy(ga + (int64_t)b * A, gx + (int64_t)b * (O + A) + O, sizeof(float) * A);
