@@ -23,12 +23,11 @@ from typing import Any
 
 import numpy as np
 import torch
+from train_speed import warmed_population  # the benchmark beside this one
 
 from rl import portable
-from rl.config import RunConfig, TD3Config
 from rl.population import Population
 from rl.processes import keep_freed_memory
-from rl.runner import Trainer
 from rl.stacked import StackedTD3
 
 WARMUP = 1024
@@ -57,21 +56,7 @@ class Timed:
 
 def population(members: int) -> Population:
     """``members`` portable SSA+RL runs, every one past its warm-up."""
-    td3 = TD3Config(learning_starts=WARMUP)
-    trainers = []
-    for seed in range(members):
-        t = Trainer(
-            RunConfig(variant="SSA+RL", seed=seed, td3=td3, trainer="population", dtype="portable")
-        )
-        t.own_torch_stream()
-        t.begin_episode()
-        trainers.append(t)
-    pop = Population(trainers, "portable")
-    for _ in range(WARMUP + 1):
-        for slot in pop.step():
-            pop.trainers[slot].end_episode()
-            pop.trainers[slot].begin_episode()
-    return pop
+    return warmed_population(members, "portable", warmup=WARMUP)
 
 
 def median_ms(stack: StackedTD3, batches: list[Any], updates: int) -> float:

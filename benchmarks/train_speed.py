@@ -153,9 +153,18 @@ def ours(steps: int, seed: int = 0) -> dict[str, float]:
     }
 
 
-def population(size: int, dtype: str, steps: int, seed: int = 0) -> dict[str, float]:
-    """``steps`` lockstep steps of a population of ``size`` SSA+RL runs, after warm-up."""
-    td3 = TD3Config(learning_starts=WARMUP)
+def advance(pop: Population, steps: int) -> None:
+    """``steps`` lockstep steps of ``pop``, each ended episode recorded and the next begun."""
+    for _ in range(steps):
+        for slot in pop.step():
+            pop.trainers[slot].end_episode()
+            pop.trainers[slot].begin_episode()
+
+
+def warmed_population(size: int, dtype: str, seed: int = 0, warmup: int = WARMUP) -> Population:
+    """``size`` SSA+RL runs (seeds ``seed``..) as one population, every member past its
+    warm-up of ``warmup`` steps."""
+    td3 = TD3Config(learning_starts=warmup)
     trainers = []
     for s in range(seed, seed + size):
         cfg = RunConfig(variant="SSA+RL", seed=s, td3=td3, trainer="population", dtype=dtype)
@@ -164,19 +173,18 @@ def population(size: int, dtype: str, steps: int, seed: int = 0) -> dict[str, fl
         t.begin_episode()
         trainers.append(t)
     pop = Population(trainers, dtype)
+    advance(pop, warmup + 1)
+    return pop
 
-    def advance(n: int) -> None:
-        for _ in range(n):
-            for slot in pop.step():
-                pop.trainers[slot].end_episode()
-                pop.trainers[slot].begin_episode()
 
-    advance(WARMUP + 1)  # every member past its warm-up
+def population(size: int, dtype: str, steps: int, seed: int = 0) -> dict[str, float]:
+    """``steps`` lockstep steps of a population of ``size`` SSA+RL runs, after warm-up."""
+    pop = warmed_population(size, dtype, seed)
     assert pop.stack is not None
     update = Timer(pop.stack.update)
     pop.stack.update = update  # type: ignore[method-assign]
     start = time.perf_counter()
-    advance(steps)
+    advance(pop, steps)
     elapsed = time.perf_counter() - start
     return {
         "steps_per_s": size * steps / elapsed,
